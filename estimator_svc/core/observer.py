@@ -1,0 +1,276 @@
+"""The discrete HOSM observer (12)/(28) and its sliding-mode baselines.
+
+Continuous observer (12)::
+
+    dx_hat = A(w) x_hat + Bp'(x_hat, Tb) + L (o_bar - C22 N x_hat) + (Ep / E1) nu
+
+where A(w) carries the f2 terms (see `design`), Bp' is the rest of Bp (drag
+and brake torque), o_bar is the f3-free measured combination and nu is the
+robust injection on the sliding error ``e = c x_hat - s_meas``.
+
+One step from t_{k-1} to t_k, taken when the measurements of t_k are in:
+
+1. ``x_free = Phi(w) x_hat + Gamma1(w) u_{k-1} + Gamma2(w) (u_k - u_{k-1})``:
+   the closed-loop linear part solved exactly with the measured inputs (brake
+   torque, o_bar through L) ramping between samples and drag held;
+2. the injection's effect over the step is ``g = Gamma(w) Ep / E1`` and on
+   the sliding error ``gamma = c g``;
+3. the injection nu is chosen by the front end:
+
+   * ``IMPLICIT_STA``: backward-Euler STA on ``e_free = c x_free - s_k``
+     (`sta.implicit_sta_step`): the error is held at exactly zero inside the
+     discrete sliding set, with no numerical chattering;
+   * ``EXPLICIT_STA``: forward-Euler STA on the error at t_{k-1};
+   * ``SMO``: first-order sliding mode, nu = -rho sign(e) at t_{k-1};
+
+4. ``x_hat_k = x_free + g nu``.
+
+When the sliding output has no fresh sample, the step holds the injection
+at the STA's integral state and does not update it: the observer predicts
+rather than tracking a stale value. Once e = de/dt = 0 the injection equals
+the equivalent value E1 f3 (30), so ``f3_hat = nu / E1``.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from typing import NamedTuple
+
+import numpy as np
+
+from . import _num
+from .design import ObserverDesign, SlidingOutput
+from .sta import STA_C1, STA_C2, explicit_sta_step, implicit_sta_step
+
+
+class FrontEnd(enum.Enum):
+    """The law that computes the injection nu."""
+
+    IMPLICIT_STA = "implicit-sta"
+    EXPLICIT_STA = "explicit-sta"
+    SMO = "smo"
+
+
+SMO_RHO0_MPS2 = 5.0
+SMO_RHO_SLOPE_PER_S = 12.0
+"""First-order SMO gain rho = rho0 + slope |vr| [m/s^2]: 1.5 times the envelope of
+|E1 f3| measured on the plant (about 8 |vr| + 2 m/s^2 in hard braking)."""
+
+
+class Measurement(NamedTuple):
+    """Measured inputs for one observer step (floats, or arrays for a batch).
+
+    Attributes
+    ----------
+    v_mps : float or ndarray
+        Vehicle speed [m/s].
+    wr_radps : float or ndarray
+        Ring (wheel) angular speed [rad/s].
+    tb_nm : float or ndarray
+        Brake torque [N m].
+    fresh_sliding : bool or ndarray
+        Whether the sliding output (v or wr) has a new sample at this step.
+    """
+
+    v_mps: float | np.ndarray
+    wr_radps: float | np.ndarray
+    tb_nm: float | np.ndarray
+    fresh_sliding: bool | np.ndarray
+
+
+class ObserverState(NamedTuple):
+    """State of the observer between steps.
+
+    Attributes
+    ----------
+    x : ndarray, shape (5,) or (N, 5)
+        State estimate x_hat.
+    w : float or ndarray
+        Integral state of the STA [m/s^2].
+    slip_sched : float or ndarray
+        Scheduling slip speed (fast attack, slow release) [m/s].
+    last : Measurement
+        Measurement of the previous step (inputs are averaged over the step).
+    """
+
+    x: np.ndarray
+    w: float | np.ndarray
+    slip_sched: float | np.ndarray
+    last: Measurement
+
+
+class StepResult(NamedTuple):
+    """What one observer step reports besides its new state.
+
+    Attributes
+    ----------
+    nu : float or ndarray
+        Injection applied over the step [m/s^2].
+    e_sliding : float or ndarray
+        Sliding error at the end of the step (after the injection) [m/s].
+    in_sliding_set : bool or ndarray
+        Whether the implicit step ended inside the discrete sliding set.
+    """
+
+    nu: float | np.ndarray
+    e_sliding: float | np.ndarray
+    in_sliding_set: bool | np.ndarray
+
+
+def _matvec(m: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """M x for M (n, n) and x (n,), or per trace for M (N, n, n) and x (N, n)."""
+    if m.ndim == 2 and x.ndim == 1:
+        return m @ x
+    return np.matmul(m, x[..., None])[..., 0]
+
+
+def _interp_tables(
+    design: ObserverDesign, omega: _num.Num
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Phi, Gamma1, Gamma2 and the injection column at wheel speed omega (linear interpolation)."""
+    n = design.phi_table.shape[0]
+    pos = _num.minimum(_num.maximum(omega / design.omega_grid_step, 0.0), float(n - 1) - 1e-9)
+    tables = (design.phi_table, design.gamma_table, design.ramp_table, design.injection_table)
+    if isinstance(pos, float):
+        i = int(pos)
+        frac = pos - i
+        out = tuple(t[i] + frac * (t[i + 1] - t[i]) for t in tables)
+    else:
+        idx = pos.astype(np.intp)
+        frac = pos - idx
+        out = tuple(
+            t[idx] + (frac[:, None, None] if t.ndim == 3 else frac[:, None]) * (t[idx + 1] - t[idx]) for t in tables
+        )
+    return out[0], out[1], out[2], out[3]
+
+
+def _sliding_measurement(design: ObserverDesign, m: Measurement) -> _num.Num:
+    """The measured sliding output s in m/s (v, or the scaled wheel speed)."""
+    if design.sliding is SlidingOutput.VEHICLE_SPEED:
+        return m.v_mps
+    return design.sliding_scale * m.wr_radps
+
+
+def _other_bar(design: ObserverDesign, m: Measurement) -> _num.Num:
+    """The f3-free measured combination o_bar = o - alpha s."""
+    s = _sliding_measurement(design, m)
+    o = m.wr_radps if design.sliding is SlidingOutput.VEHICLE_SPEED else m.v_mps
+    return o - design.other_coeff * s
+
+
+def _component(x: np.ndarray, i: int) -> _num.Num:
+    """One state component: a float for x of shape (n,), an array (N,) for (N, n)."""
+    if x.ndim == 1:
+        return float(x[i])
+    return x[:, i]
+
+
+def _outer(vec: np.ndarray, scalar: _num.Num, like: np.ndarray) -> np.ndarray:
+    """vec * scalar for one trace, or vec (n,) times scalar (N,) as (N, n)."""
+    if like.ndim == 1:
+        return vec * scalar
+    return vec[None, :] * np.asarray(scalar)[:, None]
+
+
+def initial_state(design: ObserverDesign, x0: np.ndarray, first: Measurement) -> ObserverState:
+    """Observer state at start-up.
+
+    Parameters
+    ----------
+    design : ObserverDesign
+        The observer design.
+    x0 : ndarray, shape (n,) or (N, n)
+        Initial state estimate in the design's model coordinates.
+    first : Measurement
+        The first measurement (its inputs start the averaging).
+    """
+    x = np.array(x0, dtype=float)
+    if x.shape[-1] != design.ss.n:
+        raise ValueError(f"initial state has {x.shape[-1]} components, the {design.ss.kind.value} model {design.ss.n}")
+    zero = 0.0 if x.ndim == 1 else np.zeros(x.shape[0])
+    return ObserverState(x=x, w=zero, slip_sched=zero, last=first)
+
+
+def state_from_measurement(design: ObserverDesign, m: Measurement, batch: int | None = None) -> np.ndarray:
+    """A start-up estimate from one measurement: speeds measured, no twist, no bristle deflection."""
+    shape = (design.ss.n,) if batch is None else (batch, design.ss.n)
+    x = np.zeros(shape)
+    i = design.ss.index
+    x[..., i.v] = m.v_mps
+    x[..., i.wheel] = m.wr_radps
+    x[..., i.hub] = m.wr_radps
+    return x
+
+
+def step(
+    state: ObserverState, meas: Measurement, design: ObserverDesign, front_end: FrontEnd
+) -> tuple[ObserverState, StepResult]:
+    """Advance the observer by one period with the measurement of the new instant.
+
+    Parameters
+    ----------
+    state : ObserverState
+        State at t_{k-1}.
+    meas : Measurement
+        Measurement at t_k (held values where a signal has no new sample).
+    design : ObserverDesign
+        Precomputed design.
+    front_end : FrontEnd
+        Injection law.
+    """
+    ss = design.ss
+    idx = ss.index
+    h = design.period_s
+    last = state.last
+    x = state.x
+    omega = 0.5 * (abs(last.wr_radps) + abs(meas.wr_radps))
+    phi, gam, ramp, g = _interp_tables(design, omega)
+
+    # Measured inputs ramp from t_{k-1} to t_k (first-order hold); drag is held.
+    v_prev = _component(x, idx.v)
+    o_prev = _other_bar(design, last)
+    u_prev = _outer(ss.brake_dir, last.tb_nm, x) + _outer(ss.drag_dir, v_prev * v_prev, x)
+    u_prev = u_prev + _outer(design.l_gain, o_prev, x)
+    du = _outer(ss.brake_dir, meas.tb_nm - last.tb_nm, x) + _outer(design.l_gain, _other_bar(design, meas) - o_prev, x)
+    x_free = _matvec(phi, x) + _matvec(gam, u_prev) + _matvec(ramp, du)
+    pivot = design.sliding_index
+    c = float(design.sliding_row[pivot])
+    gamma = c * _component(g, pivot)
+    s_meas = _sliding_measurement(design, meas)
+
+    sched = design.schedule
+    delta = sched.delta0_mps3 + sched.delta_slope_mps3_per_mps * _num.minimum(state.slip_sched, sched.vr_cap_mps)
+    k1 = STA_C1 * _num.sqrt(delta)
+    k2 = STA_C2 * delta
+    k3 = 2.0 * sched.zeta1_per_s
+    fresh = meas.fresh_sliding
+
+    in_set: bool | np.ndarray
+    if front_end is FrontEnd.IMPLICIT_STA:
+        e_free = c * _component(x_free, pivot) - s_meas
+        _, nu_new, w_new, s = implicit_sta_step(e_free, state.w, gamma, h, k1, k2, k3)
+        in_set = abs(s) < 1.0
+        nu_hold = state.w
+    else:
+        e_prev = c * _component(x, pivot) - _sliding_measurement(design, last)
+        if front_end is FrontEnd.EXPLICIT_STA:
+            nu_new, w_new = explicit_sta_step(e_prev, state.w, h, k1, k2, k3)
+            nu_hold = state.w
+        else:
+            rho = SMO_RHO0_MPS2 + SMO_RHO_SLOPE_PER_S * state.slip_sched
+            nu_new = -rho * _num.sign(e_prev)
+            w_new = state.w
+            nu_hold = nu_new
+        in_set = False if x.ndim == 1 else np.zeros(x.shape[0], dtype=bool)
+    nu = _num.where(fresh, nu_new, nu_hold)
+    w = _num.where(fresh, w_new, state.w)
+    x_new = x_free + (g * nu if x.ndim == 1 else g * np.asarray(nu)[:, None])
+    e_sliding = c * _component(x_new, pivot) - s_meas
+
+    vr_abs = abs(_component(x_new, idx.v) - ss.params.wheel_radius_m * _component(x_new, idx.wheel))
+    decay = math.exp(-h / sched.release_time_s)
+    released = state.slip_sched * decay
+    slip_sched = _num.where(vr_abs > released, vr_abs, released)
+    new_state = ObserverState(x=x_new, w=w, slip_sched=slip_sched, last=meas)
+    return new_state, StepResult(nu=nu, e_sliding=e_sliding, in_sliding_set=in_set)

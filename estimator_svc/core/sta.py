@@ -1,0 +1,205 @@
+"""Generalised super-twisting algorithm (STA): discrete steps and gain conditions.
+
+The paper's robust term (13), for a sliding error e [m/s]::
+
+    nu = -K1 |e|^(1/2) sign(e) - K3 e + w,      dw/dt = -K2 sign(e)
+
+Over one step of length h the observer's sliding error responds to the
+injection as ``e_next = e_free + gamma * nu``, where ``e_free`` is the error
+the step would reach with no injection and ``gamma > 0`` is the injection's
+gain on the error over the step (``gamma = h`` for a pure integrator; the
+observer computes it from the zero-order hold of its linear part).
+
+Explicit (forward-Euler) step: the sign and the root are taken at the error
+at the start of the step. It chatters: once the error is near zero, each step
+overshoots by about gamma * h * K2.
+
+Implicit (backward-Euler) step, Brogliato, Polyakov, Efimov (IEEE TAC 2020):
+the law is evaluated at ``e_next`` with the set-valued sign, giving with
+``b = e_free + gamma * w``::
+
+    (1 + gamma K3) e_next + gamma K1 |e_next|^(1/2) s = b - gamma h K2 s,
+    s in Sign(e_next)
+
+* ``|b| <= gamma h K2``: e_next = 0, s = b / (gamma h K2) (the discrete
+  sliding set: the error is held at zero exactly and nu is the discrete
+  equivalent injection);
+* otherwise s = sign(b) and t = |e_next|^(1/2) is the positive root of
+  ``(1 + gamma K3) t^2 + gamma K1 t - (|b| - gamma h K2) = 0``.
+
+Gain conditions (Moreno and Osorio's linear framework for the STA): with
+``zeta = [|e|^(1/2) sign(e), w]`` the unperturbed STA reads
+``dzeta/dt = |zeta1|^-1 (A zeta + B rho~)`` with A = [[-K1/2, 1/2], [-K2, 0]],
+B = [0, 1]^T and the perturbation derivative entering as ``rho~ = |zeta1| rho``,
+``|rho| <= delta``. By the S-procedure a quadratic Lyapunov function exists
+iff A is Hurwitz and ``delta * ||G||_inf < 1`` with
+``G(s) = 1 / (2 s^2 + K1 s + K2)`` (the bounded-real lemma). The linear term
+K3 e dominates a perturbation growing like ``zeta1 |e|`` when K3 > zeta1.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from . import _num
+
+
+@dataclass(frozen=True)
+class StaGains:
+    """Gains of the generalised STA (13).
+
+    Parameters
+    ----------
+    k1 : float
+        Gain of the square-root term [(m/s)^(1/2)/s].
+    k2 : float
+        Gain of the integral (sign) term [m/s^3].
+    k3 : float
+        Gain of the linear term [1/s].
+    """
+
+    k1: float
+    k2: float
+    k3: float
+
+    def __post_init__(self) -> None:
+        for name in ("k1", "k2", "k3"):
+            value = getattr(self, name)
+            if not math.isfinite(value) or value < 0.0:
+                raise ValueError(f"STA gain {name} must be finite and >= 0, got {value!r}")
+        if self.k2 <= 0.0:
+            raise ValueError(f"STA gain k2 must be > 0, got {self.k2!r}")
+
+
+def sta_hinf_norm(k1: float, k2: float) -> float:
+    """H-infinity norm of G(s) = 1 / (2 s^2 + K1 s + K2), the STA's perturbation channel."""
+    if k1 <= 0.0 or k2 <= 0.0:
+        return math.inf
+    # |G(jw)|^-2 = (K2 - 2 w^2)^2 + K1^2 w^2, minimised at w^2 = (4 K2 - K1^2) / 8 if positive.
+    w2 = (4.0 * k2 - k1 * k1) / 8.0
+    if w2 <= 0.0:
+        return 1.0 / k2
+    return 1.0 / math.sqrt((k2 - 2.0 * w2) ** 2 + k1 * k1 * w2)
+
+
+def sta_robustness_margin(gains: StaGains, delta: float, zeta1: float = 0.0) -> float:
+    """Margin of the STA gain conditions; the conditions hold iff the result is > 0.
+
+    Returns ``min(1 - delta ||G||_inf, (K3 - zeta1) / max(K3, 1))``: the first
+    term is the bounded-real condition for a perturbation whose derivative is
+    bounded by ``delta`` [m/s^3], the second the dominance of a linearly
+    growing perturbation ``|rho1| <= zeta1 |e|`` [1/s] by the linear term.
+
+    Parameters
+    ----------
+    gains : StaGains
+        The gains to check.
+    delta : float
+        Bound on the derivative of the matched perturbation [m/s^3].
+    zeta1 : float
+        Linear growth bound of the perturbation in the error [1/s].
+    """
+    bounded_real = 1.0 - delta * sta_hinf_norm(gains.k1, gains.k2)
+    linear = (gains.k3 - zeta1) / max(gains.k3, 1.0) if zeta1 > 0.0 else 1.0
+    return min(bounded_real, linear)
+
+
+# Gains scale with the perturbation bound delta as K1 = c1 sqrt(delta),
+# K2 = c2 delta: the bounded-real condition is then independent of delta.
+# c2 = 2 and c1 = 2.5 give delta ||G||_inf = 0.5 (a factor two of margin) and
+# G well damped (4 K2 - K1^2 = 1.75 delta > 0, the resonance is shallow).
+STA_C1 = 2.5
+STA_C2 = 2.0
+
+_ROOT_FLOOR = 1e-300
+
+
+def design_sta_gains(delta: float, zeta1: float) -> StaGains:
+    """STA gains meeting the conditions with a factor two of margin.
+
+    Parameters
+    ----------
+    delta : float
+        Bound on the derivative of the matched perturbation [m/s^3].
+    zeta1 : float
+        Linear growth bound of the perturbation [1/s].
+    """
+    if delta <= 0.0 or not math.isfinite(delta):
+        raise ValueError(f"perturbation bound delta must be finite and > 0, got {delta!r}")
+    return StaGains(k1=STA_C1 * math.sqrt(delta), k2=STA_C2 * delta, k3=2.0 * zeta1)
+
+
+def implicit_sta_step(
+    e_free: _num.Num,
+    w: _num.Num,
+    gamma: float | _num.Num,
+    step_s: float,
+    k1: float | _num.Num,
+    k2: float | _num.Num,
+    k3: float | _num.Num,
+) -> tuple[_num.Num, _num.Num, _num.Num, _num.Num]:
+    """One backward-Euler STA step in closed form.
+
+    Parameters
+    ----------
+    e_free : float or ndarray
+        Sliding error the step reaches with no injection [m/s].
+    w : float or ndarray
+        Integral state of the STA at the start of the step [m/s^2].
+    gamma : float or ndarray
+        Gain of the injection on the error over the step [s].
+    step_s : float
+        Step length h [s].
+    k1, k2, k3 : float or ndarray
+        STA gains (held over the step).
+
+    Returns
+    -------
+    e_next, nu, w_next, s
+        Error at the end of the step [m/s], injection applied over the step
+        [m/s^2], new integral state [m/s^2] and the selected value of Sign(e_next).
+    """
+    b = e_free + gamma * w
+    q = gamma * step_s * k2
+    abs_b = abs(b)
+    inside = abs_b <= q
+    a2 = 1.0 + gamma * k3
+    a1 = gamma * k1
+    excess = _num.maximum(abs_b - q, 0.0)
+    # Rationalised root of a2 t^2 + a1 t - excess = 0; the floor only guards 0/0 when excess = 0.
+    denominator = _num.maximum(a1 + _num.sqrt(a1 * a1 + 4.0 * a2 * excess), _ROOT_FLOOR)
+    root = 2.0 * excess / denominator
+    sgn_b = _num.sign(b)
+    # Inside the discrete sliding set, s = b / q in [-1, 1]; q > 0 since k2, gamma, h > 0.
+    s = _num.where(inside, b / q, sgn_b)
+    e_next = _num.where(inside, 0.0 * b, sgn_b * root * root)
+    w_next = w - step_s * k2 * s
+    nu = (e_next - e_free) / gamma
+    return e_next, nu, w_next, s
+
+
+def explicit_sta_step(
+    e_now: _num.Num,
+    w: _num.Num,
+    step_s: float,
+    k1: float | _num.Num,
+    k2: float | _num.Num,
+    k3: float | _num.Num,
+) -> tuple[_num.Num, _num.Num]:
+    """One forward-Euler STA step: the injection over the step and the new integral state.
+
+    Parameters
+    ----------
+    e_now : float or ndarray
+        Sliding error at the start of the step [m/s].
+    w : float or ndarray
+        Integral state at the start of the step [m/s^2].
+    step_s : float
+        Step length [s].
+    k1, k2, k3 : float or ndarray
+        STA gains.
+    """
+    s = _num.sign(e_now)
+    nu = -k1 * _num.sqrt(abs(e_now)) * s - k3 * e_now + w
+    return nu, w - step_s * k2 * s
