@@ -224,6 +224,10 @@ class ObserverDesign:
         Factor from the measured sliding output (v [m/s] or w [rad/s]) to s [m/s].
     other_coeff : float
         alpha in ``o_bar = o - alpha s``, the f3-free measured combination.
+    innovation_row : ndarray, shape (n,)
+        o_bar as a function of the state: the innovation is ``o_bar_meas - innovation_row @ x``.
+    reacquire_dir : ndarray, shape (n,)
+        Direction that changes o_bar by one unit and leaves s unchanged.
     transform : ndarray, shape (n, n)
         T of (11).
     l_gain : ndarray, shape (n,)
@@ -245,6 +249,14 @@ class ObserverDesign:
         The check of condition (21).
     max_sampled_zero : float
         Largest modulus of the zeros of the sampled sliding channel (< 1 required).
+    other_error_var : float
+        Steady variance of the reduced-order estimate of the other output, from
+        the Kalman design (v [m^2/s^2] or w [rad^2/s^2]).
+    other_error_time_s : float
+        Correlation time of that error: the slowest closed-loop time constant [s].
+    self_gain : tuple of float
+        (g0, g1) with A_bar_11(w) = g0 + g1 w: how the sliding coordinate feeds
+        back on itself in the model [1/s, 1/s per rad/s].
     """
 
     params: QuarterVehicleParams
@@ -254,6 +266,8 @@ class ObserverDesign:
     sliding_row: np.ndarray
     sliding_scale: float
     other_coeff: float
+    innovation_row: np.ndarray
+    reacquire_dir: np.ndarray
     transform: np.ndarray
     l_gain: np.ndarray
     injection_dir: np.ndarray
@@ -266,6 +280,9 @@ class ObserverDesign:
     noise: NoiseSpec
     check21: ReducedOrderCheck
     max_sampled_zero: float
+    other_error_var: float
+    other_error_time_s: float
+    self_gain: tuple[float, float]
 
     @property
     def e1(self) -> float:
@@ -433,8 +450,12 @@ def _process_noise(ss: StateSpace, t: np.ndarray, noise: NoiseSpec) -> np.ndarra
 
 def design_output_injection(
     ss: StateSpace, t: np.ndarray, other: Output, noise: NoiseSpec, rate_hz: float
-) -> tuple[np.ndarray, np.ndarray]:
-    """H22 as the steady Kalman gain of (A22, C22); returns (H22, L in original coordinates)."""
+) -> tuple[np.ndarray, np.ndarray, float]:
+    """H22 as the steady Kalman gain of (A22, C22).
+
+    Returns H22, L in original coordinates, and the steady variance of the
+    estimate of the other output (the Kalman covariance projected on C22).
+    """
     a22, c22, _ = _reduced(ss, t, NOMINAL_WHEEL_SPEED_RADPS, other)
     # The innovation of o_bar is e_o - alpha e_s; in the sliding mode e_s = 0, so
     # it carries the other sensor's noise only.
@@ -445,11 +466,19 @@ def design_output_injection(
     pk = scipy.linalg.solve_continuous_are(a22.T, c22[:, None], q, r)
     h22 = (pk @ c22) / r[0, 0]
     l_orig = np.linalg.inv(t) @ np.concatenate([[0.0], h22])
-    return h22, l_orig
+    return h22, l_orig, float(c22 @ pk @ c22)
 
 
 NOMINAL_WHEEL_SPEED_RADPS = 80.0
 """Wheel speed at which H22 is designed [rad/s] (about 86 km/h)."""
+
+
+def _self_gain(ss: StateSpace, t: np.ndarray) -> tuple[float, float]:
+    """A_bar_11 of T A(w) T^-1 as g0 + g1 w."""
+    t_inv = np.linalg.inv(t)
+    g0 = float((t @ linear_part(ss, 0.0) @ t_inv)[0, 0])
+    g1 = float((t @ linear_part(ss, 1.0) @ t_inv)[0, 0]) - g0
+    return g0, g1
 
 
 def sampled_zero_dynamics(phi: np.ndarray, g: np.ndarray, row: np.ndarray) -> np.ndarray:
@@ -503,7 +532,7 @@ def build_design(
     ss = state_space(params, kind)
     row, scale, other = sliding_row(ss, sliding)
     t = separating_transform(ss.e, row)
-    h22, l_orig = design_output_injection(ss, t, other, noise, 1.0 / period_s)
+    h22, l_orig, other_var = design_output_injection(ss, t, other, noise, 1.0 / period_s)
     _, c22, alpha = _reduced(ss, t, 0.0, other)
     check = check_condition_21(ss, t, h22, other, (0.0, WHEEL_SPEED_GRID_MAX_RADPS))
     if not check.holds:
@@ -539,6 +568,8 @@ def build_design(
         sliding_row=row,
         sliding_scale=scale,
         other_coeff=alpha,
+        innovation_row=innov_row,
+        reacquire_dir=np.linalg.inv(t) @ np.concatenate([[0.0], c22 / float(c22 @ c22)]),
         transform=t,
         l_gain=l_orig,
         injection_dir=injection_dir,
@@ -551,4 +582,7 @@ def build_design(
         noise=noise,
         check21=check,
         max_sampled_zero=max_zero,
+        other_error_var=other_var,
+        other_error_time_s=float(1.0 / np.min(np.abs(check.closed_loop_eigenvalues.real))),
+        self_gain=_self_gain(ss, t),
     )

@@ -145,16 +145,16 @@ def _interp_tables(
     return out[0], out[1], out[2], out[3]
 
 
-def _sliding_measurement(design: ObserverDesign, m: Measurement) -> _num.Num:
+def sliding_measurement(design: ObserverDesign, m: Measurement) -> _num.Num:
     """The measured sliding output s in m/s (v, or the scaled wheel speed)."""
     if design.sliding is SlidingOutput.VEHICLE_SPEED:
         return m.v_mps
     return design.sliding_scale * m.wr_radps
 
 
-def _other_bar(design: ObserverDesign, m: Measurement) -> _num.Num:
+def other_bar(design: ObserverDesign, m: Measurement) -> _num.Num:
     """The f3-free measured combination o_bar = o - alpha s."""
-    s = _sliding_measurement(design, m)
+    s = sliding_measurement(design, m)
     o = m.wr_radps if design.sliding is SlidingOutput.VEHICLE_SPEED else m.v_mps
     return o - design.other_coeff * s
 
@@ -229,15 +229,15 @@ def step(
 
     # Measured inputs ramp from t_{k-1} to t_k (first-order hold); drag is held.
     v_prev = _component(x, idx.v)
-    o_prev = _other_bar(design, last)
+    o_prev = other_bar(design, last)
     u_prev = _outer(ss.brake_dir, last.tb_nm, x) + _outer(ss.drag_dir, v_prev * v_prev, x)
     u_prev = u_prev + _outer(design.l_gain, o_prev, x)
-    du = _outer(ss.brake_dir, meas.tb_nm - last.tb_nm, x) + _outer(design.l_gain, _other_bar(design, meas) - o_prev, x)
+    du = _outer(ss.brake_dir, meas.tb_nm - last.tb_nm, x) + _outer(design.l_gain, other_bar(design, meas) - o_prev, x)
     x_free = _matvec(phi, x) + _matvec(gam, u_prev) + _matvec(ramp, du)
     pivot = design.sliding_index
     c = float(design.sliding_row[pivot])
     gamma = c * _component(g, pivot)
-    s_meas = _sliding_measurement(design, meas)
+    s_meas = sliding_measurement(design, meas)
 
     sched = design.schedule
     delta = sched.delta0_mps3 + sched.delta_slope_mps3_per_mps * _num.minimum(state.slip_sched, sched.vr_cap_mps)
@@ -253,7 +253,7 @@ def step(
         in_set = abs(s) < 1.0
         nu_hold = state.w
     else:
-        e_prev = c * _component(x, pivot) - _sliding_measurement(design, last)
+        e_prev = c * _component(x, pivot) - sliding_measurement(design, last)
         if front_end is FrontEnd.EXPLICIT_STA:
             nu_new, w_new = explicit_sta_step(e_prev, state.w, h, k1, k2, k3)
             nu_hold = state.w

@@ -1,0 +1,283 @@
+"""The friction estimator: HOSM observer front end plus xi recovery.
+
+This is the unit the service, the playback tool and the benchmark run. It is
+pure: ``step(state, measurement, estimator) -> (state, output)``, with no
+clock, no I/O, and the same code for one corner (floats) and a batch of
+independent traces (arrays of shape (N,)).
+
+Besides the observer and the recovery it tracks whether the observer has
+converged ("settled": the sliding error and the mean innovation of the
+reduced-order observer are both small) and re-acquires a gross error of the
+reduced-order states (for example a wrong initial speed) by correcting the
+f3-free coordinate at once, the way an estimator is re-initialised from its
+measurements.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass, field
+from typing import NamedTuple
+
+import numpy as np
+
+from . import _num
+from . import observer as obs
+from . import recovery as rec
+from .design import GainSchedule, NoiseSpec, ObserverDesign, SlidingOutput, build_design
+from .model import ModelKind, rigid_twist_rad
+from .params import QuarterVehicleParams
+
+
+class EstimatorKind(enum.Enum):
+    """The estimators the project ships, by their command-line names."""
+
+    IMPLICIT_STA = "implicit-sta"
+    EXPLICIT_STA = "explicit-sta"
+    SMO_LPF = "smo-lpf"
+
+
+FRONT_END = {
+    EstimatorKind.IMPLICIT_STA: obs.FrontEnd.IMPLICIT_STA,
+    EstimatorKind.EXPLICIT_STA: obs.FrontEnd.EXPLICIT_STA,
+    EstimatorKind.SMO_LPF: obs.FrontEnd.SMO,
+}
+
+SMO_LPF_CUTOFF_HZ = 10.0
+"""Cut-off of the 5th-order Butterworth low-pass on the first-order SMO's injection [Hz]."""
+
+SMO_LPF_ORDER = 5
+
+
+@dataclass(frozen=True)
+class EstimatorConfig:
+    """Everything that defines one estimator.
+
+    Parameters
+    ----------
+    kind : EstimatorKind
+        Injection law and recovery pairing.
+    period_s : float
+        Observer period [s].
+    model : ModelKind
+        Observer model structure.
+    sliding : SlidingOutput
+        Output the sliding mode acts on.
+    noise : NoiseSpec
+        Sensor and model noise the design assumes.
+    schedule : GainSchedule
+        STA gain schedule.
+    recovery : RecoveryConfig
+        xi recovery tuning; the SMO baseline always uses the pointwise recovery.
+    """
+
+    kind: EstimatorKind
+    period_s: float
+    model: ModelKind
+    sliding: SlidingOutput
+    noise: NoiseSpec
+    schedule: GainSchedule
+    recovery: rec.RecoveryConfig
+
+
+SMOOTH_Z_RELATIVE = 0.1
+SMOOTH_Z_REFERENCE_M = 5e-4
+"""The regressor's smoothing keeps the noise on z below 10% of 5e-4 m (a low-slip z)."""
+MAX_SMOOTHING_S = 1.0
+"""Longest smoothing of the regressor [s]."""
+MAX_CORRECTION_SMOOTHING_S = 0.05
+"""Longest smoothing of s in the integral's correction term [s]."""
+WARMUP_TIME_CONSTANTS = 2.0
+"""After start or a re-acquisition the recovery waits this many smoothing times."""
+
+SETTLE_TIME_S = 0.05
+"""Time constant of the convergence monitors [s]."""
+SETTLED_SIGMAS = 5.0
+"""The observer counts as settled while its mean innovation is within this many standard errors."""
+ACQUIRE_SIGMAS = 20.0
+"""A mean innovation beyond this many standard errors is re-acquired at once."""
+SETTLED_SLIDING_MPS = 2e-3
+"""Mean |sliding error| below which the sliding mode counts as established [m/s],
+or SETTLED_SLIDING_SIGMAS times the sliding output's noise if that is larger."""
+SETTLED_SLIDING_SIGMAS = 3.0
+
+
+@dataclass(frozen=True)
+class Estimator:
+    """A built estimator: configuration, observer design and recovery constants."""
+
+    config: EstimatorConfig
+    params: QuarterVehicleParams
+    design: ObserverDesign
+    ctx: rec.RecoveryContext
+    recovery: rec.RecoveryConfig
+    innovation_sigma: float
+    sliding_settle_mps: float
+    lpf_sos: np.ndarray | None = field(default=None)
+
+
+class EstimatorState(NamedTuple):
+    """State of the estimator between steps."""
+
+    obs: obs.ObserverState
+    rec: rec.RecoveryState
+    lpf: np.ndarray | None
+    innov_mean: _num.Num
+    sliding_mean: _num.Num
+    acquisitions: _num.Num
+    warmup_s: _num.Num
+
+
+class EstimatorOutput(NamedTuple):
+    """Per-step output: the estimate and the observer internals worth logging."""
+
+    estimate: rec.Estimate
+    x: np.ndarray
+    nu: _num.Num
+    e_sliding: _num.Num
+    in_sliding_set: bool | np.ndarray
+    settled: bool | np.ndarray
+
+
+def build_estimator(config: EstimatorConfig, params: QuarterVehicleParams) -> Estimator:
+    """Design the observer and prepare the recovery for one configuration."""
+    design = build_design(params, config.period_s, config.sliding, config.model, config.noise, config.schedule)
+    recovery = config.recovery
+    if config.kind is EstimatorKind.SMO_LPF:
+        recovery = rec.RecoveryConfig(**{**recovery.__dict__, "kind": rec.Recovery.POINTWISE})
+    ss = design.ss
+    r = params.wheel_radius_m
+    # In the sliding mode z_hat = z_bar_hat - (E_z / E1) s and vr_hat follows s through
+    # v (v-sliding) or w = s / scale (wheel-sliding).
+    dz_ds = -float(ss.e[ss.index.z] / design.e1)
+    dvr_ds = 1.0 if config.sliding is SlidingOutput.VEHICLE_SPEED else -r / design.sliding_scale
+    sigma_s = design.sliding_noise_mps
+    h = config.period_s
+    # Smooth vr and z long enough that z's share of the sliding noise stays below
+    # SMOOTH_Z_RELATIVE of a typical low-slip z; never less than the configured time.
+    z_noise = dz_ds * sigma_s
+    smoothing = (h / 2.0) * (z_noise / (SMOOTH_Z_RELATIVE * SMOOTH_Z_REFERENCE_M)) ** 2
+    smoothing = min(max(smoothing, recovery.smoothing_s), MAX_SMOOTHING_S)
+    n_block = recovery.block_steps if recovery.kind is rec.Recovery.INTEGRAL_KF else 1
+    # Variance of one block mean of I = int f3_hat dt: the sliding output's noise over E1.
+    r_design = (sigma_s / design.e1) ** 2 / n_block
+    slow_sd = math.sqrt(design.other_error_var) * (1.0 if config.sliding is SlidingOutput.WHEEL_SPEED else r)
+    ctx = rec.RecoveryContext(
+        params, h, design.e1, smoothing, dvr_ds, dz_ds, sigma_s, slow_sd, design.self_gain,
+        min(smoothing, MAX_CORRECTION_SMOOTHING_S), r_design,
+    )
+    sigma_o = config.noise.speed_sigma_mps if design.sliding is SlidingOutput.WHEEL_SPEED else config.noise.wheel_sigma_radps
+    sos = None
+    if config.kind is EstimatorKind.SMO_LPF:
+        import scipy.signal  # design-time only
+
+        sos = scipy.signal.butter(SMO_LPF_ORDER, SMO_LPF_CUTOFF_HZ, fs=1.0 / config.period_s, output="sos")
+    settle = max(SETTLED_SLIDING_MPS, SETTLED_SLIDING_SIGMAS * design.sliding_noise_mps)
+    return Estimator(config, params, design, ctx, recovery, sigma_o, settle, sos)
+
+
+def initial_state(est: Estimator, first: obs.Measurement, x0: np.ndarray | None = None) -> EstimatorState:
+    """Estimator state at start-up; the observer starts from the measurement unless x0 is given."""
+    batch = None if np.ndim(first.v_mps) == 0 else int(np.shape(first.v_mps)[0])
+    if x0 is None:
+        x0 = obs.state_from_measurement(est.design, first, batch)
+    ost = obs.initial_state(est.design, x0, first)
+    rst = rec.initial_recovery_state(est.recovery, obs.sliding_measurement(est.design, first), est.ctx)
+    zero = 0.0 if batch is None else np.zeros(batch)
+    lpf = None
+    if est.lpf_sos is not None:
+        shape = (est.lpf_sos.shape[0], 2) if batch is None else (est.lpf_sos.shape[0], 2, batch)
+        lpf = np.zeros(shape)
+    return EstimatorState(ost, rst, lpf, zero, zero + 1.0, zero, zero + WARMUP_TIME_CONSTANTS * est.ctx.smoothing_s)
+
+
+def _sosfilt_step(sos: np.ndarray, zi: np.ndarray, x: _num.Num) -> tuple[_num.Num, np.ndarray]:
+    """One sample through second-order sections (transposed direct form II)."""
+    zi = zi.copy()
+    for k in range(sos.shape[0]):
+        b0, b1, b2, _, a1, a2 = sos[k]
+        y = b0 * x + zi[k, 0]
+        zi[k, 0] = b1 * x - a1 * y + zi[k, 1]
+        zi[k, 1] = b2 * x - a2 * y
+        x = y
+    return x, zi
+
+
+def step(state: EstimatorState, meas: obs.Measurement, est: Estimator) -> tuple[EstimatorState, EstimatorOutput]:
+    """Advance the estimator by one period."""
+    design = est.design
+    ost, res = obs.step(state.obs, meas, design, FRONT_END[est.config.kind])
+    x = ost.x
+    idx = design.ss.index
+    one = x.ndim == 1
+
+    # Innovation of the f3-free measured combination, and its running mean.
+    o_hat = x @ design.innovation_row
+    innov = obs.other_bar(design, meas) - (float(o_hat) if one else o_hat)
+    h = design.period_s
+    c = h / (SETTLE_TIME_S + h)
+    innov_mean = state.innov_mean + c * (innov - state.innov_mean)
+    sliding_mean = state.sliding_mean + c * (abs(res.e_sliding) - state.sliding_mean)
+    se = est.innovation_sigma * math.sqrt(c / (2.0 - c))
+    acquire = abs(innov_mean) > ACQUIRE_SIGMAS * se
+    if one:
+        if acquire:
+            x = x + design.reacquire_dir * innov_mean
+            innov_mean = 0.0
+    else:
+        x = x + np.where(acquire, innov_mean, 0.0)[:, None] * design.reacquire_dir[None, :]
+        innov_mean = np.where(acquire, 0.0, innov_mean)
+    ost = ost._replace(x=x)
+    acquisitions = state.acquisitions + _num.where(acquire, 1.0, 0.0)
+    warmup = _num.where(acquire, WARMUP_TIME_CONSTANTS * est.ctx.smoothing_s, _num.maximum(state.warmup_s - h, 0.0))
+    settled = (abs(innov_mean) < SETTLED_SIGMAS * se) & (sliding_mean < est.sliding_settle_mps) & (warmup <= 0.0)
+
+    nu = res.nu
+    lpf = state.lpf
+    if est.lpf_sos is not None and lpf is not None:
+        nu, lpf = _sosfilt_step(est.lpf_sos, lpf, nu)
+    r = est.params.wheel_radius_m
+    v = x[idx.v] if one else x[:, idx.v]
+    w = x[idx.wheel] if one else x[:, idx.wheel]
+    zz = x[idx.z] if one else x[:, idx.z]
+    if one:
+        v, w, zz = float(v), float(w), float(zz)
+    s_meas = obs.sliding_measurement(design, meas)
+    s_hat = design.sliding_row[design.sliding_index] * (x[design.sliding_index] if one else x[:, design.sliding_index])
+    if one:
+        s_hat = float(s_hat)
+    rst, estimate = rec.step(
+        state.rec, nu, v - r * w, zz, s_meas, s_hat, abs(meas.wr_radps), settled, est.recovery, est.ctx
+    )
+    new = EstimatorState(ost, rst, lpf, innov_mean, sliding_mean, acquisitions, warmup)
+    return new, EstimatorOutput(estimate, x, res.nu, res.e_sliding, res.in_sliding_set, settled)
+
+
+def full_state(est: Estimator, x: np.ndarray, brake_torque_nm: float, f3: float) -> np.ndarray:
+    """The estimate as the paper's five states [v, ww, wr, th, z] (one trace).
+
+    For the rigid-wheel model ww = wr = w and the twist is its quasi-static
+    value, with the friction force from the estimated states and f3.
+
+    Parameters
+    ----------
+    est : Estimator
+        The estimator.
+    x : ndarray
+        State estimate in the observer's model coordinates.
+    brake_torque_nm : float
+        Brake torque [N m].
+    f3 : float
+        Estimated unknown input [m/s].
+    """
+    ss = est.design.ss
+    if ss.kind is ModelKind.FULL:
+        return np.asarray(x, dtype=float)
+    p = est.params
+    v, w, z = (float(c) for c in x)
+    vr = v - p.wheel_radius_m * w
+    s0, s1, s2 = p.lugre_stiffness_per_m, p.lugre_damping_s_per_m, p.lugre_viscous_s_per_m
+    dz = vr - s0 * f3 - p.load_distribution_per_m * p.wheel_radius_m * abs(w) * z
+    fx = p.normal_load_n * (s0 * z + s1 * dz + s2 * vr)
+    return np.array([v, w, w, rigid_twist_rad(p, brake_torque_nm, fx), z])

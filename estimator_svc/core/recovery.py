@@ -1,0 +1,503 @@
+"""Recovery of the adhesion coefficient xi from the observer's injection (30)-(31).
+
+In the sliding mode the injection equals the equivalent value, nu = E1 f3
+(30), and with f3 = xi |vr| z / h(vr) the paper recovers (31)::
+
+    xi_hat = f3_hat h(vr_hat) / (|vr_hat| z_hat)
+
+pointwise. That division is singular at vr -> 0 or z -> 0 (Remark 5) and, with
+noisy measurements, divides one noisy quantity by another. Two recoveries are
+offered:
+
+``POINTWISE``: (31) on the (filtered) injection, held while not observable;
+the paper's method, used by the SMO + Butterworth baseline.
+
+``INTEGRAL_KF``: xi as a parameter of a linear regression solved by a
+two-state Kalman filter over blocks of ``block_steps`` observer steps.
+
+* The injection acts like a differentiator of the sliding output's noise, so
+  its time integral I(t) = int f3_hat dt carries white noise instead of
+  differentiated noise. With Psi(t) = int phi dt, phi = |vr| z / h(vr):
+  ``I = T + noise``, ``T_j = T_{j-1} + xi (Psi_j - Psi_{j-1})``: state [T, xi].
+* In the sliding mode the estimate follows the measured sliding output s,
+  so the model's own feedback on s (A_bar_11 s in the coordinates of (11))
+  carries s's noise, and its integral would add a random walk to I. The
+  integral is therefore taken as ``I = int (nu + A_bar_11 (s_hat - s_smooth)) / E1 dt``:
+  the model term evaluated on the smoothed s, which leaves white noise only.
+  s_smooth is a double exponential smoother (2 F(s) - F(F(s)) for a first-order
+  filter F), which has no lag on a ramp, so a decelerating wheel adds no bias.
+* In the sliding mode the estimated slip and z follow the measured sliding
+  output s and carry its noise n: vr ~ a n, z ~ b n. The regressor's
+  ingredients vr and z are smoothed (first order, time constant set by the
+  declared noise so that z's noise stays small) and the product |vr| z,
+  biased by a b var(n), is corrected with an online estimate of var(n) from
+  second differences of s. The injection itself is not smoothed.
+* The band's variance is the posterior variance of xi, plus the effect of
+  the slow error of the reduced-order speed estimate (its steady variance
+  from the Kalman design, through d xi / d v = xi (1 / (sigma0 f3) - 1 / vr):
+  the slip is read against that estimate) and a relative floor for model
+  error. A two-sided CUSUM on the normalised innovations detects surface
+  changes and re-opens the xi covariance.
+* When |vr| or z is too small (not observable), the filter still tracks T
+  but its gain on xi is zero: xi is held, and its variance grows slowly.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numpy as np
+
+from . import _num
+from .model import stribeck
+from .params import QuarterVehicleParams
+
+Z90 = 1.6448536269514722
+"""Two-sided 90% quantile of the standard normal: the band is xi +/- Z90 std."""
+
+
+class Recovery(enum.Enum):
+    """How xi is recovered from the injection."""
+
+    POINTWISE = "pointwise"
+    INTEGRAL_KF = "integral-kf"
+
+
+class SurfaceClass(enum.IntEnum):
+    """Road surface classes published with the estimate (values are the DBC codes)."""
+
+    UNKNOWN = 0
+    DRY = 1
+    WET = 2
+    SNOW = 3
+    ICE = 4
+
+
+# Class boundaries are the geometric means of neighbouring reference xi values
+# (dry 1, wet 2.5, snow 4, ice 8).
+SURFACE_BOUNDS = ((math.sqrt(1.0 * 2.5), SurfaceClass.DRY), (math.sqrt(2.5 * 4.0), SurfaceClass.WET),
+                  (math.sqrt(4.0 * 8.0), SurfaceClass.SNOW))
+
+
+def classify_surface(xi: float, valid: bool) -> SurfaceClass:
+    """Surface class of a published estimate (UNKNOWN unless valid)."""
+    if not valid or not math.isfinite(xi):
+        return SurfaceClass.UNKNOWN
+    for bound, cls in SURFACE_BOUNDS:
+        if xi < bound:
+            return cls
+    return SurfaceClass.ICE
+
+
+@dataclass(frozen=True)
+class RecoveryConfig:
+    """Tuning of the xi recovery; every threshold carries its unit.
+
+    Parameters
+    ----------
+    kind : Recovery
+        Pointwise (31) or the integral Kalman filter.
+    smoothing_s : float
+        Time constant of the first-order smoothing of nu, vr and z [s].
+    block_steps : int
+        Observer steps per Kalman update.
+    min_slip_mps : float
+        |vr| below which xi is not observable [m/s].
+    min_bristle_m : float
+        |z| below which xi is not observable [m].
+    xi_prior : float
+        Prior mean of xi [-].
+    xi_prior_std : float
+        Prior standard deviation of xi [-].
+    xi_random_walk_per_sqrt_s : float
+        Random-walk intensity of xi [1/sqrt(s)].
+    f3_relative_noise : float
+        Relative error of one block's f3 increment beyond the measurement noise [-].
+    xi_relative_floor : float
+        Relative standard deviation added to the published band for model error [-].
+    valid_relative_std : float
+        Largest relative standard deviation of a published (valid) estimate [-].
+    cusum_drift : float
+        CUSUM reference value k, in standard deviations of the innovation.
+    cusum_threshold : float
+        CUSUM alarm threshold H, in standard deviations.
+    xi_jump_std : float
+        Standard deviation added to xi when a surface change is detected [-].
+    min_noise_fraction : float
+        Floor of the adaptive measurement noise as a fraction of its design value [-].
+    """
+
+    kind: Recovery
+    smoothing_s: float
+    block_steps: int
+    min_slip_mps: float
+    min_bristle_m: float
+    xi_prior: float
+    xi_prior_std: float
+    xi_random_walk_per_sqrt_s: float
+    f3_relative_noise: float
+    xi_relative_floor: float
+    valid_relative_std: float
+    cusum_drift: float
+    cusum_threshold: float
+    xi_jump_std: float
+    min_noise_fraction: float
+
+    def __post_init__(self) -> None:
+        positive = ("smoothing_s", "min_slip_mps", "min_bristle_m", "xi_prior", "xi_prior_std",
+                    "valid_relative_std", "cusum_threshold", "xi_jump_std", "min_noise_fraction")
+        for name in positive:
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0.0):
+                raise ValueError(f"recovery {name} must be finite and > 0, got {value!r}")
+        for name in ("xi_random_walk_per_sqrt_s", "f3_relative_noise", "xi_relative_floor", "cusum_drift"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0.0):
+                raise ValueError(f"recovery {name} must be finite and >= 0, got {value!r}")
+        if not (isinstance(self.block_steps, int) and self.block_steps >= 1):
+            raise ValueError(f"recovery block_steps must be an integer >= 1, got {self.block_steps!r}")
+
+
+def default_recovery_config(kind: Recovery = Recovery.INTEGRAL_KF) -> RecoveryConfig:
+    """Defaults used by the service and the benchmark."""
+    return RecoveryConfig(
+        kind=kind,
+        smoothing_s=0.02,
+        block_steps=10,
+        min_slip_mps=0.03,
+        min_bristle_m=5e-5,
+        xi_prior=2.5,
+        xi_prior_std=2.0,
+        xi_random_walk_per_sqrt_s=0.02,
+        f3_relative_noise=0.02,
+        xi_relative_floor=0.01,
+        valid_relative_std=0.1,
+        cusum_drift=1.0,
+        cusum_threshold=12.0,
+        xi_jump_std=2.0,
+        min_noise_fraction=0.05,
+    )
+
+
+class RecoveryState(NamedTuple):
+    """State of the recovery between steps (floats, or arrays (N,) for a batch)."""
+
+    nu_f: _num.Num
+    vr_f: _num.Num
+    z_f: _num.Num
+    s_f: _num.Num
+    s_ff: _num.Num
+    s_prev1: _num.Num
+    s_prev2: _num.Num
+    s_noise_var: _num.Num
+    cum_i: _num.Num
+    cum_psi: _num.Num
+    blk_i: _num.Num
+    blk_psi: _num.Num
+    blk_obs: _num.Num
+    blk_n: int
+    psi_prev: _num.Num
+    started: _num.Num
+    t_est: _num.Num
+    xi: _num.Num
+    p_tt: _num.Num
+    p_tx: _num.Num
+    p_xx: _num.Num
+    r_meas: _num.Num
+    cusum_pos: _num.Num
+    cusum_neg: _num.Num
+    changes: _num.Num
+
+
+class Estimate(NamedTuple):
+    """Per-step output of the recovery (floats, or arrays (N,) for a batch).
+
+    Attributes
+    ----------
+    xi : adhesion coefficient estimate [-]
+    xi_lo, xi_hi : 90% band [-]
+    mu : friction coefficient h(vr)/xi [-]
+    f3 : smoothed unknown-input estimate [m/s]
+    observable : whether |vr| and z make xi identifiable at this step
+    valid : whether the estimate is published as valid
+    rel_std : relative standard deviation of xi [-]
+    """
+
+    xi: _num.Num
+    xi_lo: _num.Num
+    xi_hi: _num.Num
+    mu: _num.Num
+    f3: _num.Num
+    observable: bool | np.ndarray
+    valid: bool | np.ndarray
+    rel_std: _num.Num
+
+
+def initial_recovery_state(cfg: RecoveryConfig, s_meas: _num.Num, ctx: RecoveryContext) -> RecoveryState:
+    """Recovery state at start-up.
+
+    Parameters
+    ----------
+    cfg : RecoveryConfig
+        Recovery tuning.
+    s_meas : float or ndarray
+        First measured sliding output [m/s] (starts the noise estimator).
+    ctx : RecoveryContext
+        Design constants.
+    """
+    zero = 0.0 * s_meas
+    r_design = ctx.r_design
+    return RecoveryState(
+        nu_f=zero, vr_f=zero, z_f=zero, s_f=s_meas + zero, s_ff=s_meas + zero, s_prev1=s_meas + zero, s_prev2=s_meas + zero,
+        s_noise_var=zero + ctx.sliding_sigma_mps**2, cum_i=zero, cum_psi=zero, blk_i=zero, blk_psi=zero, blk_obs=zero, blk_n=0,
+        psi_prev=zero, started=zero, t_est=zero, xi=zero + cfg.xi_prior, p_tt=zero + 1.0, p_tx=zero,
+        p_xx=zero + cfg.xi_prior_std**2, r_meas=zero + r_design, cusum_pos=zero, cusum_neg=zero,
+        changes=zero,
+    )
+
+
+@dataclass(frozen=True)
+class RecoveryContext:
+    """Constants the recovery takes from the observer design (see `estimator.build_estimator`)."""
+
+    params: QuarterVehicleParams
+    period_s: float
+    e1: float
+    smoothing_s: float
+    """Effective smoothing time constant of vr and z [s]."""
+    dvr_ds: float
+    """a: how a sliding-output error moves vr_hat in the sliding mode [-]."""
+    dz_ds: float
+    """b: how a sliding-output error moves z_hat in the sliding mode [s]."""
+    sliding_sigma_mps: float
+    """Declared noise of the sliding output [m/s]."""
+    vr_slow_sigma_mps: float
+    """Steady standard deviation of the slow (reduced-order) part of the slip error [m/s]."""
+    self_gain: tuple[float, float]
+    """(g0, g1): A_bar_11(w) = g0 + g1 |w| [1/s]."""
+    correction_smoothing_s: float
+    """Time constant of the smoother of s in the integral's correction term [s]."""
+    r_design: float
+    """Design variance of one block mean of the integrated injection [m^2]."""
+
+
+NOISE_ESTIMATE_TIME_S = 0.5
+"""Time constant of the online wheel-speed noise variance estimate [s]."""
+
+R_ADAPT_TIME_S = 1.0
+"""Time constant of the adaptive measurement-noise estimate [s]."""
+
+INNOVATION_GATE = 3.0
+"""Normalised innovations above this do not adapt the noise estimate [std]."""
+
+
+def step(
+    st: RecoveryState,
+    nu: _num.Num,
+    vr: _num.Num,
+    z: _num.Num,
+    s_meas: _num.Num,
+    s_hat: _num.Num,
+    wheel_abs_radps: _num.Num,
+    settled: bool | np.ndarray,
+    cfg: RecoveryConfig,
+    ctx: RecoveryContext,
+) -> tuple[RecoveryState, Estimate]:
+    """Advance the recovery by one observer step.
+
+    Parameters
+    ----------
+    st : RecoveryState
+        State before the step.
+    nu : float or ndarray
+        Injection applied over the step (filtered, for the SMO baseline) [m/s^2].
+    vr, z : float or ndarray
+        Slip speed [m/s] and bristle state [m] of the observer at the step's end.
+    s_meas : float or ndarray
+        Measured sliding output [m/s] (for the noise estimate).
+    s_hat : float or ndarray
+        The observer's sliding coordinate c x_hat [m/s].
+    wheel_abs_radps : float or ndarray
+        |w| at the step [rad/s] (A_bar_11 depends on it).
+    settled : bool or ndarray
+        Whether the observer is in its sliding mode and converged.
+    cfg : RecoveryConfig
+        Recovery tuning.
+    ctx : RecoveryContext
+        Design constants.
+    """
+    p = ctx.params
+    h = ctx.period_s
+    a = h / (ctx.smoothing_s + h)
+    vr_f = st.vr_f + a * (vr - st.vr_f)
+    z_f = st.z_f + a * (z - st.z_f)
+    a_c = h / (ctx.correction_smoothing_s + h)
+    s_f = st.s_f + a_c * (s_hat - st.s_f)
+    s_ff = st.s_ff + a_c * (s_f - st.s_ff)
+    s_smooth = 2.0 * s_f - s_ff
+    nu_f = st.nu_f + (h / (cfg.smoothing_s + h)) * (nu - st.nu_f)
+
+    # White-noise variance from second differences: var(s_k - 2 s_k-1 + s_k-2) = 6 var(n).
+    d2 = s_meas - 2.0 * st.s_prev1 + st.s_prev2
+    b = h / (NOISE_ESTIMATE_TIME_S + h)
+    s_noise_var = st.s_noise_var + b * (d2 * d2 / 6.0 - st.s_noise_var)
+    # The smoothed vr and z share the smoothed noise of s (variance factor a / (2 - a) for
+    # white noise through a first-order filter): remove the bias of their product.
+    smoothed_var = s_noise_var * (a / (2.0 - a))
+    vr_abs = abs(vr_f)
+    sgn = _num.sign(vr_f)
+    prod = vr_abs * z_f - sgn * ctx.dvr_ds * ctx.dz_ds * smoothed_var
+    h_vr = stribeck(vr_f, p)
+    phi = prod / h_vr
+    observable = (vr_abs >= cfg.min_slip_mps) & (abs(z_f) >= cfg.min_bristle_m)
+    g0, g1 = ctx.self_gain
+    f3_now = (nu + (g0 + g1 * wheel_abs_radps) * (s_hat - s_smooth)) / ctx.e1
+
+    if cfg.kind is Recovery.POINTWISE:
+        return _pointwise(
+            st, nu_f, vr_f, z_f, s_noise_var, s_meas, nu_f / ctx.e1, phi, h_vr, observable, settled, cfg, h
+        )
+
+    cum_i = st.cum_i + h * f3_now
+    cum_psi = st.cum_psi + h * phi
+    blk_i = st.blk_i + cum_i
+    blk_psi = st.blk_psi + cum_psi
+    blk_obs = st.blk_obs + _num.where(observable, 1.0, 0.0)
+    blk_n = st.blk_n + 1
+    new = st._replace(nu_f=nu_f, vr_f=vr_f, z_f=z_f, s_f=s_f, s_ff=s_ff, s_prev1=s_meas, s_prev2=st.s_prev1,
+                      s_noise_var=s_noise_var, cum_i=cum_i, cum_psi=cum_psi, blk_i=blk_i, blk_psi=blk_psi,
+                      blk_obs=blk_obs, blk_n=blk_n)
+    # Relative error of the smoothed regressor, from the noise it shares with s.
+    sm_sd = _num.sqrt(smoothed_var)
+    rel_reg2 = (ctx.dvr_ds * sm_sd / _num.maximum(vr_abs, cfg.min_slip_mps)) ** 2 + (
+        ctx.dz_ds * sm_sd / _num.maximum(abs(z_f), cfg.min_bristle_m)
+    ) ** 2
+    # The correction leaves a random walk from the smoothed part of the noise of s.
+    a11 = g0 + g1 * wheel_abs_radps
+    rw_var = (a11 / ctx.e1) ** 2 * s_noise_var * (a_c / (2.0 - a_c)) * h
+    if blk_n >= cfg.block_steps:
+        new = _kf_block(new, settled, rel_reg2, rw_var, cfg, ctx)
+    f3_pub = nu_f / ctx.e1
+    # Sensitivity of xi to the slow slip error: d xi / d v = xi (1 / (sigma0 f3) - 1 / vr),
+    # with f3 from the model (xi_hat phi) rather than the noisy injection.
+    f3_model = abs(new.xi * phi)
+    sens = 1.0 / _num.maximum(p.lugre_stiffness_per_m * f3_model, 1e-9) - 1.0 / _num.maximum(
+        vr_abs, cfg.min_slip_mps
+    )
+    slow_rel = sens * ctx.vr_slow_sigma_mps
+    return new, _publish(new, h_vr, f3_pub, observable, settled, cfg, slow_rel * slow_rel)
+
+
+def _publish(
+    st: RecoveryState, h_vr: _num.Num, f3_f: _num.Num, observable: bool | np.ndarray,
+    settled: bool | np.ndarray, cfg: RecoveryConfig, extra_rel_var: _num.Num,
+) -> Estimate:
+    xi = st.xi
+    xi_safe = _num.maximum(abs(xi), 1e-6)
+    var = st.p_xx + (cfg.xi_relative_floor**2 + extra_rel_var) * xi * xi
+    std = _num.sqrt(_num.maximum(var, 0.0))
+    rel = std / xi_safe
+    lo = _num.maximum(xi - Z90 * std, 0.0)
+    hi = xi + Z90 * std
+    # A CUSUM half way to its alarm means the road may have changed: do not vouch for xi then.
+    suspect = (st.cusum_pos > SUSPECT_FRACTION * cfg.cusum_threshold) | (
+        st.cusum_neg > SUSPECT_FRACTION * cfg.cusum_threshold
+    )
+    valid = observable & settled & (rel <= cfg.valid_relative_std) & (xi > 0.0) & ~suspect
+    return Estimate(xi=xi, xi_lo=lo, xi_hi=hi, mu=h_vr / xi_safe, f3=f3_f, observable=observable,
+                    valid=valid, rel_std=rel)
+
+
+def _kf_block(
+    st: RecoveryState, settled: bool | np.ndarray, rel_reg2: _num.Num, rw_var: _num.Num,
+    cfg: RecoveryConfig, ctx: RecoveryContext,
+) -> RecoveryState:
+    """One Kalman update of [T, xi] with the block means of I and Psi.
+
+    ``rel_reg2`` is the squared relative error of the smoothed regressor; its
+    error is correlated over the smoothing time, so one block is given the
+    variance that makes the long-run sum right (times smoothing / block).
+    ``rw_var`` is the random-walk variance per step left in I by the correction.
+    """
+    n = float(st.blk_n)
+    i_mean = st.blk_i / n
+    psi_mean = st.blk_psi / n
+    dpsi = psi_mean - st.psi_prev
+    # The block counts as observable when most of its steps were, and the observer is settled.
+    obs = (st.blk_obs >= 0.5 * n) & settled
+    dt = n * ctx.period_s
+    started = st.started > 0.0
+    # First block: T starts at the measurement, nothing else is learnt.
+    t0 = _num.where(started, st.t_est + st.xi * dpsi, i_mean)
+    # Predict.
+    p_tt = st.p_tt + 2.0 * dpsi * st.p_tx + dpsi * dpsi * st.p_xx
+    p_tx = st.p_tx + dpsi * st.p_xx
+    p_xx = st.p_xx + cfg.xi_random_walk_per_sqrt_s**2 * dt
+    corr_blocks = _num.maximum(ctx.smoothing_s / dt, 1.0)
+    p_tt = p_tt + (cfg.f3_relative_noise**2 + rel_reg2 * corr_blocks) * (st.xi * dpsi) ** 2 + rw_var * n
+    p_tt = _num.where(started, p_tt, 0.0 * p_tt + st.r_meas)
+    p_tx = _num.where(started, p_tx, 0.0 * p_tx)
+    # Update on I = T + noise; xi's gain is zero when not observable.
+    r = st.r_meas
+    innov = i_mean - t0
+    s = p_tt + r
+    k_t = p_tt / s
+    k_x = _num.where(obs & started, p_tx / s, 0.0 * s)
+    t_new = t0 + k_t * innov
+    xi_new = st.xi + k_x * innov
+    # Joseph form with the (possibly suboptimal) gain [k_t, k_x].
+    a11 = 1.0 - k_t
+    pt = a11 * a11 * p_tt + k_t * k_t * r
+    ptx = a11 * (p_tx - k_x * p_tt) + k_t * k_x * r
+    px = p_xx - 2.0 * k_x * p_tx + k_x * k_x * s
+    # Adaptive measurement noise from gated innovations (Mehra).
+    u = innov / _num.sqrt(s)
+    gate = started & (abs(u) < INNOVATION_GATE)
+    c = dt / (R_ADAPT_TIME_S + dt)
+    r_target = _num.maximum(innov * innov - p_tt, cfg.min_noise_fraction * ctx.r_design)
+    r_meas = _num.where(gate, r + c * (r_target - r), r)
+    # Two-sided CUSUM on the normalised innovation (only while xi is learnt).
+    active = obs & started
+    cp = _num.where(active, _num.maximum(st.cusum_pos + u - cfg.cusum_drift, 0.0), st.cusum_pos)
+    cn = _num.where(active, _num.maximum(st.cusum_neg - u - cfg.cusum_drift, 0.0), st.cusum_neg)
+    alarm = (cp > cfg.cusum_threshold) | (cn > cfg.cusum_threshold)
+    px = _num.where(alarm, px + cfg.xi_jump_std**2, px)
+    cp = _num.where(alarm, 0.0 * cp, cp)
+    cn = _num.where(alarm, 0.0 * cn, cn)
+    changes = st.changes + _num.where(alarm, 1.0, 0.0)
+    # Re-base the cumulative integrals on this block's mean so they stay small.
+    return st._replace(
+        cum_i=st.cum_i - i_mean, cum_psi=st.cum_psi - psi_mean, blk_i=0.0 * st.blk_i, blk_psi=0.0 * st.blk_psi,
+        blk_obs=0.0 * st.blk_obs, blk_n=0, psi_prev=0.0 * psi_mean, started=0.0 * st.started + 1.0,
+        t_est=t_new - i_mean, xi=xi_new, p_tt=pt, p_tx=ptx, p_xx=px, r_meas=r_meas, cusum_pos=cp,
+        cusum_neg=cn, changes=changes,
+    )
+
+
+SUSPECT_FRACTION = 0.5
+"""Fraction of the CUSUM threshold above which a published estimate is not valid."""
+
+POINTWISE_VARIANCE_TIME_S = 0.2
+"""Time constant of the running variance behind the pointwise recovery's band [s]."""
+
+
+def _pointwise(
+    st: RecoveryState, nu_f: _num.Num, vr_f: _num.Num, z_f: _num.Num, s_noise_var: _num.Num,
+    s_meas: _num.Num, f3_f: _num.Num, phi: _num.Num, h_vr: _num.Num,
+    observable: bool | np.ndarray, settled: bool | np.ndarray, cfg: RecoveryConfig, period_s: float,
+) -> tuple[RecoveryState, Estimate]:
+    """(31) on the smoothed injection, held while not observable; band from a running variance."""
+    phi_safe = _num.where(abs(phi) > 0.0, phi, 1.0 + 0.0 * phi)
+    xi_raw = f3_f / phi_safe
+    use = observable & settled
+    xi = _num.where(use, xi_raw, st.xi)
+    # Running mean and variance of xi while observable (p_tx holds the running mean).
+    c = period_s / (POINTWISE_VARIANCE_TIME_S + period_s)
+    mean = _num.where(use, st.p_tx + c * (xi - st.p_tx), st.p_tx)
+    var = _num.where(use, st.p_xx + c * ((xi - mean) ** 2 - st.p_xx), st.p_xx)
+    new = st._replace(nu_f=nu_f, vr_f=vr_f, z_f=z_f, s_prev1=s_meas, s_prev2=st.s_prev1,
+                      s_noise_var=s_noise_var, xi=xi, p_tx=mean, p_xx=var)
+    return new, _publish(new, h_vr, f3_f, observable, settled, cfg, 0.0 * var)
