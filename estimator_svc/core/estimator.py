@@ -25,7 +25,14 @@ import numpy as np
 from . import _num
 from . import observer as obs
 from . import recovery as rec
-from .design import GainSchedule, NoiseSpec, ObserverDesign, SlidingOutput, build_design
+from .design import (
+    NOMINAL_WHEEL_SPEED_RADPS,
+    GainSchedule,
+    NoiseSpec,
+    ObserverDesign,
+    SlidingOutput,
+    build_design,
+)
 from .model import ModelKind, rigid_twist_rad
 from .params import QuarterVehicleParams
 
@@ -84,10 +91,15 @@ class EstimatorConfig:
 SMOOTH_Z_RELATIVE = 0.1
 SMOOTH_Z_REFERENCE_M = 5e-4
 """The regressor's smoothing keeps the noise on z below 10% of 5e-4 m (a low-slip z)."""
-MAX_SMOOTHING_S = 1.0
+MAX_SMOOTHING_S = 0.1
 """Longest smoothing of the regressor [s]."""
-MAX_CORRECTION_SMOOTHING_S = 0.05
+MAX_CORRECTION_SMOOTHING_S = 0.01
 """Longest smoothing of s in the integral's correction term [s]."""
+CORRECTION_F3_REFERENCE_MPS = 1e-4
+CORRECTION_THRESHOLD = 0.01
+"""The self-feedback correction of the integral is used only where, without it, the
+random walk it removes would exceed 1% of an f3 of 1e-3 m/s over one second: its
+smoother lags on a curving wheel speed, which costs more than it saves at low noise."""
 WARMUP_TIME_CONSTANTS = 2.0
 """After start or a re-acquisition the recovery waits this many smoothing times."""
 
@@ -163,8 +175,12 @@ def build_estimator(config: EstimatorConfig, params: QuarterVehicleParams) -> Es
     # Variance of one block mean of I = int f3_hat dt: the sliding output's noise over E1.
     r_design = (sigma_s / design.e1) ** 2 / n_block
     slow_sd = math.sqrt(design.other_error_var) * (1.0 if config.sliding is SlidingOutput.WHEEL_SPEED else r)
+    g0, g1 = design.self_gain
+    walk = abs(g0 + g1 * NOMINAL_WHEEL_SPEED_RADPS) * sigma_s * math.sqrt(h) / design.e1
+    use_correction = walk / CORRECTION_F3_REFERENCE_MPS > CORRECTION_THRESHOLD
     ctx = rec.RecoveryContext(
-        params, h, design.e1, smoothing, dvr_ds, dz_ds, sigma_s, slow_sd, design.self_gain,
+        params, h, design.e1, smoothing, dvr_ds, dz_ds, sigma_s, slow_sd,
+        design.self_gain if use_correction else (0.0, 0.0),
         min(smoothing, MAX_CORRECTION_SMOOTHING_S), r_design,
     )
     sigma_o = config.noise.speed_sigma_mps if design.sliding is SlidingOutput.WHEEL_SPEED else config.noise.wheel_sigma_radps
@@ -174,6 +190,10 @@ def build_estimator(config: EstimatorConfig, params: QuarterVehicleParams) -> Es
 
         sos = scipy.signal.butter(SMO_LPF_ORDER, SMO_LPF_CUTOFF_HZ, fs=1.0 / config.period_s, output="sos")
     settle = max(SETTLED_SLIDING_MPS, SETTLED_SLIDING_SIGMAS * design.sliding_noise_mps)
+    if config.kind is EstimatorKind.SMO_LPF:
+        # A first-order SMO chatters with an amplitude of about rho h: allow twice that.
+        rho_max = obs.SMO_RHO0_MPS2 + obs.SMO_RHO_SLOPE_PER_S * config.schedule.vr_cap_mps
+        settle = max(settle, 2.0 * rho_max * config.period_s)
     return Estimator(config, params, design, ctx, recovery, sigma_o, settle, sos)
 
 

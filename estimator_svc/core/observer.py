@@ -52,10 +52,12 @@ class FrontEnd(enum.Enum):
     SMO = "smo"
 
 
-SMO_RHO0_MPS2 = 5.0
-SMO_RHO_SLOPE_PER_S = 12.0
-"""First-order SMO gain rho = rho0 + slope |vr| [m/s^2]: 1.5 times the envelope of
-|E1 f3| measured on the plant (about 8 |vr| + 2 m/s^2 in hard braking)."""
+SMO_RHO0_MPS2 = 1.2
+SMO_RHO_SLOPE_PER_S = 7.2
+"""First-order SMO gain rho = rho0 + slope |vr| [m/s^2]: 1.2 times the envelope of
+|E1 f3| measured on the plant (about 6 |vr| + 1 m/s^2). A discrete first-order SMO
+needs rho close to the equivalent value: with rho h far above the perturbation per
+step it locks into a period-2 cycle whose mean injection is zero."""
 
 
 class Measurement(NamedTuple):

@@ -24,14 +24,16 @@ two-state Kalman filter over blocks of ``block_steps`` observer steps.
   carries s's noise, and its integral would add a random walk to I. The
   integral is therefore taken as ``I = int (nu + A_bar_11 (s_hat - s_smooth)) / E1 dt``:
   the model term evaluated on the smoothed s, which leaves white noise only.
-  s_smooth is a double exponential smoother (2 F(s) - F(F(s)) for a first-order
-  filter F), which has no lag on a ramp, so a decelerating wheel adds no bias.
+  s_smooth is a triple exponential smoother (3 F - 3 F^2 + F^3 for a
+  first-order filter F), which has no lag on a quadratic trend, so a wheel
+  whose deceleration changes adds little bias.
 * In the sliding mode the estimated slip and z follow the measured sliding
-  output s and carry its noise n: vr ~ a n, z ~ b n. The regressor's
-  ingredients vr and z are smoothed (first order, time constant set by the
-  declared noise so that z's noise stays small) and the product |vr| z,
-  biased by a b var(n), is corrected with an online estimate of var(n) from
-  second differences of s. The injection itself is not smoothed.
+  output s and carry its noise n: vr ~ a n, z ~ b n. The regressor is formed
+  per step linear in vr and z (sign and Stribeck level from the smoothed
+  slip), its bias cov(vr, z) removed with a running estimate of the
+  covariance of their high-passed parts, and then smoothed (first order, time constant set
+  by the declared noise) by the same filter as the injection, so that
+  F(xi phi) = xi F(phi) holds on any slip profile.
 * The band's variance is the posterior variance of xi, plus the effect of
   the slow error of the reduced-order speed estimate (its steady variance
   from the Kalman design, through d xi / d v = xi (1 / (sigma0 f3) - 1 / vr):
@@ -113,7 +115,13 @@ class RecoveryConfig:
     xi_prior_std : float
         Prior standard deviation of xi [-].
     xi_random_walk_per_sqrt_s : float
-        Random-walk intensity of xi [1/sqrt(s)].
+        Random-walk intensity of xi while observable [1/sqrt(s)].
+    xi_unobserved_walk_per_sqrt_s : float
+        Random-walk intensity of xi while not observable (the road may change
+        unseen) [1/sqrt(s)].
+    max_lag_fraction : float
+        Largest difference between the smoothed slip and its lag-free estimate,
+        as a fraction of the slip, for xi to count as observable [-].
     f3_relative_noise : float
         Relative error of one block's f3 increment beyond the measurement noise [-].
     xi_relative_floor : float
@@ -138,6 +146,8 @@ class RecoveryConfig:
     xi_prior: float
     xi_prior_std: float
     xi_random_walk_per_sqrt_s: float
+    xi_unobserved_walk_per_sqrt_s: float
+    max_lag_fraction: float
     f3_relative_noise: float
     xi_relative_floor: float
     valid_relative_std: float
@@ -153,7 +163,8 @@ class RecoveryConfig:
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0.0):
                 raise ValueError(f"recovery {name} must be finite and > 0, got {value!r}")
-        for name in ("xi_random_walk_per_sqrt_s", "f3_relative_noise", "xi_relative_floor", "cusum_drift"):
+        for name in ("xi_random_walk_per_sqrt_s", "xi_unobserved_walk_per_sqrt_s", "max_lag_fraction",
+                     "f3_relative_noise", "xi_relative_floor", "cusum_drift"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0.0):
                 raise ValueError(f"recovery {name} must be finite and >= 0, got {value!r}")
@@ -172,6 +183,8 @@ def default_recovery_config(kind: Recovery = Recovery.INTEGRAL_KF) -> RecoveryCo
         xi_prior=2.5,
         xi_prior_std=2.0,
         xi_random_walk_per_sqrt_s=0.02,
+        xi_unobserved_walk_per_sqrt_s=0.5,
+        max_lag_fraction=0.25,
         f3_relative_noise=0.02,
         xi_relative_floor=0.01,
         valid_relative_std=0.1,
@@ -186,10 +199,17 @@ class RecoveryState(NamedTuple):
     """State of the recovery between steps (floats, or arrays (N,) for a batch)."""
 
     nu_f: _num.Num
+    nu_cf: _num.Num
     vr_f: _num.Num
+    vr_ff: _num.Num
     z_f: _num.Num
+    phi_f: _num.Num
+    var_vr: _num.Num
+    var_z: _num.Num
+    cov_vz: _num.Num
     s_f: _num.Num
     s_ff: _num.Num
+    s_fff: _num.Num
     s_prev1: _num.Num
     s_prev2: _num.Num
     s_noise_var: _num.Num
@@ -251,7 +271,7 @@ def initial_recovery_state(cfg: RecoveryConfig, s_meas: _num.Num, ctx: RecoveryC
     zero = 0.0 * s_meas
     r_design = ctx.r_design
     return RecoveryState(
-        nu_f=zero, vr_f=zero, z_f=zero, s_f=s_meas + zero, s_ff=s_meas + zero, s_prev1=s_meas + zero, s_prev2=s_meas + zero,
+        nu_f=zero, nu_cf=zero, vr_f=zero, vr_ff=zero, z_f=zero, phi_f=zero, var_vr=zero, var_z=zero, cov_vz=zero, s_f=s_meas + zero, s_ff=s_meas + zero, s_fff=s_meas + zero, s_prev1=s_meas + zero, s_prev2=s_meas + zero,
         s_noise_var=zero + ctx.sliding_sigma_mps**2, cum_i=zero, cum_psi=zero, blk_i=zero, blk_psi=zero, blk_obs=zero, blk_n=0,
         psi_prev=zero, started=zero, t_est=zero, xi=zero + cfg.xi_prior, p_tt=zero + 1.0, p_tx=zero,
         p_xx=zero + cfg.xi_prior_std**2, r_meas=zero + r_design, cusum_pos=zero, cusum_neg=zero,
@@ -333,32 +353,54 @@ def step(
     h = ctx.period_s
     a = h / (ctx.smoothing_s + h)
     vr_f = st.vr_f + a * (vr - st.vr_f)
+    vr_ff = st.vr_ff + a * (vr_f - st.vr_ff)
     z_f = st.z_f + a * (z - st.z_f)
     a_c = h / (ctx.correction_smoothing_s + h)
     s_f = st.s_f + a_c * (s_hat - st.s_f)
     s_ff = st.s_ff + a_c * (s_f - st.s_ff)
-    s_smooth = 2.0 * s_f - s_ff
+    s_fff = st.s_fff + a_c * (s_ff - st.s_fff)
+    s_smooth = 3.0 * s_f - 3.0 * s_ff + s_fff
     nu_f = st.nu_f + (h / (cfg.smoothing_s + h)) * (nu - st.nu_f)
 
     # White-noise variance from second differences: var(s_k - 2 s_k-1 + s_k-2) = 6 var(n).
     d2 = s_meas - 2.0 * st.s_prev1 + st.s_prev2
     b = h / (NOISE_ESTIMATE_TIME_S + h)
     s_noise_var = st.s_noise_var + b * (d2 * d2 / 6.0 - st.s_noise_var)
-    # The smoothed vr and z share the smoothed noise of s (variance factor a / (2 - a) for
-    # white noise through a first-order filter): remove the bias of their product.
-    smoothed_var = s_noise_var * (a / (2.0 - a))
+    # Noise that vr_hat and z_hat share (both follow s in the sliding mode), measured as
+    # running moments of their high-passed parts; the filter passes 1 - a / (2 - a) of
+    # white noise's variance into x - F(x).
+    hp_gain = 1.0 / (1.0 - a / (2.0 - a))
+    dvr = vr - vr_f
+    dzz = z - z_f
+    var_vr = st.var_vr + b * (dvr * dvr * hp_gain - st.var_vr)
+    var_z = st.var_z + b * (dzz * dzz * hp_gain - st.var_z)
+    cov_vz = st.cov_vz + b * (dvr * dzz * hp_gain - st.cov_vz)
+    # The regressor per step, linear in the noisy vr and z: the sign and the Stribeck
+    # level come from the smoothed slip, and E[vr z] = vr0 z0 + cov(vr, z) is corrected
+    # with the measured covariance. It is then smoothed like the injection, so that
+    # F(xi phi) = xi F(phi) holds on any slip profile.
     vr_abs = abs(vr_f)
     sgn = _num.sign(vr_f)
-    prod = vr_abs * z_f - sgn * ctx.dvr_ds * ctx.dz_ds * smoothed_var
     h_vr = stribeck(vr_f, p)
-    phi = prod / h_vr
-    observable = (vr_abs >= cfg.min_slip_mps) & (abs(z_f) >= cfg.min_bristle_m)
+    phi_raw = sgn * (vr * z - cov_vz) / h_vr
+    phi = st.phi_f + a * (phi_raw - st.phi_f)
+    smooth_factor = a / (2.0 - a)
+    # While the slip changes faster than the smoothing follows (the smoothed value and its
+    # lag-free estimate 2 F - F(F) disagree), the regressor is not trusted. The difference
+    # also carries noise (about a / 2 of the slip noise's variance): allow three deviations.
+    lag_noise = 3.0 * _num.sqrt(var_vr * a * 0.5)
+    steady = abs(vr_f - vr_ff) <= cfg.max_lag_fraction * vr_abs + lag_noise
+    observable = (vr_abs >= cfg.min_slip_mps) & (abs(z_f) >= cfg.min_bristle_m) & steady
     g0, g1 = ctx.self_gain
-    f3_now = (nu + (g0 + g1 * wheel_abs_radps) * (s_hat - s_smooth)) / ctx.e1
+    # The injection, corrected for the model's self-feedback on the noise of s, smoothed
+    # like the regressor so that both carry the same lag.
+    nu_c = nu + (g0 + g1 * wheel_abs_radps) * (s_hat - s_smooth)
+    nu_cf = st.nu_cf + a * (nu_c - st.nu_cf)
+    f3_now = nu_cf / ctx.e1
 
     if cfg.kind is Recovery.POINTWISE:
         return _pointwise(
-            st, nu_f, vr_f, z_f, s_noise_var, s_meas, nu_f / ctx.e1, phi, h_vr, observable, settled, cfg, h
+            st, nu_f, vr_f, vr_ff, z_f, s_noise_var, s_meas, nu_f / ctx.e1, phi, h_vr, observable, settled, cfg, h
         )
 
     cum_i = st.cum_i + h * f3_now
@@ -367,14 +409,13 @@ def step(
     blk_psi = st.blk_psi + cum_psi
     blk_obs = st.blk_obs + _num.where(observable, 1.0, 0.0)
     blk_n = st.blk_n + 1
-    new = st._replace(nu_f=nu_f, vr_f=vr_f, z_f=z_f, s_f=s_f, s_ff=s_ff, s_prev1=s_meas, s_prev2=st.s_prev1,
+    new = st._replace(nu_f=nu_f, nu_cf=nu_cf, vr_f=vr_f, vr_ff=vr_ff, z_f=z_f, phi_f=phi, var_vr=var_vr, var_z=var_z, cov_vz=cov_vz, s_f=s_f, s_ff=s_ff, s_fff=s_fff, s_prev1=s_meas, s_prev2=st.s_prev1,
                       s_noise_var=s_noise_var, cum_i=cum_i, cum_psi=cum_psi, blk_i=blk_i, blk_psi=blk_psi,
                       blk_obs=blk_obs, blk_n=blk_n)
-    # Relative error of the smoothed regressor, from the noise it shares with s.
-    sm_sd = _num.sqrt(smoothed_var)
-    rel_reg2 = (ctx.dvr_ds * sm_sd / _num.maximum(vr_abs, cfg.min_slip_mps)) ** 2 + (
-        ctx.dz_ds * sm_sd / _num.maximum(abs(z_f), cfg.min_bristle_m)
-    ) ** 2
+    # Relative error of the smoothed regressor, from the measured noise of vr and z.
+    rel_reg2 = var_vr * smooth_factor / _num.maximum(vr_abs, cfg.min_slip_mps) ** 2 + (
+        var_z * smooth_factor / _num.maximum(abs(z_f), cfg.min_bristle_m) ** 2
+    )
     # The correction leaves a random walk from the smoothed part of the noise of s.
     a11 = g0 + g1 * wheel_abs_radps
     rw_var = (a11 / ctx.e1) ** 2 * s_noise_var * (a_c / (2.0 - a_c)) * h
@@ -435,7 +476,8 @@ def _kf_block(
     # Predict.
     p_tt = st.p_tt + 2.0 * dpsi * st.p_tx + dpsi * dpsi * st.p_xx
     p_tx = st.p_tx + dpsi * st.p_xx
-    p_xx = st.p_xx + cfg.xi_random_walk_per_sqrt_s**2 * dt
+    walk = _num.where(obs, cfg.xi_random_walk_per_sqrt_s, cfg.xi_unobserved_walk_per_sqrt_s)
+    p_xx = st.p_xx + walk * walk * dt
     corr_blocks = _num.maximum(ctx.smoothing_s / dt, 1.0)
     p_tt = p_tt + (cfg.f3_relative_noise**2 + rel_reg2 * corr_blocks) * (st.xi * dpsi) ** 2 + rw_var * n
     p_tt = _num.where(started, p_tt, 0.0 * p_tt + st.r_meas)
@@ -457,14 +499,21 @@ def _kf_block(
     u = innov / _num.sqrt(s)
     gate = started & (abs(u) < INNOVATION_GATE)
     c = dt / (R_ADAPT_TIME_S + dt)
-    r_target = _num.maximum(innov * innov - p_tt, cfg.min_noise_fraction * ctx.r_design)
+    # Smoothing correlates neighbouring blocks: weigh the measured variance up by the
+    # number of blocks per smoothing time so the long-run information stays right.
+    r_target = _num.maximum((innov * innov - p_tt) * corr_blocks, cfg.min_noise_fraction * ctx.r_design)
     r_meas = _num.where(gate, r + c * (r_target - r), r)
     # Two-sided CUSUM on the normalised innovation (only while xi is learnt).
     active = obs & started
     cp = _num.where(active, _num.maximum(st.cusum_pos + u - cfg.cusum_drift, 0.0), st.cusum_pos)
     cn = _num.where(active, _num.maximum(st.cusum_neg - u - cfg.cusum_drift, 0.0), st.cusum_neg)
     alarm = (cp > cfg.cusum_threshold) | (cn > cfg.cusum_threshold)
+    # A detected change restarts the filter from this block: T at the measurement, xi
+    # uncertain again, so the innovation built up under the old xi does not leak in.
     px = _num.where(alarm, px + cfg.xi_jump_std**2, px)
+    t_new = _num.where(alarm, i_mean, t_new)
+    pt = _num.where(alarm, r_meas, pt)
+    ptx = _num.where(alarm, 0.0 * ptx, ptx)
     cp = _num.where(alarm, 0.0 * cp, cp)
     cn = _num.where(alarm, 0.0 * cn, cn)
     changes = st.changes + _num.where(alarm, 1.0, 0.0)
@@ -485,7 +534,7 @@ POINTWISE_VARIANCE_TIME_S = 0.2
 
 
 def _pointwise(
-    st: RecoveryState, nu_f: _num.Num, vr_f: _num.Num, z_f: _num.Num, s_noise_var: _num.Num,
+    st: RecoveryState, nu_f: _num.Num, vr_f: _num.Num, vr_ff: _num.Num, z_f: _num.Num, s_noise_var: _num.Num,
     s_meas: _num.Num, f3_f: _num.Num, phi: _num.Num, h_vr: _num.Num,
     observable: bool | np.ndarray, settled: bool | np.ndarray, cfg: RecoveryConfig, period_s: float,
 ) -> tuple[RecoveryState, Estimate]:
@@ -498,6 +547,6 @@ def _pointwise(
     c = period_s / (POINTWISE_VARIANCE_TIME_S + period_s)
     mean = _num.where(use, st.p_tx + c * (xi - st.p_tx), st.p_tx)
     var = _num.where(use, st.p_xx + c * ((xi - mean) ** 2 - st.p_xx), st.p_xx)
-    new = st._replace(nu_f=nu_f, vr_f=vr_f, z_f=z_f, s_prev1=s_meas, s_prev2=st.s_prev1,
-                      s_noise_var=s_noise_var, xi=xi, p_tx=mean, p_xx=var)
+    new = st._replace(nu_f=nu_f, vr_f=vr_f, vr_ff=vr_ff, z_f=z_f, phi_f=phi, s_prev1=s_meas,
+                      s_prev2=st.s_prev1, s_noise_var=s_noise_var, xi=xi, p_tx=mean, p_xx=var)
     return new, _publish(new, h_vr, f3_f, observable, settled, cfg, 0.0 * var)

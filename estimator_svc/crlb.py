@@ -1,0 +1,125 @@
+"""Cramer-Rao lower bounds on xi over a plateau, from the plant's output sensitivities.
+
+For a plateau [t0, t1) the plant is re-run from its state at t0 with xi
+perturbed (and, for the second bound, with the initial vehicle speed and
+bristle state perturbed); the sampled outputs y = [v, wr] give the
+sensitivities S_k = dy_k / dtheta by finite differences, and with the
+measurement noise covariance R_k the Fisher information is
+``F = sum_k S_k^T R_k^-1 S_k``.
+
+* ``known_state``: theta = xi only, the state at t0 known exactly. This is the
+  bound the issue asks for; it is optimistic, because it hands the estimator
+  the vehicle speed at t0.
+* ``unknown_speed``: theta = (xi, v(t0), z(t0)), the bound on xi with the
+  initial speed and bristle state as nuisance parameters, [F^-1]_xixi. On a
+  dry road at low slip xi shows mainly through the slip level, so not
+  knowing v(t0) to better than the speed sensor allows costs a factor of
+  ten or more there.
+
+Noise covariances: ``realistic`` uses the sensors' standard deviations with
+the DBC's quantisation; ``paper`` uses (level y)^2 / 3 per sample (uniform
++/- level multiplicative).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from sim_ecu.plant import PlantState
+from sim_ecu.scenarios import NoiseModel, Scenario, SensorSpec, Truth, run_plant
+from sim_ecu.sensors import sensor_sigmas
+
+XI_STEP = 1e-3
+"""Relative perturbation of xi for the finite differences [-]."""
+SPEED_STEP_MPS = 1e-3
+"""Perturbation of the initial speed [m/s]."""
+BRISTLE_STEP_M = 1e-6
+"""Perturbation of the initial bristle state [m]."""
+CRB_INTERNAL_STEP_S = 2e-4
+"""Integrator step of the perturbed runs [s]; differences share the same steps."""
+
+
+@dataclass(frozen=True)
+class PlateauBound:
+    """Relative standard deviations of the two bounds on one plateau."""
+
+    label: str
+    start_s: float
+    end_s: float
+    xi: float
+    rate_hz: float
+    noise: str
+    known_state: float
+    unknown_speed: float
+
+    def as_dict(self) -> dict[str, object]:
+        """JSON-ready form."""
+        return asdict(self)
+
+
+def _noise_variances(spec: SensorSpec, y: np.ndarray) -> np.ndarray:
+    """Per-sample variances of [v, wr], shape (K, 2)."""
+    if spec.model is NoiseModel.PAPER:
+        return (spec.level * y) ** 2 / 3.0
+    sv, sw = sensor_sigmas(spec, 0.0, 0.0)
+    return np.broadcast_to(np.array([sv * sv, sw * sw]), y.shape)
+
+
+def _outputs(truth: Truth) -> np.ndarray:
+    return truth.x[:, [PlantState.V, PlantState.WR]]
+
+
+def plateau_bounds(
+    scenario: Scenario, truth_1khz: Truth, spec: SensorSpec, rate_hz: float
+) -> list[PlateauBound]:
+    """Both bounds on every plateau of a scenario.
+
+    Parameters
+    ----------
+    scenario : Scenario
+        The scenario.
+    truth_1khz : Truth
+        The nominal trajectory sampled at 1 kHz (starting states of the plateaus).
+    spec : SensorSpec
+        Noise model for R (must not be `NoiseModel.NONE`).
+    rate_hz : float
+        Measurement rate of the estimator; must divide 1000 Hz.
+    """
+    if spec.model is NoiseModel.NONE:
+        raise ValueError("a Cramer-Rao bound needs a noise model")
+    base_rate = 1.0 / float(truth_1khz.t_s[1] - truth_1khz.t_s[0])
+    every = int(round(base_rate / rate_hz))
+    starts = [seg.start_s for seg in scenario.road]
+    ends = starts[1:] + [scenario.duration_s]
+    bounds = []
+    for seg, t0, t1 in zip(scenario.road, starts, ends):
+        k0 = int(round(t0 * base_rate))
+        q0 = truth_1khz.x[k0].copy()
+
+        def run(xi_scale: float = 1.0, dv: float = 0.0, dz: float = 0.0, q0: np.ndarray = q0,
+                t0: float = t0, t1: float = t1) -> np.ndarray:
+            q = q0.copy()
+            q[PlantState.V] += dv
+            q[PlantState.Z] += dz
+            tr = run_plant(scenario, base_rate, CRB_INTERNAL_STEP_S, t0, t1, q,
+                           xi_override=lambda t: scenario.xi_at(t) * xi_scale)
+            return _outputs(tr)[1::every]
+
+        y0 = run()
+        s_xi = (run(1.0 + XI_STEP) - y0) / (XI_STEP * seg.xi)
+        s_v = (run(dv=SPEED_STEP_MPS) - y0) / SPEED_STEP_MPS
+        s_z = (run(dz=BRISTLE_STEP_M) - y0) / BRISTLE_STEP_M
+        var = _noise_variances(spec, y0)
+        sens = np.stack([s_xi, s_v, s_z], axis=-1)  # (K, 2 outputs, 3 params)
+        fisher = np.einsum("koi,ko,koj->ij", sens, 1.0 / var, sens)
+        known = 1.0 / math.sqrt(fisher[0, 0]) / seg.xi
+        try:
+            cov = np.linalg.inv(fisher)
+            unknown = math.sqrt(max(cov[0, 0], 0.0)) / seg.xi
+        except np.linalg.LinAlgError:
+            unknown = math.inf
+        bounds.append(PlateauBound(seg.label, t0, t1, seg.xi, rate_hz, spec.model.value, known, unknown))
+    return bounds

@@ -1,0 +1,169 @@
+"""Accuracy metrics of an estimate of xi against the ground truth.
+
+A plateau is a stretch of constant road adhesion (one road segment of the
+scenario). Per plateau:
+
+* ``median_err``, ``p95_err``: of |xi_hat - xi| / xi over the samples at
+  which the estimator reports xi as observable;
+* ``median_err_valid``: the same over the samples published as valid;
+* ``observable_fraction``, ``valid_fraction``: of the plateau's samples;
+* ``settling_s``: from the reference time (the later of the plateau start
+  and its first observable sample) until the estimate stays within
+  `SETTLE_BAND` for the rest of the plateau's observable samples; None if it
+  never does;
+* ``delay_s``: after a surface change, the time until xi_hat first crosses
+  half way from the old to the new value; None if it never does;
+* ``chattering_per_s``: total variation of xi_hat per second over the
+  settled part of the plateau (the second half if it never settles);
+* ``coverage``: fraction of valid samples whose band contains the truth.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+SETTLE_BAND = 0.10
+"""Relative error within which the estimate counts as settled [-]."""
+
+
+@dataclass(frozen=True)
+class PlateauMetrics:
+    """Accuracy on one plateau (see the module docstring)."""
+
+    label: str
+    start_s: float
+    end_s: float
+    xi: float
+    observable_fraction: float
+    valid_fraction: float
+    median_err: float | None
+    p95_err: float | None
+    median_err_valid: float | None
+    settling_s: float | None
+    delay_s: float | None
+    chattering_per_s: float | None
+    coverage: float | None
+    valid_samples: int
+
+    def as_dict(self) -> dict[str, object]:
+        """JSON-ready form."""
+        return asdict(self)
+
+
+@dataclass(frozen=True)
+class RunMetrics:
+    """Accuracy over one run."""
+
+    plateaus: tuple[PlateauMetrics, ...]
+    observable_fraction: float
+    valid_fraction: float
+    coverage: float | None
+    non_finite: int
+
+    def as_dict(self) -> dict[str, object]:
+        """JSON-ready form."""
+        return {
+            "plateaus": [p.as_dict() for p in self.plateaus],
+            "observable_fraction": self.observable_fraction,
+            "valid_fraction": self.valid_fraction,
+            "coverage": self.coverage,
+            "non_finite": self.non_finite,
+        }
+
+
+def _q(values: np.ndarray, pct: float) -> float | None:
+    return float(np.percentile(values, pct)) if values.size else None
+
+
+def plateau_metrics(
+    t_s: np.ndarray,
+    xi_true: np.ndarray,
+    xi_hat: np.ndarray,
+    xi_lo: np.ndarray,
+    xi_hi: np.ndarray,
+    observable: np.ndarray,
+    valid: np.ndarray,
+    start_s: float,
+    end_s: float,
+    label: str,
+    previous_xi: float | None,
+) -> PlateauMetrics:
+    """Metrics of one plateau [start_s, end_s)."""
+    m = (t_s >= start_s) & (t_s < end_s)
+    idx = np.flatnonzero(m)
+    xi = float(np.median(xi_true[m]))
+    err = np.abs(xi_hat - xi_true) / xi_true
+    obs = m & observable
+    val = m & valid
+    obs_idx = np.flatnonzero(obs)
+    settling: float | None = None
+    chatter_from = start_s + 0.5 * (end_s - start_s)
+    if obs_idx.size:
+        t_ref = max(start_s, float(t_s[obs_idx[0]]))
+        bad = obs_idx[err[obs_idx] > SETTLE_BAND]
+        if bad.size == 0:
+            settling = 0.0
+            chatter_from = t_ref
+        elif bad[-1] != obs_idx[-1]:
+            settling = float(t_s[bad[-1]] - t_ref)
+            chatter_from = float(t_s[bad[-1]])
+    delay: float | None = None
+    if previous_xi is not None and previous_xi != xi:
+        half = 0.5 * (previous_xi + xi)
+        crossed = (xi_hat[idx] - half) * np.sign(xi - previous_xi) >= 0.0
+        if crossed.any():
+            delay = float(t_s[idx[np.argmax(crossed)]] - start_s)
+    seg = m & (t_s >= chatter_from)
+    seg_idx = np.flatnonzero(seg)
+    chatter: float | None = None
+    if seg_idx.size > 2:
+        span = float(t_s[seg_idx[-1]] - t_s[seg_idx[0]])
+        if span > 0.0:
+            chatter = float(np.sum(np.abs(np.diff(xi_hat[seg_idx]))) / span)
+    coverage = None
+    if val.any():
+        inside = (xi_lo[val] <= xi_true[val]) & (xi_true[val] <= xi_hi[val])
+        coverage = float(np.mean(inside))
+    return PlateauMetrics(
+        label=label,
+        start_s=start_s,
+        end_s=end_s,
+        xi=xi,
+        observable_fraction=float(obs.sum() / max(m.sum(), 1)),
+        valid_fraction=float(val.sum() / max(m.sum(), 1)),
+        median_err=_q(err[obs], 50.0),
+        p95_err=_q(err[obs], 95.0),
+        median_err_valid=_q(err[val], 50.0),
+        settling_s=settling,
+        delay_s=delay,
+        chattering_per_s=chatter,
+        coverage=coverage,
+        valid_samples=int(val.sum()),
+    )
+
+
+def run_metrics(
+    t_s: np.ndarray,
+    xi_true: np.ndarray,
+    xi_hat: np.ndarray,
+    xi_lo: np.ndarray,
+    xi_hi: np.ndarray,
+    observable: np.ndarray,
+    valid: np.ndarray,
+    segments: list[tuple[float, float, str]],
+    extra_non_finite: int = 0,
+) -> RunMetrics:
+    """Metrics of a run over its road segments [(start, end, label), ...]."""
+    plateaus = []
+    previous: float | None = None
+    for start, end, label in segments:
+        pm = plateau_metrics(t_s, xi_true, xi_hat, xi_lo, xi_hi, observable, valid, start, end, label, previous)
+        plateaus.append(pm)
+        previous = pm.xi
+    coverage = None
+    if valid.any():
+        coverage = float(np.mean((xi_lo[valid] <= xi_true[valid]) & (xi_true[valid] <= xi_hi[valid])))
+    non_finite = int(np.count_nonzero(~np.isfinite(xi_hat[1:]))) + extra_non_finite
+    return RunMetrics(tuple(plateaus), float(np.mean(observable)), float(np.mean(valid)), coverage, non_finite)
