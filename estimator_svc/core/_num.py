@@ -18,42 +18,44 @@ Num = TypeVar("Num", float, np.ndarray)
 
 def exp(x: Num) -> Num:
     """Elementwise exp."""
-    if isinstance(x, float):
+    if x.__class__ is float or isinstance(x, float):
         return math.exp(x)
     return np.exp(x)
 
 
 def sqrt(x: Num) -> Num:
     """Elementwise square root of a non-negative input."""
-    if isinstance(x, float):
+    if x.__class__ is float or isinstance(x, float):
         return math.sqrt(x)
     return np.sqrt(x)
 
 
 def sign(x: Num) -> Num:
     """Elementwise sign, with sign(0) = 0."""
-    if isinstance(x, float):
+    if x.__class__ is float or isinstance(x, float):
         return 1.0 if x > 0.0 else (-1.0 if x < 0.0 else 0.0)
     return np.sign(x)
 
 
 def where(cond: bool | np.ndarray, a: Num, b: Num) -> Num:
     """``a`` where ``cond`` holds, else ``b``."""
-    if isinstance(cond, (bool, np.bool_)) and not isinstance(a, np.ndarray):
+    if cond.__class__ is bool:
+        return a if cond else b
+    if isinstance(cond, np.bool_) and not isinstance(a, np.ndarray) and not isinstance(b, np.ndarray):
         return a if cond else b
     return np.where(cond, a, b)
 
 
 def maximum(a: Num, b: float) -> Num:
     """Elementwise maximum with a scalar."""
-    if isinstance(a, float):
+    if a.__class__ is float or isinstance(a, float):
         return a if a > b else b
     return np.maximum(a, b)
 
 
 def minimum(a: Num, b: float) -> Num:
     """Elementwise minimum with a scalar."""
-    if isinstance(a, float):
+    if a.__class__ is float or isinstance(a, float):
         return a if a < b else b
     return np.minimum(a, b)
 

@@ -236,11 +236,14 @@ class ObserverDesign:
         Ep / E1, the direction of the STA injection.
     omega_grid_step : float
         Spacing of the wheel-speed grid [rad/s].
-    phi_table, gamma_table, ramp_table : ndarray, shape (n_grid, n, n)
-        Phi, Gamma1 and Gamma2 of `_hold_matrices` for the closed-loop linear
-        part on the grid: inputs are held (Gamma1) plus ramped (Gamma2).
-    injection_table : ndarray, shape (n_grid, n)
-        Gamma Ep / E1: the injection's effect on the state over one step.
+    step_table : ndarray, shape (n_grid, n, n + 7)
+        One observer step on the wheel-speed grid, packed as
+        ``[Phi | Gamma1 B | Gamma2 B | g]`` with B = [brake_dir, drag_dir, L]:
+        Phi, Gamma1, Gamma2 from `_hold_matrices` for the closed-loop linear
+        part (inputs held plus ramped), g = Gamma1 Ep / E1 the injection's
+        effect over one step. x_free = M[:, :n+6] @ [x, Tb, v^2, o_bar, dTb, 0, do_bar].
+    step_table_diff : ndarray, shape (n_grid, n, n + 7)
+        Forward differences of step_table along the grid (for interpolation).
     schedule : GainSchedule
         STA gain schedule.
     noise : NoiseSpec
@@ -272,10 +275,8 @@ class ObserverDesign:
     l_gain: np.ndarray
     injection_dir: np.ndarray
     omega_grid_step: float
-    phi_table: np.ndarray
-    gamma_table: np.ndarray
-    ramp_table: np.ndarray
-    injection_table: np.ndarray
+    step_table: np.ndarray
+    step_table_diff: np.ndarray
     schedule: GainSchedule
     noise: NoiseSpec
     check21: ReducedOrderCheck
@@ -288,6 +289,16 @@ class ObserverDesign:
     def e1(self) -> float:
         """E1 = sigma1 sigma0 g [1/s]."""
         return self.ss.e1
+
+    @property
+    def phi_table(self) -> np.ndarray:
+        """Transition matrices Phi(w) on the grid, shape (n_grid, n, n)."""
+        return self.step_table[:, :, : self.ss.n]
+
+    @property
+    def injection_table(self) -> np.ndarray:
+        """Injection columns g(w) = Gamma1(w) Ep / E1 on the grid, shape (n_grid, n)."""
+        return self.step_table[:, :, -1]
 
     @property
     def sliding_index(self) -> int:
@@ -560,6 +571,10 @@ def build_design(
             f"in its {sliding.value} channel: holding that output to its samples diverges; "
             "use the rigid-wheel model or slide on the vehicle speed"
         )
+    inputs = np.column_stack([ss.brake_dir, ss.drag_dir, l_orig])
+    table = np.concatenate([phi, gam @ inputs, ramp @ inputs, inj[:, :, None]], axis=2)
+    diff = np.zeros_like(table)
+    diff[:-1] = table[1:] - table[:-1]
     return ObserverDesign(
         params=params,
         ss=ss,
@@ -574,10 +589,8 @@ def build_design(
         l_gain=l_orig,
         injection_dir=injection_dir,
         omega_grid_step=WHEEL_SPEED_GRID_STEP_RADPS,
-        phi_table=phi,
-        gamma_table=gam,
-        ramp_table=ramp,
-        injection_table=inj,
+        step_table=table,
+        step_table_diff=diff,
         schedule=schedule,
         noise=noise,
         check21=check,

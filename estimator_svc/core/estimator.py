@@ -126,6 +126,10 @@ class Estimator:
     recovery: rec.RecoveryConfig
     innovation_sigma: float
     sliding_settle_mps: float
+    innovation_se: float
+    """Standard error of the running mean of the innovation."""
+    monitor_gain: float
+    """Gain of the convergence monitors' running means per step."""
     lpf_sos: np.ndarray | None = field(default=None)
 
 
@@ -194,7 +198,9 @@ def build_estimator(config: EstimatorConfig, params: QuarterVehicleParams) -> Es
         # A first-order SMO chatters with an amplitude of about rho h: allow twice that.
         rho_max = obs.SMO_RHO0_MPS2 + obs.SMO_RHO_SLOPE_PER_S * config.schedule.vr_cap_mps
         settle = max(settle, 2.0 * rho_max * config.period_s)
-    return Estimator(config, params, design, ctx, recovery, sigma_o, settle, sos)
+    c = h / (SETTLE_TIME_S + h)
+    se = sigma_o * math.sqrt(c / (2.0 - c))
+    return Estimator(config, params, design, ctx, recovery, sigma_o, settle, se, c, sos)
 
 
 def initial_state(est: Estimator, first: obs.Measurement, x0: np.ndarray | None = None) -> EstimatorState:
@@ -236,19 +242,20 @@ def step(state: EstimatorState, meas: obs.Measurement, est: Estimator) -> tuple[
     o_hat = x @ design.innovation_row
     innov = obs.other_bar(design, meas) - (float(o_hat) if one else o_hat)
     h = design.period_s
-    c = h / (SETTLE_TIME_S + h)
+    c = est.monitor_gain
     innov_mean = state.innov_mean + c * (innov - state.innov_mean)
     sliding_mean = state.sliding_mean + c * (abs(res.e_sliding) - state.sliding_mean)
-    se = est.innovation_sigma * math.sqrt(c / (2.0 - c))
+    se = est.innovation_se
     acquire = abs(innov_mean) > ACQUIRE_SIGMAS * se
     if one:
         if acquire:
             x = x + design.reacquire_dir * innov_mean
             innov_mean = 0.0
+            ost = ost._replace(x=x)
     else:
         x = x + np.where(acquire, innov_mean, 0.0)[:, None] * design.reacquire_dir[None, :]
         innov_mean = np.where(acquire, 0.0, innov_mean)
-    ost = ost._replace(x=x)
+        ost = ost._replace(x=x)
     acquisitions = state.acquisitions + _num.where(acquire, 1.0, 0.0)
     warmup = _num.where(acquire, WARMUP_TIME_CONSTANTS * est.ctx.smoothing_s, _num.maximum(state.warmup_s - h, 0.0))
     settled = (abs(innov_mean) < SETTLED_SIGMAS * se) & (sliding_mean < est.sliding_settle_mps) & (warmup <= 0.0)

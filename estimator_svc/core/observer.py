@@ -120,31 +120,18 @@ class StepResult(NamedTuple):
     in_sliding_set: bool | np.ndarray
 
 
-def _matvec(m: np.ndarray, x: np.ndarray) -> np.ndarray:
-    """M x for M (n, n) and x (n,), or per trace for M (N, n, n) and x (N, n)."""
-    if m.ndim == 2 and x.ndim == 1:
-        return m @ x
-    return np.matmul(m, x[..., None])[..., 0]
+def _step_matrix(design: ObserverDesign, omega: _num.Num) -> np.ndarray:
+    """The packed step matrix [Phi | Gamma1 B | Gamma2 B | g] at wheel speed omega.
 
-
-def _interp_tables(
-    design: ObserverDesign, omega: _num.Num
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Phi, Gamma1, Gamma2 and the injection column at wheel speed omega (linear interpolation)."""
-    n = design.phi_table.shape[0]
+    Linear interpolation on the grid; shape (n, n + 7), or (N, n, n + 7) for a batch.
+    """
+    n = design.step_table.shape[0]
     pos = _num.minimum(_num.maximum(omega / design.omega_grid_step, 0.0), float(n - 1) - 1e-9)
-    tables = (design.phi_table, design.gamma_table, design.ramp_table, design.injection_table)
     if isinstance(pos, float):
         i = int(pos)
-        frac = pos - i
-        out = tuple(t[i] + frac * (t[i + 1] - t[i]) for t in tables)
-    else:
-        idx = pos.astype(np.intp)
-        frac = pos - idx
-        out = tuple(
-            t[idx] + (frac[:, None, None] if t.ndim == 3 else frac[:, None]) * (t[idx + 1] - t[idx]) for t in tables
-        )
-    return out[0], out[1], out[2], out[3]
+        return design.step_table[i] + (pos - i) * design.step_table_diff[i]
+    idx = pos.astype(np.intp)
+    return design.step_table[idx] + (pos - idx)[:, None, None] * design.step_table_diff[idx]
 
 
 def sliding_measurement(design: ObserverDesign, m: Measurement) -> _num.Num:
@@ -166,13 +153,6 @@ def _component(x: np.ndarray, i: int) -> _num.Num:
     if x.ndim == 1:
         return float(x[i])
     return x[:, i]
-
-
-def _outer(vec: np.ndarray, scalar: _num.Num, like: np.ndarray) -> np.ndarray:
-    """vec * scalar for one trace, or vec (n,) times scalar (N,) as (N, n)."""
-    if like.ndim == 1:
-        return vec * scalar
-    return vec[None, :] * np.asarray(scalar)[:, None]
 
 
 def initial_state(design: ObserverDesign, x0: np.ndarray, first: Measurement) -> ObserverState:
@@ -227,15 +207,24 @@ def step(
     last = state.last
     x = state.x
     omega = 0.5 * (abs(last.wr_radps) + abs(meas.wr_radps))
-    phi, gam, ramp, g = _interp_tables(design, omega)
+    m = _step_matrix(design, omega)
+    n = ss.n
 
     # Measured inputs ramp from t_{k-1} to t_k (first-order hold); drag is held.
     v_prev = _component(x, idx.v)
     o_prev = other_bar(design, last)
-    u_prev = _outer(ss.brake_dir, last.tb_nm, x) + _outer(ss.drag_dir, v_prev * v_prev, x)
-    u_prev = u_prev + _outer(design.l_gain, o_prev, x)
-    du = _outer(ss.brake_dir, meas.tb_nm - last.tb_nm, x) + _outer(design.l_gain, other_bar(design, meas) - o_prev, x)
-    x_free = _matvec(phi, x) + _matvec(gam, u_prev) + _matvec(ramp, du)
+    do = other_bar(design, meas) - o_prev
+    if x.ndim == 1:
+        vec = np.empty(n + 6)
+        vec[:n] = x
+        vec[n:] = (last.tb_nm, v_prev * v_prev, o_prev, meas.tb_nm - last.tb_nm, 0.0, do)
+        x_free = m[:, : n + 6] @ vec
+        g = m[:, n + 6]
+    else:
+        cols = (last.tb_nm, v_prev * v_prev, o_prev, meas.tb_nm - last.tb_nm, 0.0 * v_prev, do)
+        vec = np.concatenate([x, np.column_stack(np.broadcast_arrays(*cols))], axis=1)
+        x_free = np.matmul(m[:, :, : n + 6], vec[:, :, None])[:, :, 0]
+        g = m[:, :, n + 6]
     pivot = design.sliding_index
     c = float(design.sliding_row[pivot])
     gamma = c * _component(g, pivot)

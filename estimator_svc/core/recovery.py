@@ -409,9 +409,14 @@ def step(
     blk_psi = st.blk_psi + cum_psi
     blk_obs = st.blk_obs + _num.where(observable, 1.0, 0.0)
     blk_n = st.blk_n + 1
-    new = st._replace(nu_f=nu_f, nu_cf=nu_cf, vr_f=vr_f, vr_ff=vr_ff, z_f=z_f, phi_f=phi, var_vr=var_vr, var_z=var_z, cov_vz=cov_vz, s_f=s_f, s_ff=s_ff, s_fff=s_fff, s_prev1=s_meas, s_prev2=st.s_prev1,
-                      s_noise_var=s_noise_var, cum_i=cum_i, cum_psi=cum_psi, blk_i=blk_i, blk_psi=blk_psi,
-                      blk_obs=blk_obs, blk_n=blk_n)
+    new = RecoveryState(
+        nu_f=nu_f, nu_cf=nu_cf, vr_f=vr_f, vr_ff=vr_ff, z_f=z_f, phi_f=phi, var_vr=var_vr, var_z=var_z,
+        cov_vz=cov_vz, s_f=s_f, s_ff=s_ff, s_fff=s_fff, s_prev1=s_meas, s_prev2=st.s_prev1,
+        s_noise_var=s_noise_var, cum_i=cum_i, cum_psi=cum_psi, blk_i=blk_i, blk_psi=blk_psi, blk_obs=blk_obs,
+        blk_n=blk_n, psi_prev=st.psi_prev, started=st.started, t_est=st.t_est, xi=st.xi, p_tt=st.p_tt,
+        p_tx=st.p_tx, p_xx=st.p_xx, r_meas=st.r_meas, cusum_pos=st.cusum_pos, cusum_neg=st.cusum_neg,
+        changes=st.changes,
+    )
     # Relative error of the smoothed regressor, from the measured noise of vr and z.
     rel_reg2 = var_vr * smooth_factor / _num.maximum(vr_abs, cfg.min_slip_mps) ** 2 + (
         var_z * smooth_factor / _num.maximum(abs(z_f), cfg.min_bristle_m) ** 2
