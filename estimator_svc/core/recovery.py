@@ -203,6 +203,7 @@ class RecoveryState(NamedTuple):
     vr_f: _num.Num
     vr_ff: _num.Num
     z_f: _num.Num
+    z_ff: _num.Num
     phi_f: _num.Num
     var_vr: _num.Num
     var_z: _num.Num
@@ -230,6 +231,7 @@ class RecoveryState(NamedTuple):
     cusum_pos: _num.Num
     cusum_neg: _num.Num
     changes: _num.Num
+    primed: _num.Num
 
 
 class Estimate(NamedTuple):
@@ -270,12 +272,14 @@ def initial_recovery_state(cfg: RecoveryConfig, s_meas: _num.Num, ctx: RecoveryC
     """
     zero = 0.0 * s_meas
     r_design = ctx.r_design
+    s0 = s_meas + zero
     return RecoveryState(
-        nu_f=zero, nu_cf=zero, vr_f=zero, vr_ff=zero, z_f=zero, phi_f=zero, var_vr=zero, var_z=zero, cov_vz=zero, s_f=s_meas + zero, s_ff=s_meas + zero, s_fff=s_meas + zero, s_prev1=s_meas + zero, s_prev2=s_meas + zero,
-        s_noise_var=zero + ctx.sliding_sigma_mps**2, cum_i=zero, cum_psi=zero, blk_i=zero, blk_psi=zero, blk_obs=zero, blk_n=0,
-        psi_prev=zero, started=zero, t_est=zero, xi=zero + cfg.xi_prior, p_tt=zero + 1.0, p_tx=zero,
-        p_xx=zero + cfg.xi_prior_std**2, r_meas=zero + r_design, cusum_pos=zero, cusum_neg=zero,
-        changes=zero,
+        nu_f=zero, nu_cf=zero, vr_f=zero, vr_ff=zero, z_f=zero, z_ff=zero, phi_f=zero, var_vr=zero,
+        var_z=zero, cov_vz=zero, s_f=s0, s_ff=s0, s_fff=s0, s_prev1=s0, s_prev2=s0,
+        s_noise_var=zero + ctx.sliding_sigma_mps**2, cum_i=zero, cum_psi=zero, blk_i=zero, blk_psi=zero,
+        blk_obs=zero, blk_n=0, psi_prev=zero, started=zero, t_est=zero, xi=zero + cfg.xi_prior,
+        p_tt=zero + 1.0, p_tx=zero, p_xx=zero + cfg.xi_prior_std**2, r_meas=zero + r_design,
+        cusum_pos=zero, cusum_neg=zero, changes=zero, primed=zero,
     )
 
 
@@ -302,6 +306,23 @@ class RecoveryContext:
     """Time constant of the smoother of s in the integral's correction term [s]."""
     r_design: float
     """Design variance of one block mean of the integrated injection [m^2]."""
+
+
+def _hp_gain(a: float) -> float:
+    """1 / var(x - (2 F - F^2) x) for unit white noise x and F a first-order filter of gain a.
+
+    The residual's impulse response is delta - (2 F - F^2); its energy is computed from
+    the filters' geometric series: F has energy a^2 / (1 - r^2) with r = 1 - a.
+    """
+    r = 1.0 - a
+    f1 = a * a / (1.0 - r * r)  # sum f_k^2
+    # F^2 has impulse response a^2 (k + 1) r^k; its energy and cross terms in closed form.
+    f2 = a**4 * (1.0 + r * r) / (1.0 - r * r) ** 3
+    c01 = a  # <delta, F> = f_0 = a
+    c02 = a * a  # <delta, F^2> = a^2
+    c12 = a**3 / (1.0 - r * r) ** 2  # <F, F^2> = sum a r^k a^2 (k + 1) r^k
+    energy = 1.0 - 4.0 * c01 + 2.0 * c02 + 4.0 * f1 - 4.0 * c12 + f2
+    return 1.0 / energy
 
 
 NOISE_ESTIMATE_TIME_S = 0.5
@@ -352,9 +373,15 @@ def step(
     p = ctx.params
     h = ctx.period_s
     a = h / (ctx.smoothing_s + h)
-    vr_f = st.vr_f + a * (vr - st.vr_f)
-    vr_ff = st.vr_ff + a * (vr_f - st.vr_ff)
-    z_f = st.z_f + a * (z - st.z_f)
+    # The smoothers start at the first sample of a settled observer (and follow the
+    # estimate without memory until then), so they carry no start-up transient.
+    first = (st.primed <= 0.0) | ~settled
+    vr0 = _num.where(first, vr, st.vr_f)
+    z0 = _num.where(first, z, st.z_f)
+    vr_f = vr0 + a * (vr - vr0)
+    vr_ff = _num.where(first, vr, st.vr_ff) + a * (vr_f - _num.where(first, vr, st.vr_ff))
+    z_f = z0 + a * (z - z0)
+    z_ff = _num.where(first, z, st.z_ff) + a * (z_f - _num.where(first, z, st.z_ff))
     a_c = h / (ctx.correction_smoothing_s + h)
     s_f = st.s_f + a_c * (s_hat - st.s_f)
     s_ff = st.s_ff + a_c * (s_f - st.s_ff)
@@ -367,11 +394,11 @@ def step(
     b = h / (NOISE_ESTIMATE_TIME_S + h)
     s_noise_var = st.s_noise_var + b * (d2 * d2 / 6.0 - st.s_noise_var)
     # Noise that vr_hat and z_hat share (both follow s in the sliding mode), measured as
-    # running moments of their high-passed parts; the filter passes 1 - a / (2 - a) of
-    # white noise's variance into x - F(x).
-    hp_gain = 1.0 / (1.0 - a / (2.0 - a))
-    dvr = vr - vr_f
-    dzz = z - z_f
+    # running moments of their high-passed parts x - (2 F - F^2)(x), which carry no ramp;
+    # `_hp_gain` restores white noise's variance from the residual's.
+    hp_gain = _hp_gain(a)
+    dvr = vr - (2.0 * vr_f - vr_ff)
+    dzz = z - (2.0 * z_f - z_ff)
     var_vr = st.var_vr + b * (dvr * dvr * hp_gain - st.var_vr)
     var_z = st.var_z + b * (dzz * dzz * hp_gain - st.var_z)
     cov_vz = st.cov_vz + b * (dvr * dzz * hp_gain - st.cov_vz)
@@ -383,7 +410,8 @@ def step(
     sgn = _num.sign(vr_f)
     h_vr = stribeck(vr_f, p)
     phi_raw = sgn * (vr * z - cov_vz) / h_vr
-    phi = st.phi_f + a * (phi_raw - st.phi_f)
+    phi0 = _num.where(first, phi_raw, st.phi_f)
+    phi = phi0 + a * (phi_raw - phi0)
     smooth_factor = a / (2.0 - a)
     # While the slip changes faster than the smoothing follows (the smoothed value and its
     # lag-free estimate 2 F - F(F) disagree), the regressor is not trusted. The difference
@@ -395,7 +423,8 @@ def step(
     # The injection, corrected for the model's self-feedback on the noise of s, smoothed
     # like the regressor so that both carry the same lag.
     nu_c = nu + (g0 + g1 * wheel_abs_radps) * (s_hat - s_smooth)
-    nu_cf = st.nu_cf + a * (nu_c - st.nu_cf)
+    nu_cf0 = _num.where(first, nu_c, st.nu_cf)
+    nu_cf = nu_cf0 + a * (nu_c - nu_cf0)
     f3_now = nu_cf / ctx.e1
 
     if cfg.kind is Recovery.POINTWISE:
@@ -410,12 +439,12 @@ def step(
     blk_obs = st.blk_obs + _num.where(observable, 1.0, 0.0)
     blk_n = st.blk_n + 1
     new = RecoveryState(
-        nu_f=nu_f, nu_cf=nu_cf, vr_f=vr_f, vr_ff=vr_ff, z_f=z_f, phi_f=phi, var_vr=var_vr, var_z=var_z,
+        nu_f=nu_f, nu_cf=nu_cf, vr_f=vr_f, vr_ff=vr_ff, z_f=z_f, z_ff=z_ff, phi_f=phi, var_vr=var_vr, var_z=var_z,
         cov_vz=cov_vz, s_f=s_f, s_ff=s_ff, s_fff=s_fff, s_prev1=s_meas, s_prev2=st.s_prev1,
         s_noise_var=s_noise_var, cum_i=cum_i, cum_psi=cum_psi, blk_i=blk_i, blk_psi=blk_psi, blk_obs=blk_obs,
         blk_n=blk_n, psi_prev=st.psi_prev, started=st.started, t_est=st.t_est, xi=st.xi, p_tt=st.p_tt,
         p_tx=st.p_tx, p_xx=st.p_xx, r_meas=st.r_meas, cusum_pos=st.cusum_pos, cusum_neg=st.cusum_neg,
-        changes=st.changes,
+        changes=st.changes, primed=0.0 * st.primed + 1.0,
     )
     # Relative error of the smoothed regressor, from the measured noise of vr and z.
     rel_reg2 = var_vr * smooth_factor / _num.maximum(vr_abs, cfg.min_slip_mps) ** 2 + (
@@ -553,5 +582,6 @@ def _pointwise(
     mean = _num.where(use, st.p_tx + c * (xi - st.p_tx), st.p_tx)
     var = _num.where(use, st.p_xx + c * ((xi - mean) ** 2 - st.p_xx), st.p_xx)
     new = st._replace(nu_f=nu_f, vr_f=vr_f, vr_ff=vr_ff, z_f=z_f, phi_f=phi, s_prev1=s_meas,
-                      s_prev2=st.s_prev1, s_noise_var=s_noise_var, xi=xi, p_tx=mean, p_xx=var)
+                      s_prev2=st.s_prev1, s_noise_var=s_noise_var, xi=xi, p_tx=mean, p_xx=var,
+                      primed=0.0 * st.primed + 1.0)
     return new, _publish(new, h_vr, f3_f, observable, settled, cfg, 0.0 * var)

@@ -1,0 +1,20 @@
+"""Shared fixtures: plant trajectories are expensive, so each is computed once per session."""
+
+from __future__ import annotations
+
+import functools
+
+import pytest
+
+from sim_ecu.scenarios import Truth, get_scenario, run_plant
+
+
+@functools.lru_cache(maxsize=None)
+def truth_of(name: str, rate_hz: float) -> Truth:
+    """Plant trajectory of a built-in scenario, sampled at rate_hz (cached)."""
+    return run_plant(get_scenario(name), rate_hz)
+
+
+@pytest.fixture(scope="session")
+def paper_truth_1khz() -> Truth:
+    return truth_of("paper", 1000.0)
