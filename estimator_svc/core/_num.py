@@ -46,6 +46,13 @@ def where(cond: bool | np.ndarray, a: Num, b: Num) -> Num:
     return np.where(cond, a, b)
 
 
+def logical_not(cond: bool | np.ndarray) -> bool | np.ndarray:
+    """Elementwise not. (``~`` on a Python bool is an integer, -1 or -2, and always true.)"""
+    if isinstance(cond, (bool, np.bool_)):
+        return not cond
+    return np.logical_not(cond)
+
+
 def maximum(a: Num, b: float) -> Num:
     """Elementwise maximum with a scalar."""
     if a.__class__ is float or isinstance(a, float):

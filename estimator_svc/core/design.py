@@ -512,6 +512,7 @@ def build_design(
     kind: ModelKind = ModelKind.RIGID,
     noise: NoiseSpec | None = None,
     schedule: GainSchedule | None = None,
+    measurement_rate_hz: float | None = None,
 ) -> ObserverDesign:
     """Build the observer design for a model, period and sliding output.
 
@@ -529,6 +530,10 @@ def build_design(
         Sensor and model noise for the L design; `default_noise_spec` if omitted.
     schedule : GainSchedule, optional
         STA gain schedule; `default_gain_schedule` if omitted.
+    measurement_rate_hz : float, optional
+        Rate of independent measurement samples, for the noise density in the L
+        design [Hz]; 1 / period_s if omitted (sub-stepped observers pass the
+        slower sample rate).
 
     Raises
     ------
@@ -543,7 +548,8 @@ def build_design(
     ss = state_space(params, kind)
     row, scale, other = sliding_row(ss, sliding)
     t = separating_transform(ss.e, row)
-    h22, l_orig, other_var = design_output_injection(ss, t, other, noise, 1.0 / period_s)
+    rate = measurement_rate_hz if measurement_rate_hz is not None else 1.0 / period_s
+    h22, l_orig, other_var = design_output_injection(ss, t, other, noise, rate)
     _, c22, alpha = _reduced(ss, t, 0.0, other)
     check = check_condition_21(ss, t, h22, other, (0.0, WHEEL_SPEED_GRID_MAX_RADPS))
     if not check.holds:

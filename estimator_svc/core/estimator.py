@@ -77,6 +77,12 @@ class EstimatorConfig:
         STA gain schedule.
     recovery : RecoveryConfig
         xi recovery tuning; the SMO baseline always uses the pointwise recovery.
+    max_internal_step_s : float
+        Longest internal observer step [s]. A longer period is split into equal
+        sub-steps on measurements interpolated linearly between the period's two
+        samples (both known when the period ends, so no latency is added): the
+        injection is held over a sub-step, not over the whole period, which
+        removes the first-order bias of a held injection on a fast slip ramp.
     """
 
     kind: EstimatorKind
@@ -86,6 +92,18 @@ class EstimatorConfig:
     noise: NoiseSpec
     schedule: GainSchedule
     recovery: rec.RecoveryConfig
+    max_internal_step_s: float = 1e-3
+
+    def __post_init__(self) -> None:
+        if not (self.period_s > 0.0 and math.isfinite(self.period_s)):
+            raise ValueError(f"estimator period_s must be finite and > 0, got {self.period_s!r}")
+        if not (self.max_internal_step_s > 0.0 and math.isfinite(self.max_internal_step_s)):
+            raise ValueError(f"estimator max_internal_step_s must be finite and > 0, got {self.max_internal_step_s!r}")
+
+    @property
+    def substeps(self) -> int:
+        """Internal observer steps per period."""
+        return max(1, math.ceil(self.period_s / self.max_internal_step_s - 1e-9))
 
 
 SMOOTH_Z_RELATIVE = 0.1
@@ -158,7 +176,9 @@ class EstimatorOutput(NamedTuple):
 
 def build_estimator(config: EstimatorConfig, params: QuarterVehicleParams) -> Estimator:
     """Design the observer and prepare the recovery for one configuration."""
-    design = build_design(params, config.period_s, config.sliding, config.model, config.noise, config.schedule)
+    h = config.period_s / config.substeps
+    design = build_design(params, h, config.sliding, config.model, config.noise, config.schedule,
+                          measurement_rate_hz=1.0 / config.period_s)
     recovery = config.recovery
     if config.kind is EstimatorKind.SMO_LPF:
         recovery = rec.RecoveryConfig(**{**recovery.__dict__, "kind": rec.Recovery.POINTWISE})
@@ -169,35 +189,37 @@ def build_estimator(config: EstimatorConfig, params: QuarterVehicleParams) -> Es
     dz_ds = -float(ss.e[ss.index.z] / design.e1)
     dvr_ds = 1.0 if config.sliding is SlidingOutput.VEHICLE_SPEED else -r / design.sliding_scale
     sigma_s = design.sliding_noise_mps
-    h = config.period_s
     # Smooth vr and z long enough that z's share of the sliding noise stays below
     # SMOOTH_Z_RELATIVE of a typical low-slip z; never less than the configured time.
     z_noise = dz_ds * sigma_s
     smoothing = (h / 2.0) * (z_noise / (SMOOTH_Z_RELATIVE * SMOOTH_Z_REFERENCE_M)) ** 2
     smoothing = min(max(smoothing, recovery.smoothing_s), MAX_SMOOTHING_S)
-    n_block = recovery.block_steps if recovery.kind is rec.Recovery.INTEGRAL_KF else 1
-    # Variance of one block mean of I = int f3_hat dt: the sliding output's noise over E1.
-    r_design = (sigma_s / design.e1) ** 2 / n_block
+    n_block = max(1, int(round(recovery.block_s / h))) if recovery.kind is rec.Recovery.INTEGRAL_KF else 1
+    # Variance of one block mean of I = int f3_hat dt: the sliding output's noise over E1,
+    # averaged over the independent samples in a block (sub-steps share one sample).
+    r_design = (sigma_s / design.e1) ** 2 / max(1.0, n_block / config.substeps)
     slow_sd = math.sqrt(design.other_error_var) * (1.0 if config.sliding is SlidingOutput.WHEEL_SPEED else r)
     g0, g1 = design.self_gain
     walk = abs(g0 + g1 * NOMINAL_WHEEL_SPEED_RADPS) * sigma_s * math.sqrt(h) / design.e1
     use_correction = walk / CORRECTION_F3_REFERENCE_MPS > CORRECTION_THRESHOLD
     ctx = rec.RecoveryContext(
-        params, h, design.e1, smoothing, dvr_ds, dz_ds, sigma_s, slow_sd,
-        design.self_gain if use_correction else (0.0, 0.0),
-        min(smoothing, MAX_CORRECTION_SMOOTHING_S), r_design,
+        params=params, period_s=h, e1=design.e1, smoothing_s=smoothing, dvr_ds=dvr_ds, dz_ds=dz_ds,
+        sliding_sigma_mps=sigma_s, vr_slow_sigma_mps=slow_sd, vr_slow_time_s=design.other_error_time_s,
+        self_gain=design.self_gain if use_correction else (0.0, 0.0),
+        correction_smoothing_s=min(smoothing, MAX_CORRECTION_SMOOTHING_S), r_design=r_design,
+        block_steps=n_block,
     )
     sigma_o = config.noise.speed_sigma_mps if design.sliding is SlidingOutput.WHEEL_SPEED else config.noise.wheel_sigma_radps
     sos = None
     if config.kind is EstimatorKind.SMO_LPF:
         import scipy.signal  # design-time only
 
-        sos = scipy.signal.butter(SMO_LPF_ORDER, SMO_LPF_CUTOFF_HZ, fs=1.0 / config.period_s, output="sos")
+        sos = scipy.signal.butter(SMO_LPF_ORDER, SMO_LPF_CUTOFF_HZ, fs=1.0 / h, output="sos")
     settle = max(SETTLED_SLIDING_MPS, SETTLED_SLIDING_SIGMAS * design.sliding_noise_mps)
     if config.kind is EstimatorKind.SMO_LPF:
         # A first-order SMO chatters with an amplitude of about rho h: allow twice that.
         rho_max = obs.SMO_RHO0_MPS2 + obs.SMO_RHO_SLOPE_PER_S * config.schedule.vr_cap_mps
-        settle = max(settle, 2.0 * rho_max * config.period_s)
+        settle = max(settle, 2.0 * rho_max * h)
     c = h / (SETTLE_TIME_S + h)
     se = sigma_o * math.sqrt(c / (2.0 - c))
     return Estimator(config, params, design, ctx, recovery, sigma_o, settle, se, c, sos)
@@ -231,7 +253,27 @@ def _sosfilt_step(sos: np.ndarray, zi: np.ndarray, x: _num.Num) -> tuple[_num.Nu
 
 
 def step(state: EstimatorState, meas: obs.Measurement, est: Estimator) -> tuple[EstimatorState, EstimatorOutput]:
-    """Advance the estimator by one period."""
+    """Advance the estimator by one period (its sub-steps on interpolated measurements)."""
+    n = est.config.substeps
+    if n == 1:
+        return _substep(state, meas, est)
+    prev = state.obs.last
+    out: EstimatorOutput | None = None
+    for j in range(1, n + 1):
+        f = j / n
+        m = obs.Measurement(
+            v_mps=prev.v_mps + f * (meas.v_mps - prev.v_mps),
+            wr_radps=prev.wr_radps + f * (meas.wr_radps - prev.wr_radps),
+            tb_nm=prev.tb_nm + f * (meas.tb_nm - prev.tb_nm),
+            fresh_sliding=meas.fresh_sliding,
+        )
+        state, out = _substep(state, m, est)
+    assert out is not None
+    return state, out
+
+
+def _substep(state: EstimatorState, meas: obs.Measurement, est: Estimator) -> tuple[EstimatorState, EstimatorOutput]:
+    """One internal step of the observer, the monitors and the recovery."""
     design = est.design
     ost, res = obs.step(state.obs, meas, design, FRONT_END[est.config.kind])
     x = ost.x

@@ -104,8 +104,8 @@ class RecoveryConfig:
         Pointwise (31) or the integral Kalman filter.
     smoothing_s : float
         Time constant of the first-order smoothing of nu, vr and z [s].
-    block_steps : int
-        Observer steps per Kalman update.
+    block_s : float
+        Time between Kalman updates [s] (rounded to whole observer steps, at least one).
     min_slip_mps : float
         |vr| below which xi is not observable [m/s].
     min_bristle_m : float
@@ -140,7 +140,7 @@ class RecoveryConfig:
 
     kind: Recovery
     smoothing_s: float
-    block_steps: int
+    block_s: float
     min_slip_mps: float
     min_bristle_m: float
     xi_prior: float
@@ -168,8 +168,8 @@ class RecoveryConfig:
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0.0):
                 raise ValueError(f"recovery {name} must be finite and >= 0, got {value!r}")
-        if not (isinstance(self.block_steps, int) and self.block_steps >= 1):
-            raise ValueError(f"recovery block_steps must be an integer >= 1, got {self.block_steps!r}")
+        if not (math.isfinite(self.block_s) and self.block_s > 0.0):
+            raise ValueError(f"recovery block_s must be finite and > 0, got {self.block_s!r}")
 
 
 def default_recovery_config(kind: Recovery = Recovery.INTEGRAL_KF) -> RecoveryConfig:
@@ -177,7 +177,7 @@ def default_recovery_config(kind: Recovery = Recovery.INTEGRAL_KF) -> RecoveryCo
     return RecoveryConfig(
         kind=kind,
         smoothing_s=0.02,
-        block_steps=10,
+        block_s=0.01,
         min_slip_mps=0.03,
         min_bristle_m=5e-5,
         xi_prior=2.5,
@@ -205,6 +205,7 @@ class RecoveryState(NamedTuple):
     z_f: _num.Num
     z_ff: _num.Num
     phi_f: _num.Num
+    phi_prev: _num.Num
     var_vr: _num.Num
     var_z: _num.Num
     cov_vz: _num.Num
@@ -274,7 +275,7 @@ def initial_recovery_state(cfg: RecoveryConfig, s_meas: _num.Num, ctx: RecoveryC
     r_design = ctx.r_design
     s0 = s_meas + zero
     return RecoveryState(
-        nu_f=zero, nu_cf=zero, vr_f=zero, vr_ff=zero, z_f=zero, z_ff=zero, phi_f=zero, var_vr=zero,
+        nu_f=zero, nu_cf=zero, vr_f=zero, vr_ff=zero, z_f=zero, z_ff=zero, phi_f=zero, phi_prev=zero, var_vr=zero,
         var_z=zero, cov_vz=zero, s_f=s0, s_ff=s0, s_fff=s0, s_prev1=s0, s_prev2=s0,
         s_noise_var=zero + ctx.sliding_sigma_mps**2, cum_i=zero, cum_psi=zero, blk_i=zero, blk_psi=zero,
         blk_obs=zero, blk_n=0, psi_prev=zero, started=zero, t_est=zero, xi=zero + cfg.xi_prior,
@@ -300,12 +301,16 @@ class RecoveryContext:
     """Declared noise of the sliding output [m/s]."""
     vr_slow_sigma_mps: float
     """Steady standard deviation of the slow (reduced-order) part of the slip error [m/s]."""
+    vr_slow_time_s: float
+    """Correlation time of that error [s]."""
     self_gain: tuple[float, float]
     """(g0, g1): A_bar_11(w) = g0 + g1 |w| [1/s]."""
     correction_smoothing_s: float
     """Time constant of the smoother of s in the integral's correction term [s]."""
     r_design: float
     """Design variance of one block mean of the integrated injection [m^2]."""
+    block_steps: int
+    """Observer steps per Kalman update."""
 
 
 def _hp_gain(a: float) -> float:
@@ -375,7 +380,7 @@ def step(
     a = h / (ctx.smoothing_s + h)
     # The smoothers start at the first sample of a settled observer (and follow the
     # estimate without memory until then), so they carry no start-up transient.
-    first = (st.primed <= 0.0) | ~settled
+    first = (st.primed <= 0.0) | _num.logical_not(settled)
     vr0 = _num.where(first, vr, st.vr_f)
     z0 = _num.where(first, z, st.z_f)
     vr_f = vr0 + a * (vr - vr0)
@@ -409,7 +414,10 @@ def step(
     vr_abs = abs(vr_f)
     sgn = _num.sign(vr_f)
     h_vr = stribeck(vr_f, p)
-    phi_raw = sgn * (vr * z - cov_vz) / h_vr
+    phi_end = sgn * (vr * z - cov_vz) / h_vr
+    # The injection over a step is its mean over the step: pair it with the regressor's
+    # mean over the step (trapezoid), not its value at the step's end.
+    phi_raw = 0.5 * (phi_end + _num.where(first, phi_end, st.phi_prev))
     phi0 = _num.where(first, phi_raw, st.phi_f)
     phi = phi0 + a * (phi_raw - phi0)
     smooth_factor = a / (2.0 - a)
@@ -429,7 +437,8 @@ def step(
 
     if cfg.kind is Recovery.POINTWISE:
         return _pointwise(
-            st, nu_f, vr_f, vr_ff, z_f, s_noise_var, s_meas, nu_f / ctx.e1, phi, h_vr, observable, settled, cfg, h
+            st, nu_f, vr_f, vr_ff, z_f, s_noise_var, s_meas, nu_f / ctx.e1, phi, phi_end, h_vr, observable,
+            settled, cfg, h,
         )
 
     cum_i = st.cum_i + h * f3_now
@@ -439,7 +448,7 @@ def step(
     blk_obs = st.blk_obs + _num.where(observable, 1.0, 0.0)
     blk_n = st.blk_n + 1
     new = RecoveryState(
-        nu_f=nu_f, nu_cf=nu_cf, vr_f=vr_f, vr_ff=vr_ff, z_f=z_f, z_ff=z_ff, phi_f=phi, var_vr=var_vr, var_z=var_z,
+        nu_f=nu_f, nu_cf=nu_cf, vr_f=vr_f, vr_ff=vr_ff, z_f=z_f, z_ff=z_ff, phi_f=phi, phi_prev=phi_end, var_vr=var_vr, var_z=var_z,
         cov_vz=cov_vz, s_f=s_f, s_ff=s_ff, s_fff=s_fff, s_prev1=s_meas, s_prev2=st.s_prev1,
         s_noise_var=s_noise_var, cum_i=cum_i, cum_psi=cum_psi, blk_i=blk_i, blk_psi=blk_psi, blk_obs=blk_obs,
         blk_n=blk_n, psi_prev=st.psi_prev, started=st.started, t_est=st.t_est, xi=st.xi, p_tt=st.p_tt,
@@ -453,16 +462,17 @@ def step(
     # The correction leaves a random walk from the smoothed part of the noise of s.
     a11 = g0 + g1 * wheel_abs_radps
     rw_var = (a11 / ctx.e1) ** 2 * s_noise_var * (a_c / (2.0 - a_c)) * h
-    if blk_n >= cfg.block_steps:
-        new = _kf_block(new, settled, rel_reg2, rw_var, cfg, ctx)
-    f3_pub = nu_f / ctx.e1
     # Sensitivity of xi to the slow slip error: d xi / d v = xi (1 / (sigma0 f3) - 1 / vr),
-    # with f3 from the model (xi_hat phi) rather than the noisy injection.
+    # with f3 from the model (xi_hat phi) rather than the noisy injection. Low-slip data
+    # are the most sensitive: the filter weighs them down by this error too.
     f3_model = abs(new.xi * phi)
     sens = 1.0 / _num.maximum(p.lugre_stiffness_per_m * f3_model, 1e-9) - 1.0 / _num.maximum(
         vr_abs, cfg.min_slip_mps
     )
     slow_rel = sens * ctx.vr_slow_sigma_mps
+    if blk_n >= ctx.block_steps:
+        new = _kf_block(new, settled, rel_reg2, slow_rel * slow_rel, rw_var, cfg, ctx)
+    f3_pub = nu_f / ctx.e1
     return new, _publish(new, h_vr, f3_pub, observable, settled, cfg, slow_rel * slow_rel)
 
 
@@ -481,21 +491,23 @@ def _publish(
     suspect = (st.cusum_pos > SUSPECT_FRACTION * cfg.cusum_threshold) | (
         st.cusum_neg > SUSPECT_FRACTION * cfg.cusum_threshold
     )
-    valid = observable & settled & (rel <= cfg.valid_relative_std) & (xi > 0.0) & ~suspect
+    valid = observable & settled & (rel <= cfg.valid_relative_std) & (xi > 0.0) & _num.logical_not(suspect)
     return Estimate(xi=xi, xi_lo=lo, xi_hi=hi, mu=h_vr / xi_safe, f3=f3_f, observable=observable,
                     valid=valid, rel_std=rel)
 
 
 def _kf_block(
-    st: RecoveryState, settled: bool | np.ndarray, rel_reg2: _num.Num, rw_var: _num.Num,
-    cfg: RecoveryConfig, ctx: RecoveryContext,
+    st: RecoveryState, settled: bool | np.ndarray, rel_reg2: _num.Num, slow_rel2: _num.Num,
+    rw_var: _num.Num, cfg: RecoveryConfig, ctx: RecoveryContext,
 ) -> RecoveryState:
     """One Kalman update of [T, xi] with the block means of I and Psi.
 
     ``rel_reg2`` is the squared relative error of the smoothed regressor; its
     error is correlated over the smoothing time, so one block is given the
     variance that makes the long-run sum right (times smoothing / block).
-    ``rw_var`` is the random-walk variance per step left in I by the correction.
+    ``slow_rel2`` is the squared relative error of xi from the slow speed error,
+    correlated over its own time. ``rw_var`` is the random-walk variance per step
+    left in I by the correction.
     """
     n = float(st.blk_n)
     i_mean = st.blk_i / n
@@ -513,7 +525,9 @@ def _kf_block(
     walk = _num.where(obs, cfg.xi_random_walk_per_sqrt_s, cfg.xi_unobserved_walk_per_sqrt_s)
     p_xx = st.p_xx + walk * walk * dt
     corr_blocks = _num.maximum(ctx.smoothing_s / dt, 1.0)
-    p_tt = p_tt + (cfg.f3_relative_noise**2 + rel_reg2 * corr_blocks) * (st.xi * dpsi) ** 2 + rw_var * n
+    slow_blocks = _num.maximum(ctx.vr_slow_time_s / dt, 1.0)
+    rel2 = cfg.f3_relative_noise**2 + rel_reg2 * corr_blocks + slow_rel2 * slow_blocks
+    p_tt = p_tt + rel2 * (st.xi * dpsi) ** 2 + rw_var * n
     p_tt = _num.where(started, p_tt, 0.0 * p_tt + st.r_meas)
     p_tx = _num.where(started, p_tx, 0.0 * p_tx)
     # Update on I = T + noise; xi's gain is zero when not observable.
@@ -569,7 +583,7 @@ POINTWISE_VARIANCE_TIME_S = 0.2
 
 def _pointwise(
     st: RecoveryState, nu_f: _num.Num, vr_f: _num.Num, vr_ff: _num.Num, z_f: _num.Num, s_noise_var: _num.Num,
-    s_meas: _num.Num, f3_f: _num.Num, phi: _num.Num, h_vr: _num.Num,
+    s_meas: _num.Num, f3_f: _num.Num, phi: _num.Num, phi_end: _num.Num, h_vr: _num.Num,
     observable: bool | np.ndarray, settled: bool | np.ndarray, cfg: RecoveryConfig, period_s: float,
 ) -> tuple[RecoveryState, Estimate]:
     """(31) on the smoothed injection, held while not observable; band from a running variance."""
@@ -581,7 +595,7 @@ def _pointwise(
     c = period_s / (POINTWISE_VARIANCE_TIME_S + period_s)
     mean = _num.where(use, st.p_tx + c * (xi - st.p_tx), st.p_tx)
     var = _num.where(use, st.p_xx + c * ((xi - mean) ** 2 - st.p_xx), st.p_xx)
-    new = st._replace(nu_f=nu_f, vr_f=vr_f, vr_ff=vr_ff, z_f=z_f, phi_f=phi, s_prev1=s_meas,
+    new = st._replace(nu_f=nu_f, vr_f=vr_f, vr_ff=vr_ff, z_f=z_f, phi_f=phi, phi_prev=phi_end, s_prev1=s_meas,
                       s_prev2=st.s_prev1, s_noise_var=s_noise_var, xi=xi, p_tx=mean, p_xx=var,
                       primed=0.0 * st.primed + 1.0)
     return new, _publish(new, h_vr, f3_f, observable, settled, cfg, 0.0 * var)

@@ -16,8 +16,8 @@ E1 = 686.7
 def _ctx(sigma_s: float = 1e-4) -> rec.RecoveryContext:
     return rec.RecoveryContext(
         params=paper_parameters(), period_s=H, e1=E1, smoothing_s=0.02, dvr_ds=42.0, dz_ds=0.1456,
-        sliding_sigma_mps=sigma_s, vr_slow_sigma_mps=0.0, self_gain=(0.0, 0.0), correction_smoothing_s=0.01,
-        r_design=(sigma_s / E1) ** 2 / 10,
+        sliding_sigma_mps=sigma_s, vr_slow_sigma_mps=0.0, vr_slow_time_s=0.2, self_gain=(0.0, 0.0), correction_smoothing_s=0.01,
+        r_design=(sigma_s / E1) ** 2 / 10, block_steps=10,
     )
 
 
@@ -88,8 +88,8 @@ def test_classify_rejects_non_finite() -> None:
 
 def test_config_validation_names_the_field() -> None:
     cfg = rec.default_recovery_config()
-    with pytest.raises(ValueError, match="block_steps"):
-        rec.RecoveryConfig(**{**cfg.__dict__, "block_steps": 0})
+    with pytest.raises(ValueError, match="block_s"):
+        rec.RecoveryConfig(**{**cfg.__dict__, "block_s": 0.0})
     with pytest.raises(ValueError, match="smoothing_s"):
         rec.RecoveryConfig(**{**cfg.__dict__, "smoothing_s": -1.0})
     assert np.isfinite(cfg.cusum_threshold)
