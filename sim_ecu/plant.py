@@ -50,6 +50,8 @@ SDIRK_GAMMA = 1.0 - 1.0 / math.sqrt(2.0)
 NEWTON_TOL = 1e-12
 """Newton stops when the scaled update is below this (relative to state scale)."""
 NEWTON_MAX_ITER = 12
+MAX_STEP_HALVINGS = 10
+"""A step whose Newton iteration fails is split in halves at most this deep (1/1024 of it)."""
 
 
 class PlantState(IntEnum):
@@ -299,6 +301,10 @@ class QuarterCarPlant:
     def step(self, q: np.ndarray, step_s: float, brake_cmd_nm: float, xi: float) -> np.ndarray:
         """Advance the plant state by one SDIRK step with inputs held over it.
 
+        If the Newton iteration of a stage does not converge (a wheel locking
+        under a large brake torque makes the brake's direction term very steep),
+        the step is split in two halves, recursively up to `MAX_STEP_HALVINGS` times.
+
         Parameters
         ----------
         q : ndarray, shape (6,)
@@ -309,29 +315,53 @@ class QuarterCarPlant:
             Brake torque command over the step [N m].
         xi : float
             Road adhesion coefficient over the step [-].
+
+        Raises
+        ------
+        FloatingPointError
+            If the step cannot be completed even at the smallest split.
         """
+        return self._step(q, step_s, brake_cmd_nm, xi, 0)
+
+    def _step(self, q: np.ndarray, step_s: float, brake_cmd_nm: float, xi: float, depth: int) -> np.ndarray:
+        result = self._try_step(q, step_s, brake_cmd_nm, xi)
+        if result is not None:
+            return result
+        if depth >= MAX_STEP_HALVINGS:
+            raise FloatingPointError(f"plant step of {step_s:.3g} s did not converge at state {q}")
+        half = 0.5 * step_s
+        mid = self._step(q, half, brake_cmd_nm, xi, depth + 1)
+        return self._step(mid, half, brake_cmd_nm, xi, depth + 1)
+
+    def _try_step(self, q: np.ndarray, step_s: float, brake_cmd_nm: float, xi: float) -> np.ndarray | None:
         gh = SDIRK_GAMMA * step_s
         _, jac = self._rhs_jac(q, brake_cmd_nm, xi, need_jac=True)
         assert jac is not None
         iteration_inv = np.linalg.inv(np.eye(N_PLANT_STATES) - gh * jac)
         k1 = self._solve_stage(q, gh, iteration_inv, brake_cmd_nm, xi)
+        if k1 is None:
+            return None
         base2 = q + (1.0 - SDIRK_GAMMA) * step_s * k1
         k2 = self._solve_stage(base2, gh, iteration_inv, brake_cmd_nm, xi)
+        if k2 is None:
+            return None
         # Stiffly accurate: the solution is the last stage value.
         return base2 + gh * k2
 
     def _solve_stage(
         self, base: np.ndarray, gh: float, iteration_inv: np.ndarray, brake_cmd_nm: float, xi: float
-    ) -> np.ndarray:
-        """Solve Y = base + gh f(Y) by simplified Newton; return the stage slope f(Y)."""
+    ) -> np.ndarray | None:
+        """Solve Y = base + gh f(Y) by simplified Newton; the stage slope f(Y), or None if it fails."""
         y = base.copy()
         for _ in range(NEWTON_MAX_ITER):
             f = self.rhs(y, brake_cmd_nm, xi)
             delta = iteration_inv @ (base + gh * f - y)
+            if not np.all(np.isfinite(delta)):
+                return None
             y += delta
             if np.max(np.abs(delta) / (_STATE_SCALE + np.abs(y))) < NEWTON_TOL:
-                break
-        return (y - base) / gh
+                return (y - base) / gh
+        return None
 
 
 def initial_state(speed_mps: float, params: PlantParams) -> np.ndarray:

@@ -152,7 +152,11 @@ class Estimator:
 
 
 class EstimatorState(NamedTuple):
-    """State of the estimator between steps."""
+    """State of the estimator between steps.
+
+    ``anchor`` is the state at the last fresh sample of the sliding output and
+    ``pending`` the measurements since; see `step`.
+    """
 
     obs: obs.ObserverState
     rec: rec.RecoveryState
@@ -161,6 +165,8 @@ class EstimatorState(NamedTuple):
     sliding_mean: _num.Num
     acquisitions: _num.Num
     warmup_s: _num.Num
+    anchor: EstimatorState | None = None
+    pending: tuple[obs.Measurement, ...] = ()
 
 
 class EstimatorOutput(NamedTuple):
@@ -252,8 +258,69 @@ def _sosfilt_step(sos: np.ndarray, zi: np.ndarray, x: _num.Num) -> tuple[_num.Nu
     return x, zi
 
 
+MAX_PENDING_STEPS = 50
+"""Longest gap between sliding-output samples that is re-run on their interpolation [periods];
+beyond it the estimator only predicts until the next sample."""
+
+
+def _uniform(flag: bool | np.ndarray) -> bool | None:
+    """A batch's freshness flag as one bool if it is the same for every trace, else None."""
+    if isinstance(flag, (bool, np.bool_)):
+        return bool(flag)
+    arr = np.asarray(flag)
+    if arr.all():
+        return True
+    if not arr.any():
+        return False
+    return None
+
+
 def step(state: EstimatorState, meas: obs.Measurement, est: Estimator) -> tuple[EstimatorState, EstimatorOutput]:
-    """Advance the estimator by one period (its sub-steps on interpolated measurements)."""
+    """Advance the estimator by one period.
+
+    The sliding output may arrive more slowly than the period. Between its
+    samples the estimator predicts (the injection held, the output published as
+    usual). When a new sample arrives, the periods since the previous sample are
+    run again from that sample's state, with the sliding output interpolated
+    linearly between the two samples: the same result as an observer at the
+    sample rate, sub-stepped, with no lag added at the samples and a prediction
+    in between. (For a batch this needs the same sample times in every trace;
+    otherwise it predicts and corrects in one step.)
+    """
+    fresh = _uniform(meas.fresh_sliding)
+    if fresh is None:
+        return _period(state, meas, est)
+    if not fresh:
+        new, out = _period(state, meas, est)
+        if state.anchor is not None and len(state.pending) < MAX_PENDING_STEPS:
+            return new._replace(anchor=state.anchor, pending=(*state.pending, meas)), out
+        return new._replace(anchor=None, pending=()), out
+    if state.anchor is None or not state.pending:
+        new, out = _period(state, meas, est)
+        return new._replace(anchor=new, pending=()), out
+    base = state.anchor
+    ms = (*state.pending, meas)
+    s0 = obs.sliding_measurement(est.design, base.obs.last)
+    s1 = obs.sliding_measurement(est.design, meas)
+    n = len(ms)
+    out: EstimatorOutput | None = None
+    for j, m in enumerate(ms, start=1):
+        s = s0 + (j / n) * (s1 - s0)
+        base, out = _period(base, _with_sliding(est.design, m, s), est)
+    assert out is not None
+    return base._replace(anchor=base, pending=()), out
+
+
+def _with_sliding(design: ObserverDesign, m: obs.Measurement, s: _num.Num) -> obs.Measurement:
+    """A copy of a measurement with the sliding output set to s [m/s] and marked fresh."""
+    if design.sliding is SlidingOutput.VEHICLE_SPEED:
+        return m._replace(v_mps=s, fresh_sliding=True if isinstance(s, float) else np.ones(np.shape(s), bool))
+    wheel = s / design.sliding_scale
+    return m._replace(wr_radps=wheel, fresh_sliding=True if isinstance(s, float) else np.ones(np.shape(s), bool))
+
+
+def _period(state: EstimatorState, meas: obs.Measurement, est: Estimator) -> tuple[EstimatorState, EstimatorOutput]:
+    """One period: its sub-steps on measurements interpolated from the previous period's."""
     n = est.config.substeps
     if n == 1:
         return _substep(state, meas, est)
@@ -282,7 +349,8 @@ def _substep(state: EstimatorState, meas: obs.Measurement, est: Estimator) -> tu
 
     # Innovation of the f3-free measured combination, and its running mean.
     o_hat = x @ design.innovation_row
-    innov = obs.other_bar(design, meas) - (float(o_hat) if one else o_hat)
+    s_hat_now = design.sliding_row[design.sliding_index] * (x[design.sliding_index] if one else x[:, design.sliding_index])
+    innov = obs.other_bar(design, meas, float(s_hat_now) if one else s_hat_now) - (float(o_hat) if one else o_hat)
     h = design.period_s
     c = est.monitor_gain
     innov_mean = state.innov_mean + c * (innov - state.innov_mean)
@@ -317,9 +385,10 @@ def _substep(state: EstimatorState, meas: obs.Measurement, est: Estimator) -> tu
     if one:
         s_hat = float(s_hat)
     rst, estimate = rec.step(
-        state.rec, nu, v - r * w, zz, s_meas, s_hat, abs(meas.wr_radps), settled, est.recovery, est.ctx
+        state.rec, nu, v - r * w, zz, s_meas, s_hat, abs(meas.wr_radps), meas.fresh_sliding, settled,
+        est.recovery, est.ctx,
     )
-    new = EstimatorState(ost, rst, lpf, innov_mean, sliding_mean, acquisitions, warmup)
+    new = EstimatorState(ost, rst, lpf, innov_mean, sliding_mean, acquisitions, warmup, state.anchor, state.pending)
     return new, EstimatorOutput(estimate, x, res.nu, res.e_sliding, res.in_sliding_set, settled)
 
 

@@ -141,9 +141,16 @@ def sliding_measurement(design: ObserverDesign, m: Measurement) -> _num.Num:
     return design.sliding_scale * m.wr_radps
 
 
-def other_bar(design: ObserverDesign, m: Measurement) -> _num.Num:
-    """The f3-free measured combination o_bar = o - alpha s."""
+def other_bar(design: ObserverDesign, m: Measurement, s_hat: _num.Num | None = None) -> _num.Num:
+    """The f3-free measured combination o_bar = o - alpha s.
+
+    Where the sliding output has no fresh sample and ``s_hat`` (the observer's own
+    sliding coordinate) is given, s_hat stands in for the stale sample: a fresh
+    other output is not paired with an old sliding output.
+    """
     s = sliding_measurement(design, m)
+    if s_hat is not None:
+        s = _num.where(m.fresh_sliding, s, s_hat)
     o = m.wr_radps if design.sliding is SlidingOutput.VEHICLE_SPEED else m.v_mps
     return o - design.other_coeff * s
 
@@ -212,8 +219,11 @@ def step(
 
     # Measured inputs ramp from t_{k-1} to t_k (first-order hold); drag is held.
     v_prev = _component(x, idx.v)
-    o_prev = other_bar(design, last)
-    do = other_bar(design, meas) - o_prev
+    pivot = design.sliding_index
+    c = float(design.sliding_row[pivot])
+    s_hat = c * _component(x, pivot)
+    o_prev = other_bar(design, last, s_hat)
+    do = other_bar(design, meas, s_hat) - o_prev
     if x.ndim == 1:
         vec = np.empty(n + 6)
         vec[:n] = x
@@ -225,8 +235,6 @@ def step(
         vec = np.concatenate([x, np.column_stack(np.broadcast_arrays(*cols))], axis=1)
         x_free = np.matmul(m[:, :, : n + 6], vec[:, :, None])[:, :, 0]
         g = m[:, :, n + 6]
-    pivot = design.sliding_index
-    c = float(design.sliding_row[pivot])
     gamma = c * _component(g, pivot)
     s_meas = sliding_measurement(design, meas)
 

@@ -348,6 +348,7 @@ def step(
     s_meas: _num.Num,
     s_hat: _num.Num,
     wheel_abs_radps: _num.Num,
+    fresh: bool | np.ndarray,
     settled: bool | np.ndarray,
     cfg: RecoveryConfig,
     ctx: RecoveryContext,
@@ -368,6 +369,8 @@ def step(
         The observer's sliding coordinate c x_hat [m/s].
     wheel_abs_radps : float or ndarray
         |w| at the step [rad/s] (A_bar_11 depends on it).
+    fresh : bool or ndarray
+        Whether s_meas is a new sample (the noise estimate uses new samples only).
     settled : bool or ndarray
         Whether the observer is in its sliding mode and converged.
     cfg : RecoveryConfig
@@ -397,7 +400,9 @@ def step(
     # White-noise variance from second differences: var(s_k - 2 s_k-1 + s_k-2) = 6 var(n).
     d2 = s_meas - 2.0 * st.s_prev1 + st.s_prev2
     b = h / (NOISE_ESTIMATE_TIME_S + h)
-    s_noise_var = st.s_noise_var + b * (d2 * d2 / 6.0 - st.s_noise_var)
+    s_noise_var = _num.where(fresh, st.s_noise_var + b * (d2 * d2 / 6.0 - st.s_noise_var), st.s_noise_var)
+    s_prev1 = _num.where(fresh, s_meas, st.s_prev1)
+    s_prev2 = _num.where(fresh, st.s_prev1, st.s_prev2)
     # Noise that vr_hat and z_hat share (both follow s in the sliding mode), measured as
     # running moments of their high-passed parts x - (2 F - F^2)(x), which carry no ramp;
     # `_hp_gain` restores white noise's variance from the residual's.
@@ -437,7 +442,7 @@ def step(
 
     if cfg.kind is Recovery.POINTWISE:
         return _pointwise(
-            st, nu_f, vr_f, vr_ff, z_f, s_noise_var, s_meas, nu_f / ctx.e1, phi, phi_end, h_vr, observable,
+            st, nu_f, vr_f, vr_ff, z_f, s_noise_var, s_prev1, s_prev2, nu_f / ctx.e1, phi, phi_end, h_vr, observable,
             settled, cfg, h,
         )
 
@@ -449,7 +454,7 @@ def step(
     blk_n = st.blk_n + 1
     new = RecoveryState(
         nu_f=nu_f, nu_cf=nu_cf, vr_f=vr_f, vr_ff=vr_ff, z_f=z_f, z_ff=z_ff, phi_f=phi, phi_prev=phi_end, var_vr=var_vr, var_z=var_z,
-        cov_vz=cov_vz, s_f=s_f, s_ff=s_ff, s_fff=s_fff, s_prev1=s_meas, s_prev2=st.s_prev1,
+        cov_vz=cov_vz, s_f=s_f, s_ff=s_ff, s_fff=s_fff, s_prev1=s_prev1, s_prev2=s_prev2,
         s_noise_var=s_noise_var, cum_i=cum_i, cum_psi=cum_psi, blk_i=blk_i, blk_psi=blk_psi, blk_obs=blk_obs,
         blk_n=blk_n, psi_prev=st.psi_prev, started=st.started, t_est=st.t_est, xi=st.xi, p_tt=st.p_tt,
         p_tx=st.p_tx, p_xx=st.p_xx, r_meas=st.r_meas, cusum_pos=st.cusum_pos, cusum_neg=st.cusum_neg,
@@ -583,7 +588,7 @@ POINTWISE_VARIANCE_TIME_S = 0.2
 
 def _pointwise(
     st: RecoveryState, nu_f: _num.Num, vr_f: _num.Num, vr_ff: _num.Num, z_f: _num.Num, s_noise_var: _num.Num,
-    s_meas: _num.Num, f3_f: _num.Num, phi: _num.Num, phi_end: _num.Num, h_vr: _num.Num,
+    s_prev1: _num.Num, s_prev2: _num.Num, f3_f: _num.Num, phi: _num.Num, phi_end: _num.Num, h_vr: _num.Num,
     observable: bool | np.ndarray, settled: bool | np.ndarray, cfg: RecoveryConfig, period_s: float,
 ) -> tuple[RecoveryState, Estimate]:
     """(31) on the smoothed injection, held while not observable; band from a running variance."""
@@ -595,7 +600,7 @@ def _pointwise(
     c = period_s / (POINTWISE_VARIANCE_TIME_S + period_s)
     mean = _num.where(use, st.p_tx + c * (xi - st.p_tx), st.p_tx)
     var = _num.where(use, st.p_xx + c * ((xi - mean) ** 2 - st.p_xx), st.p_xx)
-    new = st._replace(nu_f=nu_f, vr_f=vr_f, vr_ff=vr_ff, z_f=z_f, phi_f=phi, phi_prev=phi_end, s_prev1=s_meas,
-                      s_prev2=st.s_prev1, s_noise_var=s_noise_var, xi=xi, p_tx=mean, p_xx=var,
+    new = st._replace(nu_f=nu_f, vr_f=vr_f, vr_ff=vr_ff, z_f=z_f, phi_f=phi, phi_prev=phi_end, s_prev1=s_prev1,
+                      s_prev2=s_prev2, s_noise_var=s_noise_var, xi=xi, p_tx=mean, p_xx=var,
                       primed=0.0 * st.primed + 1.0)
     return new, _publish(new, h_vr, f3_f, observable, settled, cfg, 0.0 * var)

@@ -30,7 +30,7 @@ def _run(xi_of, steps: int, vr: float = 0.5, z: float = 9e-4, settled: bool = Tr
     for k in range(steps):
         xi = xi_of(k * H)
         nu = E1 * xi * abs(vr) * z / stribeck(vr, p)
-        st, e = rec.step(st, nu, vr, z, 0.0, 0.0, 80.0, settled, cfg, ctx)
+        st, e = rec.step(st, nu, vr, z, 0.0, 0.0, 80.0, True, settled, cfg, ctx)
         out.append(e)
     return out
 
@@ -54,18 +54,18 @@ def test_xi_is_held_and_flagged_when_not_observable() -> None:
     st = rec.initial_recovery_state(cfg, 0.0, ctx)
     p = paper_parameters()
     for _ in range(800):
-        st, e = rec.step(st, E1 * 2.5 * 0.5 * 9e-4 / stribeck(0.5, p), 0.5, 9e-4, 0.0, 0.0, 80.0, True, cfg, ctx)
+        st, e = rec.step(st, E1 * 2.5 * 0.5 * 9e-4 / stribeck(0.5, p), 0.5, 9e-4, 0.0, 0.0, 80.0, True, True, cfg, ctx)
     learnt = e.xi
     # The slip drops below the observability threshold (consistent data, 200 steps = ten
     # smoothing times) ...
     for _ in range(200):
         st, e = rec.step(st, E1 * 2.5 * 0.001 * 9e-4 / stribeck(0.001, p), 0.001, 9e-4, 0.0, 0.0, 80.0,
-                         True, cfg, ctx)
+                         True, True, cfg, ctx)
     held = e.xi
     assert held == pytest.approx(learnt, rel=1e-3)
     for _ in range(1500):
         # ... and then, whatever the injection says, xi does not move.
-        st, e = rec.step(st, 123.0, 0.001, 9e-4, 0.0, 0.0, 80.0, True, cfg, ctx)
+        st, e = rec.step(st, 123.0, 0.001, 9e-4, 0.0, 0.0, 80.0, True, True, cfg, ctx)
         assert not e.observable and not e.valid
     assert e.xi == held
     # and its uncertainty grows while the road is not seen.

@@ -74,7 +74,7 @@ def test_explicit_step_chatters_where_implicit_does_not() -> None:
     assert tv_imp < 30.0 and tv_exp > 10.0 * tv_imp
 
 
-@settings(max_examples=200, deadline=None)
+@settings(max_examples=200, deadline=None, derandomize=True)
 @given(
     e_free=st.floats(-10.0, 10.0), w=st.floats(-100.0, 100.0), gamma=st.floats(1e-5, 1e-2),
     k1=st.floats(0.1, 500.0), k2=st.floats(1.0, 1e5), k3=st.floats(0.0, 500.0),

@@ -1,0 +1,41 @@
+"""The command line end to end: files, columns, metrics and errors."""
+
+import csv
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+from estimator_svc.simulate import TRACE_COLUMNS
+
+
+def _run(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "estimator_svc.cli", *args], capture_output=True, text=True,
+                          timeout=600)
+
+
+def test_simulate_writes_trace_metrics_and_figures(tmp_path: Path) -> None:
+    out = tmp_path / "ice"
+    res = _run("simulate", "--scenario", "ice", "--sensor-noise", "realistic", "--out", str(out), "--no-progress")
+    assert res.returncode == 0, res.stderr
+    assert "ice" in res.stdout and "median" in res.stdout
+    with (out / "trace.csv").open() as f:
+        rows = list(csv.reader(f))
+    assert tuple(rows[0]) == TRACE_COLUMNS
+    assert len(rows) == 1 + 5001  # 5 s at 1 kHz, both ends
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["scenario"] == "ice" and metrics["noise"]["model"] == "realistic"
+    assert metrics["metrics"]["plateaus"][0]["label"] == "ice"
+    assert "baseline_smo_lpf" in metrics and "paper_noise_metrics" in metrics
+    for name in ("fig2_states.png", "fig3_error_f3.png", "fig4_xi.png", "fig5_comparison.png"):
+        data = (out / name).read_bytes()
+        assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 10_000
+
+
+def test_bad_arguments_fail_with_a_message(tmp_path: Path) -> None:
+    res = _run("simulate", "--scenario", "moon", "--out", str(tmp_path))
+    assert res.returncode == 2 and "moon" in res.stderr
+    res = _run("simulate", "--noise", "1.5", "--out", str(tmp_path))
+    assert res.returncode == 2 and "--noise" in res.stderr
+    res = _run("simulate", "--model", "full", "--sliding", "wheel-speed", "--out", str(tmp_path), "--no-figures")
+    assert res.returncode == 2 and "zero" in res.stderr

@@ -1,0 +1,130 @@
+"""The estimator against the independent plant: convergence, determinism, robustness."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from estimator_svc.core import estimator as est_mod
+from estimator_svc.core import observer as obs
+from estimator_svc.core.estimator import EstimatorKind
+from estimator_svc.core.params import paper_parameters
+from estimator_svc.offline import build, run_estimator
+from estimator_svc.simulate import declared_noise, estimate, metrics_of
+from sim_ecu.scenarios import NoiseModel, RoadSegment, Scenario, default_sensors, get_scenario, run_plant
+from sim_ecu.sensors import measure
+from tests.conftest import truth_of
+
+
+def test_paper_scenario_converges_within_the_targets(paper_truth_1khz) -> None:
+    sc = get_scenario("paper")
+    _, run = estimate(sc, paper_truth_1khz, sc.sensors, EstimatorKind.IMPLICIT_STA, 1000.0)
+    m = metrics_of(sc, paper_truth_1khz, run)
+    # The issue's targets for this case (noise free, 1 kHz): median error <= 2% on every
+    # plateau while observable, settling <= 0.3 s after each switch, observable >= 90%.
+    # Measured: medians 0.2-0.4%, settling 0.05 and 0.21 s; the run is deterministic.
+    for p in m.plateaus:
+        assert p.median_err is not None and p.median_err <= 0.02
+    for p in m.plateaus[1:]:
+        assert p.settling_s is not None and p.settling_s <= 0.3
+    assert m.observable_fraction >= 0.9
+    assert m.non_finite == 0
+
+
+def test_hard_braking_converges_on_every_surface() -> None:
+    sc = get_scenario("hard-braking")
+    truth = truth_of("hard-braking", 1000.0)
+    _, run = estimate(sc, truth, sc.sensors, EstimatorKind.IMPLICIT_STA, 1000.0)
+    m = metrics_of(sc, truth, run)
+    # Target: converges within 0.5 s of the slip becoming observable on every surface
+    # (measured 0.06-0.13 s), with median errors of a few tenths of a percent.
+    for p in m.plateaus:
+        assert p.settling_s is not None and p.settling_s <= 0.5
+        assert p.median_err is not None and p.median_err <= 0.02
+    assert m.coverage is not None and m.coverage >= 0.85
+
+
+def test_batch_equals_scalar(paper_truth_1khz) -> None:
+    """The same step run on arrays of N identical traces gives the scalar results."""
+    sc = get_scenario("paper")
+    spec = sc.with_sensors(model=NoiseModel.REALISTIC).sensors
+    meas = measure(paper_truth_1khz, spec, 1000.0)
+    est = build(EstimatorKind.IMPLICIT_STA, 1000.0, declared_noise(sc, spec), paper_parameters())
+    n_steps = 1500
+    first = obs.Measurement(float(meas.v_mps[0]), float(meas.wr_radps[0]), float(meas.tb_nm[0]), True)
+    s_one = est_mod.initial_state(est, first)
+    batch = 3
+    first_b = obs.Measurement(np.full(batch, first.v_mps), np.full(batch, first.wr_radps),
+                              np.full(batch, first.tb_nm), np.ones(batch, dtype=bool))
+    s_b = est_mod.initial_state(est, first_b)
+    for k in range(1, n_steps):
+        m = obs.Measurement(float(meas.v_mps[k]), float(meas.wr_radps[k]), float(meas.tb_nm[k]), True)
+        mb = obs.Measurement(np.full(batch, m.v_mps), np.full(batch, m.wr_radps), np.full(batch, m.tb_nm),
+                             np.ones(batch, dtype=bool))
+        s_one, o1 = est_mod.step(s_one, m, est)
+        s_b, ob = est_mod.step(s_b, mb, est)
+    # numpy's vectorised arithmetic and Python floats round alike to within a few ulps per
+    # step; after 1500 steps the states agree to 1e-9 relative.
+    np.testing.assert_allclose(ob.x, np.broadcast_to(o1.x, ob.x.shape), rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(ob.estimate.xi, o1.estimate.xi, rtol=1e-9)
+    assert np.all(ob.estimate.valid == o1.estimate.valid)
+
+
+def test_same_seed_same_bits() -> None:
+    sc = get_scenario("ice")
+    truth = truth_of("ice", 1000.0)
+    spec = sc.with_sensors(model=NoiseModel.REALISTIC).sensors
+    _, a = estimate(sc, truth, spec, EstimatorKind.IMPLICIT_STA, 1000.0)
+    _, b = estimate(sc, truth, spec, EstimatorKind.IMPLICIT_STA, 1000.0)
+    for field in ("x_hat", "xi", "xi_lo", "xi_hi", "nu"):
+        assert np.array_equal(getattr(a, field), getattr(b, field), equal_nan=True), field
+
+
+def test_slower_wheel_speed_is_held_not_tracked(paper_truth_1khz) -> None:
+    """Wheel speed at 200 Hz into a 1 kHz observer: the injection is held between samples."""
+    sc = get_scenario("paper")
+    spec = dataclasses.replace(sc.sensors, wheel_rate_hz=200.0)
+    _, run = estimate(sc, paper_truth_1khz, spec, EstimatorKind.IMPLICIT_STA, 1000.0)
+    m = metrics_of(sc, paper_truth_1khz, run)
+    # Holding the sliding output for five steps must not bias the estimate: medians stay
+    # within the 1 kHz target of 2% (measured about 0.5%).
+    for p in m.plateaus:
+        assert p.median_err is not None and p.median_err <= 0.02
+
+
+@pytest.mark.parametrize("kind", [EstimatorKind.EXPLICIT_STA, EstimatorKind.SMO_LPF])
+def test_baselines_run_and_stay_finite(paper_truth_1khz, kind: EstimatorKind) -> None:
+    sc = get_scenario("paper")
+    _, run = estimate(sc, paper_truth_1khz, sc.sensors, kind, 1000.0)
+    assert np.all(np.isfinite(run.x_hat)) and np.all(np.isfinite(run.xi[1:]))
+
+
+@st.composite
+def random_scenarios(draw):  # type: ignore[no-untyped-def]
+    n_seg = draw(st.integers(1, 3))
+    xis = [draw(st.floats(0.8, 10.0)) for _ in range(n_seg)]
+    starts = sorted({0.0} | {round(draw(st.floats(0.1, 1.4)), 3) for _ in range(n_seg - 1)})
+    road = tuple(RoadSegment(s, xi, f"xi={xi:.2f}") for s, xi in zip(starts, xis))
+    times = sorted(round(draw(st.floats(0.0, 1.5)), 3) for _ in range(4))
+    torques = [draw(st.floats(0.0, 1500.0)) for _ in range(4)]
+    model = draw(st.sampled_from(list(NoiseModel)))
+    sensors = dataclasses.replace(default_sensors(model, draw(st.integers(0, 2**31 - 1))),
+                                  level=0.05 if model is NoiseModel.PAPER else 0.0)
+    return Scenario("random", "hypothesis", 1.5, draw(st.floats(8.0, 40.0)), road,
+                    tuple(zip(times, torques)), sensors), draw(st.sampled_from([1000.0, 500.0, 200.0, 100.0]))
+
+
+@settings(max_examples=25, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
+@given(random_scenarios())
+def test_no_nan_or_inf_on_random_scenarios(case) -> None:
+    sc, rate = case
+    truth = run_plant(sc, rate, internal_step_s=2e-4)
+    _, run = estimate(sc, truth, sc.sensors, EstimatorKind.IMPLICIT_STA, rate)
+    assert np.all(np.isfinite(run.x_hat))
+    assert np.all(np.isfinite(run.xi[1:])) and np.all(np.isfinite(run.xi_lo[1:]))
+    assert np.all(np.isfinite(run.xi_hi[1:])) and np.all(np.isfinite(run.mu[1:]))
+    # Whatever is published as valid has a positive estimate inside its own band.
+    v = run.valid
+    assert np.all(run.xi[v] > 0.0) and np.all((run.xi_lo[v] <= run.xi[v]) & (run.xi[v] <= run.xi_hi[v]))
