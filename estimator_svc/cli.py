@@ -29,26 +29,54 @@ def _positive_float(text: str) -> float:
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``estimator-svc``."""
-    parser = argparse.ArgumentParser(prog="estimator-svc", description="Real-time tyre-road friction estimator.")
+    parser = argparse.ArgumentParser(
+        prog="estimator-svc", description="Real-time tyre-road friction estimator."
+    )
     sub = parser.add_subparsers(dest="command", required=True)
     sim = sub.add_parser("simulate", help="run the plant and the estimator offline")
-    sim.add_argument("--scenario", default="paper", choices=sorted(SCENARIOS), help="driving scenario")
+    sim.add_argument(
+        "--scenario", default="paper", choices=sorted(SCENARIOS), help="driving scenario"
+    )
     noise = sim.add_mutually_exclusive_group()
-    noise.add_argument("--noise", type=float, metavar="LEVEL",
-                       help="the paper's uniform multiplicative output noise, e.g. 0.05 for +/-5%%")
-    noise.add_argument("--sensor-noise", choices=("realistic", "none"),
-                       help="realistic: Gaussian sensor noise plus DBC quantisation")
-    sim.add_argument("--rate-hz", type=_positive_float, default=1000.0, help="observer rate [Hz] (default 1000)")
-    sim.add_argument("--estimator", default=EstimatorKind.IMPLICIT_STA.value,
-                     choices=[k.value for k in EstimatorKind], help="estimator (default implicit-sta)")
-    sim.add_argument("--model", default=ModelKind.RIGID.value, choices=[k.value for k in ModelKind],
-                     help="observer model: rigid wheel (default) or the paper's full torsional model")
-    sim.add_argument("--sliding", default=SlidingOutput.WHEEL_SPEED.value,
-                     choices=[k.value for k in SlidingOutput],
-                     help="output the sliding mode acts on (the paper's is vehicle-speed)")
-    sim.add_argument("--seed", type=int, help="seed of the noise generator (default: the scenario's)")
+    noise.add_argument(
+        "--noise",
+        type=float,
+        metavar="LEVEL",
+        help="the paper's uniform multiplicative output noise, e.g. 0.05 for +/-5%%",
+    )
+    noise.add_argument(
+        "--sensor-noise",
+        choices=("realistic", "none"),
+        help="realistic: Gaussian sensor noise plus DBC quantisation",
+    )
+    sim.add_argument(
+        "--rate-hz", type=_positive_float, default=1000.0, help="observer rate [Hz] (default 1000)"
+    )
+    sim.add_argument(
+        "--estimator",
+        default=EstimatorKind.IMPLICIT_STA.value,
+        choices=[k.value for k in EstimatorKind],
+        help="estimator (default implicit-sta)",
+    )
+    sim.add_argument(
+        "--model",
+        default=ModelKind.RIGID.value,
+        choices=[k.value for k in ModelKind],
+        help="observer model: rigid wheel (default) or the paper's full torsional model",
+    )
+    sim.add_argument(
+        "--sliding",
+        default=SlidingOutput.WHEEL_SPEED.value,
+        choices=[k.value for k in SlidingOutput],
+        help="output the sliding mode acts on (the paper's is vehicle-speed)",
+    )
+    sim.add_argument(
+        "--seed", type=int, help="seed of the noise generator (default: the scenario's)"
+    )
     sim.add_argument("--out", type=Path, required=True, help="output directory")
-    sim.add_argument("--no-figures", action="store_true", help="skip the PNG figures and their extra runs")
+    sim.add_argument(
+        "--no-figures", action="store_true", help="skip the PNG figures and their extra runs"
+    )
     sim.add_argument("--no-progress", action="store_true", help="no progress bar")
     return parser
 
@@ -66,9 +94,17 @@ def _run_simulate(args: argparse.Namespace) -> int:
     else:
         model, level = None, 0.0
     opts = SimulateOptions(
-        scenario=args.scenario, noise_model=model, noise_level=level, rate_hz=args.rate_hz,
-        estimator=EstimatorKind(args.estimator), model=ModelKind(args.model), sliding=SlidingOutput(args.sliding),
-        seed=args.seed, out_dir=args.out, figures=not args.no_figures, progress=not args.no_progress,
+        scenario=args.scenario,
+        noise_model=model,
+        noise_level=level,
+        rate_hz=args.rate_hz,
+        estimator=EstimatorKind(args.estimator),
+        model=ModelKind(args.model),
+        sliding=SlidingOutput(args.sliding),
+        seed=args.seed,
+        out_dir=args.out,
+        figures=not args.no_figures,
+        progress=not args.no_progress,
     )
     try:
         result = simulate(opts)
@@ -81,12 +117,16 @@ def _run_simulate(args: argparse.Namespace) -> int:
 
 def summary(result: dict[str, object]) -> str:
     """A short table of a simulate result for the terminal."""
-    lines = [f"{result['scenario']}: {result['estimator']} at {result['rate_hz']:g} Hz, "
-             f"noise {json.dumps(result['noise'])}"]
+    lines = [
+        f"{result['scenario']}: {result['estimator']} at {result['rate_hz']:g} Hz, "
+        f"noise {json.dumps(result['noise'])}"
+    ]
     metrics = result["metrics"]
     assert isinstance(metrics, dict)
-    lines.append(f"{'plateau':8s} {'xi':>5s} {'median':>8s} {'p95':>8s} {'obs':>5s} {'valid':>5s} "
-                 f"{'settle':>7s} {'cover':>6s}")
+    lines.append(
+        f"{'plateau':8s} {'xi':>5s} {'median':>8s} {'p95':>8s} {'obs':>5s} {'valid':>5s} "
+        f"{'settle':>7s} {'cover':>6s}"
+    )
 
     def pct(x: object) -> str:
         return "-" if x is None else f"{100 * float(x):.2f}%"
@@ -95,11 +135,16 @@ def summary(result: dict[str, object]) -> str:
         return "-" if x is None else f"{float(x):.3f}"
 
     for p in metrics["plateaus"]:
-        lines.append(f"{p['label']:8s} {p['xi']:5.2f} {pct(p['median_err']):>8s} {pct(p['p95_err']):>8s} "
-                     f"{p['observable_fraction']:5.2f} {p['valid_fraction']:5.2f} {sec(p['settling_s']):>7s} "
-                     f"{pct(p['coverage']):>6s}")
-    lines.append(f"observable {100 * metrics['observable_fraction']:.1f}% of the time, "
-                 f"band coverage of valid samples {pct(metrics['coverage'])}")
+        lines.append(
+            f"{p['label']:8s} {p['xi']:5.2f} {pct(p['median_err']):>8s} {pct(p['p95_err']):>8s} "
+            f"{p['observable_fraction']:5.2f} {p['valid_fraction']:5.2f} "
+            f"{sec(p['settling_s']):>7s} "
+            f"{pct(p['coverage']):>6s}"
+        )
+    lines.append(
+        f"observable {100 * metrics['observable_fraction']:.1f}% of the time, "
+        f"band coverage of valid samples {pct(metrics['coverage'])}"
+    )
     return "\n".join(lines)
 
 

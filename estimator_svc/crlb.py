@@ -72,6 +72,88 @@ def _outputs(truth: Truth) -> np.ndarray:
     return truth.x[:, [PlantState.V, PlantState.WR]]
 
 
+@dataclass(frozen=True)
+class PlateauSensitivity:
+    """Outputs and their sensitivities over one plateau, sampled at 1 kHz."""
+
+    label: str
+    start_s: float
+    end_s: float
+    xi: float
+    y: np.ndarray
+    """Nominal outputs [v, wr], shape (K, 2)."""
+    sens: np.ndarray
+    """d y / d (xi, v0, z0), shape (K, 2, 3)."""
+
+
+def plateau_sensitivities(scenario: Scenario, truth_1khz: Truth) -> list[PlateauSensitivity]:
+    """Finite-difference output sensitivities on every plateau of a scenario (plant runs)."""
+    base_rate = 1.0 / float(truth_1khz.t_s[1] - truth_1khz.t_s[0])
+    starts = [seg.start_s for seg in scenario.road]
+    ends = starts[1:] + [scenario.duration_s]
+    out = []
+    for seg, t0, t1 in zip(scenario.road, starts, ends, strict=True):
+        k0 = int(round(t0 * base_rate))
+        q0 = truth_1khz.x[k0].copy()
+
+        def run(
+            xi_scale: float = 1.0,
+            dv: float = 0.0,
+            dz: float = 0.0,
+            q0: np.ndarray = q0,
+            t0: float = t0,
+            t1: float = t1,
+        ) -> np.ndarray:
+            q = q0.copy()
+            q[PlantState.V] += dv
+            q[PlantState.Z] += dz
+            tr = run_plant(
+                scenario,
+                base_rate,
+                CRB_INTERNAL_STEP_S,
+                t0,
+                t1,
+                q,
+                xi_override=lambda t: scenario.xi_at(t) * xi_scale,
+            )
+            return _outputs(tr)[1:]
+
+        y0 = run()
+        s_xi = (run(1.0 + XI_STEP) - y0) / (XI_STEP * seg.xi)
+        s_v = (run(dv=SPEED_STEP_MPS) - y0) / SPEED_STEP_MPS
+        s_z = (run(dz=BRISTLE_STEP_M) - y0) / BRISTLE_STEP_M
+        out.append(
+            PlateauSensitivity(seg.label, t0, t1, seg.xi, y0, np.stack([s_xi, s_v, s_z], axis=-1))
+        )
+    return out
+
+
+def bounds_from(
+    sens: list[PlateauSensitivity], spec: SensorSpec, rate_hz: float
+) -> list[PlateauBound]:
+    """Both bounds per plateau for a noise model and a measurement rate dividing 1 kHz."""
+    if spec.model is NoiseModel.NONE:
+        raise ValueError("a Cramer-Rao bound needs a noise model")
+    every = int(round(1000.0 / rate_hz))
+    bounds = []
+    for p in sens:
+        y = p.y[every - 1 :: every]
+        s = p.sens[every - 1 :: every]
+        var = _noise_variances(spec, y)
+        fisher = np.einsum("koi,ko,koj->ij", s, 1.0 / var, s)
+        known = 1.0 / math.sqrt(fisher[0, 0]) / p.xi
+        try:
+            unknown = math.sqrt(max(float(np.linalg.inv(fisher)[0, 0]), 0.0)) / p.xi
+        except np.linalg.LinAlgError:
+            unknown = math.inf
+        bounds.append(
+            PlateauBound(
+                p.label, p.start_s, p.end_s, p.xi, rate_hz, spec.model.value, known, unknown
+            )
+        )
+    return bounds
+
+
 def plateau_bounds(
     scenario: Scenario, truth_1khz: Truth, spec: SensorSpec, rate_hz: float
 ) -> list[PlateauBound]:
@@ -88,38 +170,4 @@ def plateau_bounds(
     rate_hz : float
         Measurement rate of the estimator; must divide 1000 Hz.
     """
-    if spec.model is NoiseModel.NONE:
-        raise ValueError("a Cramer-Rao bound needs a noise model")
-    base_rate = 1.0 / float(truth_1khz.t_s[1] - truth_1khz.t_s[0])
-    every = int(round(base_rate / rate_hz))
-    starts = [seg.start_s for seg in scenario.road]
-    ends = starts[1:] + [scenario.duration_s]
-    bounds = []
-    for seg, t0, t1 in zip(scenario.road, starts, ends):
-        k0 = int(round(t0 * base_rate))
-        q0 = truth_1khz.x[k0].copy()
-
-        def run(xi_scale: float = 1.0, dv: float = 0.0, dz: float = 0.0, q0: np.ndarray = q0,
-                t0: float = t0, t1: float = t1) -> np.ndarray:
-            q = q0.copy()
-            q[PlantState.V] += dv
-            q[PlantState.Z] += dz
-            tr = run_plant(scenario, base_rate, CRB_INTERNAL_STEP_S, t0, t1, q,
-                           xi_override=lambda t: scenario.xi_at(t) * xi_scale)
-            return _outputs(tr)[1::every]
-
-        y0 = run()
-        s_xi = (run(1.0 + XI_STEP) - y0) / (XI_STEP * seg.xi)
-        s_v = (run(dv=SPEED_STEP_MPS) - y0) / SPEED_STEP_MPS
-        s_z = (run(dz=BRISTLE_STEP_M) - y0) / BRISTLE_STEP_M
-        var = _noise_variances(spec, y0)
-        sens = np.stack([s_xi, s_v, s_z], axis=-1)  # (K, 2 outputs, 3 params)
-        fisher = np.einsum("koi,ko,koj->ij", sens, 1.0 / var, sens)
-        known = 1.0 / math.sqrt(fisher[0, 0]) / seg.xi
-        try:
-            cov = np.linalg.inv(fisher)
-            unknown = math.sqrt(max(cov[0, 0], 0.0)) / seg.xi
-        except np.linalg.LinAlgError:
-            unknown = math.inf
-        bounds.append(PlateauBound(seg.label, t0, t1, seg.xi, rate_hz, spec.model.value, known, unknown))
-    return bounds
+    return bounds_from(plateau_sensitivities(scenario, truth_1khz), spec, rate_hz)

@@ -5,14 +5,19 @@ scenario). Per plateau:
 
 * ``median_err``, ``p95_err``: of |xi_hat - xi| / xi over the samples at
   which the estimator reports xi as observable;
+* ``p95_settled_err``: the 95th percentile over the observable samples after
+  the settling time (the spread once converged; the convergence itself is
+  measured by the settling time);
 * ``median_err_valid``: the same over the samples published as valid;
 * ``observable_fraction``, ``valid_fraction``: of the plateau's samples;
 * ``settling_s``: from the reference time (the later of the plateau start
   and its first observable sample) until the estimate stays within
   `SETTLE_BAND` for the rest of the plateau's observable samples; None if it
   never does;
-* ``delay_s``: after a surface change, the time until xi_hat first crosses
-  half way from the old to the new value; None if it never does;
+* ``delay_s``: after a surface change, the time until xi_hat (through a
+  centred running median of `DELAY_MEDIAN_S`, which removes chattering spikes
+  and adds no lag to a monotone step) first crosses half way from the old to
+  the new value; None if it never does;
 * ``chattering_per_s``: total variation of xi_hat per second over the
   settled part of the plateau (the second half if it never settles);
 * ``coverage``: fraction of valid samples whose band contains the truth.
@@ -27,6 +32,18 @@ import numpy as np
 SETTLE_BAND = 0.10
 """Relative error within which the estimate counts as settled [-]."""
 
+DELAY_MEDIAN_S = 0.05
+"""Window of the running median applied before measuring the delay [s]."""
+
+
+def _running_median(x: np.ndarray, half: int) -> np.ndarray:
+    """Centred running median over 2 half + 1 samples (shorter at the ends)."""
+    if half <= 0:
+        return x
+    padded = np.pad(x, half, mode="edge")
+    windows = np.lib.stride_tricks.sliding_window_view(padded, 2 * half + 1)
+    return np.median(windows, axis=1)
+
 
 @dataclass(frozen=True)
 class PlateauMetrics:
@@ -40,6 +57,7 @@ class PlateauMetrics:
     valid_fraction: float
     median_err: float | None
     p95_err: float | None
+    p95_settled_err: float | None
     median_err_valid: float | None
     settling_s: float | None
     delay_s: float | None
@@ -99,6 +117,7 @@ def plateau_metrics(
     val = m & valid
     obs_idx = np.flatnonzero(obs)
     settling: float | None = None
+    settled_from: float | None = None
     chatter_from = start_s + 0.5 * (end_s - start_s)
     if obs_idx.size:
         t_ref = max(start_s, float(t_s[obs_idx[0]]))
@@ -106,13 +125,17 @@ def plateau_metrics(
         if bad.size == 0:
             settling = 0.0
             chatter_from = t_ref
+            settled_from = t_ref
         elif bad[-1] != obs_idx[-1]:
             settling = float(t_s[bad[-1]] - t_ref)
             chatter_from = float(t_s[bad[-1]])
+            settled_from = chatter_from
     delay: float | None = None
-    if previous_xi is not None and previous_xi != xi:
+    if previous_xi is not None and previous_xi != xi and idx.size > 1:
         half = 0.5 * (previous_xi + xi)
-        crossed = (xi_hat[idx] - half) * np.sign(xi - previous_xi) >= 0.0
+        dt = float(t_s[1] - t_s[0])
+        smooth = _running_median(xi_hat[idx], int(round(0.5 * DELAY_MEDIAN_S / dt)))
+        crossed = (smooth - half) * np.sign(xi - previous_xi) >= 0.0
         if crossed.any():
             delay = float(t_s[idx[np.argmax(crossed)]] - start_s)
     seg = m & (t_s >= chatter_from)
@@ -135,6 +158,7 @@ def plateau_metrics(
         valid_fraction=float(val.sum() / max(m.sum(), 1)),
         median_err=_q(err[obs], 50.0),
         p95_err=_q(err[obs], 95.0),
+        p95_settled_err=None if settled_from is None else _q(err[obs & (t_s > settled_from)], 95.0),
         median_err_valid=_q(err[val], 50.0),
         settling_s=settling,
         delay_s=delay,
@@ -159,11 +183,17 @@ def run_metrics(
     plateaus = []
     previous: float | None = None
     for start, end, label in segments:
-        pm = plateau_metrics(t_s, xi_true, xi_hat, xi_lo, xi_hi, observable, valid, start, end, label, previous)
+        pm = plateau_metrics(
+            t_s, xi_true, xi_hat, xi_lo, xi_hi, observable, valid, start, end, label, previous
+        )
         plateaus.append(pm)
         previous = pm.xi
     coverage = None
     if valid.any():
-        coverage = float(np.mean((xi_lo[valid] <= xi_true[valid]) & (xi_true[valid] <= xi_hi[valid])))
+        coverage = float(
+            np.mean((xi_lo[valid] <= xi_true[valid]) & (xi_true[valid] <= xi_hi[valid]))
+        )
     non_finite = int(np.count_nonzero(~np.isfinite(xi_hat[1:]))) + extra_non_finite
-    return RunMetrics(tuple(plateaus), float(np.mean(observable)), float(np.mean(valid)), coverage, non_finite)
+    return RunMetrics(
+        tuple(plateaus), float(np.mean(observable)), float(np.mean(valid)), coverage, non_finite
+    )

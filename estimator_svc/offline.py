@@ -13,7 +13,7 @@ import numpy as np
 
 from .core import estimator as est_mod
 from .core import observer as obs
-from .core.design import SlidingOutput, default_gain_schedule, NoiseSpec
+from .core.design import NoiseSpec, SlidingOutput, default_gain_schedule
 from .core.model import ModelKind
 from .core.params import QuarterVehicleParams
 from .core.recovery import default_recovery_config
@@ -108,7 +108,9 @@ def run_estimator(
         out[name][0] = np.nan
     out["xi"][0] = est.recovery.xi_prior
     for k in range(1, k_total):
-        m = obs.Measurement(float(v_mps[k]), float(wr_radps[k]), float(tb_nm[k]), bool(fresh_sliding[k]))
+        m = obs.Measurement(
+            float(v_mps[k]), float(wr_radps[k]), float(tb_nm[k]), bool(fresh_sliding[k])
+        )
         st, o = est_mod.step(st, m, est)
         e = o.estimate
         out["nu"][k] = o.nu
@@ -127,10 +129,22 @@ def run_estimator(
         if progress is not None and k % 1000 == 0:
             progress(1000)
     return EstimatorRun(
-        t_s=t_s, x_hat=x_hat, nu=out["nu"], f3_hat=out["f3"], xi=out["xi"], xi_lo=out["lo"], xi_hi=out["hi"],
-        mu=out["mu"], rel_std=out["rel"], observable=flags["obs"], valid=flags["valid"],
-        settled=flags["settled"], e_sliding=out["e"], in_sliding_set=flags["inset"],
-        acquisitions=int(st.acquisitions), surface_changes=int(st.rec.changes),
+        t_s=t_s,
+        x_hat=x_hat,
+        nu=out["nu"],
+        f3_hat=out["f3"],
+        xi=out["xi"],
+        xi_lo=out["lo"],
+        xi_hi=out["hi"],
+        mu=out["mu"],
+        rel_std=out["rel"],
+        observable=flags["obs"],
+        valid=flags["valid"],
+        settled=flags["settled"],
+        e_sliding=out["e"],
+        in_sliding_set=flags["inset"],
+        acquisitions=int(st.acquisitions),
+        surface_changes=int(st.rec.changes),
     )
 
 

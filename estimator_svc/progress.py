@@ -22,8 +22,14 @@ class Progress:
     """
 
     def __init__(self, total: int, enabled: bool, desc: str) -> None:
-        self._bar = tqdm(total=total, desc=desc, unit="step", disable=not (enabled and sys.stderr.isatty()),
-                         leave=False, dynamic_ncols=True)
+        self._bar = tqdm(
+            total=total,
+            desc=desc,
+            unit="step",
+            disable=not (enabled and sys.stderr.isatty()),
+            leave=False,
+            dynamic_ncols=True,
+        )
         self._done_part = 0
 
     def advance(self, units: int) -> None:

@@ -30,13 +30,15 @@ STATE_SCALES = np.array([1.0, 1.0, 1.0, 1e-4, 1e-4])
 def _shade_valid(ax: plt.Axes, t: np.ndarray, valid: np.ndarray) -> None:
     """Shade the spans where the estimate is published as valid."""
     edges = np.flatnonzero(np.diff(np.concatenate([[0], valid.astype(int), [0]])))
-    for a, b in zip(edges[::2], edges[1::2]):
+    for a, b in zip(edges[::2], edges[1::2], strict=True):
         ax.axvspan(t[a], t[min(b, len(t) - 1)], color="tab:green", alpha=0.08, lw=0)
 
 
 def _xi_panel(ax: plt.Axes, truth: Truth, run: EstimatorRun, title: str) -> None:
     _shade_valid(ax, run.t_s, run.valid)
-    ax.fill_between(run.t_s, run.xi_lo, run.xi_hi, color="tab:blue", alpha=0.2, lw=0, label="90% band")
+    ax.fill_between(
+        run.t_s, run.xi_lo, run.xi_hi, color="tab:blue", alpha=0.2, lw=0, label="90% band"
+    )
     ax.plot(truth.t_s, truth.xi, "k", lw=1.2, label="xi (truth)")
     ax.plot(run.t_s, run.xi, "tab:blue", lw=1.0, label="xi_hat")
     top = max(float(np.max(truth.xi)) * 1.8, 2.0)
@@ -103,7 +105,14 @@ def write_figures(
 
     fig, ax = plt.subplots(1, 1, figsize=(8, 4))
     ax.plot(truth.t_s, truth.xi, "k", lw=1.2, label="xi (truth)")
-    ax.plot(run_smo.t_s, run_smo.xi, "tab:red", lw=0.7, alpha=0.8, label="first-order SMO + 5th-order Butterworth")
+    ax.plot(
+        run_smo.t_s,
+        run_smo.xi,
+        "tab:red",
+        lw=0.7,
+        alpha=0.8,
+        label="first-order SMO + 5th-order Butterworth",
+    )
     ax.plot(run.t_s, run.xi, "tab:blue", lw=1.0, label="implicit STA + integral KF")
     ax.set_ylim(0.0, max(float(np.max(truth.xi)) * 1.8, 2.0))
     ax.set_xlabel("t [s]")

@@ -32,8 +32,30 @@ from .offline import EstimatorRun, build, run_estimator
 from .progress import Progress
 
 TRACE_COLUMNS = (
-    "t_s", "v", "ww", "wr", "th", "z", "v_hat", "ww_hat", "wr_hat", "th_hat", "z_hat", "v_meas", "wr_meas",
-    "tb_nm", "f3", "f3_hat", "xi", "xi_hat", "xi_lo", "xi_hi", "mu", "mu_hat", "observable", "valid",
+    "t_s",
+    "v",
+    "ww",
+    "wr",
+    "th",
+    "z",
+    "v_hat",
+    "ww_hat",
+    "wr_hat",
+    "th_hat",
+    "z_hat",
+    "v_meas",
+    "wr_meas",
+    "tb_nm",
+    "f3",
+    "f3_hat",
+    "xi",
+    "xi_hat",
+    "xi_lo",
+    "xi_hi",
+    "mu",
+    "mu_hat",
+    "observable",
+    "valid",
 )
 
 
@@ -54,11 +76,15 @@ class SimulateOptions:
     progress: bool
 
 
-def sensor_spec(scenario: Scenario, model: NoiseModel | None, level: float, seed: int | None) -> SensorSpec:
+def sensor_spec(
+    scenario: Scenario, model: NoiseModel | None, level: float, seed: int | None
+) -> SensorSpec:
     """The scenario's sensors with the noise model (and seed) chosen on the command line."""
     spec = scenario.sensors
     if model is not None:
-        spec = scenario.with_sensors(model=model, level=level if model is NoiseModel.PAPER else 0.0).sensors
+        spec = scenario.with_sensors(
+            model=model, level=level if model is NoiseModel.PAPER else 0.0
+        ).sensors
     if seed is not None:
         spec = scenario.with_sensors(**{**asdict(spec), "seed": seed}).sensors
     return spec
@@ -73,16 +99,29 @@ def declared_noise(scenario: Scenario, spec: SensorSpec) -> NoiseSpec:
 
 
 def estimate(
-    scenario: Scenario, truth: Truth, spec: SensorSpec, kind: EstimatorKind, rate_hz: float,
-    model: ModelKind = ModelKind.RIGID, sliding: SlidingOutput = SlidingOutput.WHEEL_SPEED,
+    scenario: Scenario,
+    truth: Truth,
+    spec: SensorSpec,
+    kind: EstimatorKind,
+    rate_hz: float,
+    model: ModelKind = ModelKind.RIGID,
+    sliding: SlidingOutput = SlidingOutput.WHEEL_SPEED,
     progress: Progress | None = None,
 ) -> tuple[Measurements, EstimatorRun]:
     """Measure the truth under ``spec`` and run one estimator over it."""
     meas = measure(truth, spec, rate_hz)
     est = build(kind, rate_hz, declared_noise(scenario, spec), paper_parameters(), model, sliding)
     fresh = meas.fresh_v if sliding is SlidingOutput.VEHICLE_SPEED else meas.fresh_wr
-    run = run_estimator(est, meas.t_s, meas.v_mps, meas.wr_radps, meas.tb_nm, fresh, scenario.observer_start,
-                        progress.advance if progress else None)
+    run = run_estimator(
+        est,
+        meas.t_s,
+        meas.v_mps,
+        meas.wr_radps,
+        meas.tb_nm,
+        fresh,
+        scenario.observer_start,
+        progress.advance if progress else None,
+    )
     return meas, run
 
 
@@ -90,54 +129,80 @@ def segments(scenario: Scenario) -> list[tuple[float, float, str]]:
     """Road segments as (start, end, label)."""
     starts = [s.start_s for s in scenario.road]
     ends = starts[1:] + [scenario.duration_s]
-    return [(a, b, s.label) for a, b, s in zip(starts, ends, scenario.road)]
+    return [(a, b, s.label) for a, b, s in zip(starts, ends, scenario.road, strict=True)]
 
 
 def metrics_of(scenario: Scenario, truth: Truth, run: EstimatorRun) -> met.RunMetrics:
     """Accuracy metrics of a run."""
     non_finite = int(np.count_nonzero(~np.isfinite(run.x_hat)))
-    return met.run_metrics(truth.t_s, truth.xi, run.xi, run.xi_lo, run.xi_hi, run.observable, run.valid,
-                           segments(scenario), non_finite)
+    return met.run_metrics(
+        truth.t_s,
+        truth.xi,
+        run.xi,
+        run.xi_lo,
+        run.xi_hi,
+        run.observable,
+        run.valid,
+        segments(scenario),
+        non_finite,
+    )
 
 
 def comparison(main: met.RunMetrics, base: met.RunMetrics) -> list[dict[str, object]]:
     """Per-plateau chattering and delay of the estimator as ratios to the baseline."""
     rows = []
-    for a, b in zip(main.plateaus, base.plateaus):
+    for a, b in zip(main.plateaus, base.plateaus, strict=True):
+
         def ratio(x: float | None, y: float | None) -> float | None:
             if x is None or y is None or y == 0.0:
                 return None
             return x / y
 
-        rows.append({
-            "label": a.label,
-            "chattering_ratio": ratio(a.chattering_per_s, b.chattering_per_s),
-            "delay_ratio": ratio(a.delay_s, b.delay_s),
-            "chattering_per_s": [a.chattering_per_s, b.chattering_per_s],
-            "delay_s": [a.delay_s, b.delay_s],
-        })
+        rows.append(
+            {
+                "label": a.label,
+                "chattering_ratio": ratio(a.chattering_per_s, b.chattering_per_s),
+                "delay_ratio": ratio(a.delay_s, b.delay_s),
+                "chattering_per_s": [a.chattering_per_s, b.chattering_per_s],
+                "delay_s": [a.delay_s, b.delay_s],
+            }
+        )
     return rows
 
 
 def write_trace(path: Path, truth: Truth, meas: Measurements, run: EstimatorRun) -> None:
     """Write trace.csv (one row per estimator step)."""
     cols = [
-        truth.t_s, *truth.x[:, :5].T, *run.x_hat.T, meas.v_mps, meas.wr_radps, meas.tb_nm, truth.f3,
-        run.f3_hat, truth.xi, run.xi, run.xi_lo, run.xi_hi, truth.mu, run.mu,
-        run.observable.astype(int), run.valid.astype(int),
+        truth.t_s,
+        *truth.x[:, :5].T,
+        *run.x_hat.T,
+        meas.v_mps,
+        meas.wr_radps,
+        meas.tb_nm,
+        truth.f3,
+        run.f3_hat,
+        truth.xi,
+        run.xi,
+        run.xi_lo,
+        run.xi_hi,
+        truth.mu,
+        run.mu,
+        run.observable.astype(int),
+        run.valid.astype(int),
     ]
     data = np.column_stack(cols)
     fmt = ["%.6f"] + ["%.9g"] * (len(TRACE_COLUMNS) - 3) + ["%d", "%d"]
     np.savetxt(path, data, delimiter=",", header=",".join(TRACE_COLUMNS), comments="", fmt=fmt)
 
 
-def _jsonable(obj: object) -> object:
+def jsonable(obj: object) -> object:
+    """obj with non-finite floats replaced by None (strict JSON has no NaN)."""
     if isinstance(obj, float) and not math.isfinite(obj):
         return None
     if isinstance(obj, dict):
-        return {k: _jsonable(v) for k, v in obj.items()}
+        return {k: jsonable(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
+        return [jsonable(v) for v in obj]
     return obj
 
 
@@ -148,33 +213,62 @@ def simulate(opts: SimulateOptions) -> dict[str, object]:
     paper_spec = sensor_spec(scenario, NoiseModel.PAPER, 0.05, spec.seed)
     n_steps = int(round(scenario.duration_s * opts.rate_hz))
     runs_after_plant = 3 if opts.figures else 2
-    progress = Progress(total=n_steps * (1 + runs_after_plant), enabled=opts.progress, desc=scenario.name)
+    progress = Progress(
+        total=n_steps * (1 + runs_after_plant), enabled=opts.progress, desc=scenario.name
+    )
     started = time.perf_counter()
     truth = run_plant(scenario, opts.rate_hz, progress=progress.fraction_callback(n_steps))
     progress.complete_part(n_steps)
-    meas, run = estimate(scenario, truth, spec, opts.estimator, opts.rate_hz, opts.model, opts.sliding, progress)
-    _, run_smo = estimate(scenario, truth, spec, EstimatorKind.SMO_LPF, opts.rate_hz, opts.model, opts.sliding,
-                          progress)
+    meas, run = estimate(
+        scenario, truth, spec, opts.estimator, opts.rate_hz, opts.model, opts.sliding, progress
+    )
+    _, run_smo = estimate(
+        scenario,
+        truth,
+        spec,
+        EstimatorKind.SMO_LPF,
+        opts.rate_hz,
+        opts.model,
+        opts.sliding,
+        progress,
+    )
     run_paper = run
-    if opts.figures:
-        if spec.model is not NoiseModel.PAPER:
-            _, run_paper = estimate(scenario, truth, paper_spec, opts.estimator, opts.rate_hz, opts.model,
-                                    opts.sliding, progress)
+    if opts.figures and spec.model is not NoiseModel.PAPER:
+        _, run_paper = estimate(
+            scenario,
+            truth,
+            paper_spec,
+            opts.estimator,
+            opts.rate_hz,
+            opts.model,
+            opts.sliding,
+            progress,
+        )
     progress.close()
     m_main = metrics_of(scenario, truth, run)
     m_smo = metrics_of(scenario, truth, run_smo)
     opts.out_dir.mkdir(parents=True, exist_ok=True)
     write_trace(opts.out_dir / "trace.csv", truth, meas, run)
-    label = f"{scenario.name}, {spec.model.value} noise, {opts.rate_hz:g} Hz, {opts.estimator.value}"
+    label = (
+        f"{scenario.name}, {spec.model.value} noise, {opts.rate_hz:g} Hz, {opts.estimator.value}"
+    )
     figures: list[str] = []
     if opts.figures:
         from .core.model import state_space
         from .report import write_figures
 
         e1 = state_space(paper_parameters()).e1
-        figures = [p.name for p in write_figures(opts.out_dir, truth, run, run_paper, run_smo, label, e1)]
-    est = build(opts.estimator, opts.rate_hz, declared_noise(scenario, spec), paper_parameters(), opts.model,
-                opts.sliding)
+        figures = [
+            p.name for p in write_figures(opts.out_dir, truth, run, run_paper, run_smo, label, e1)
+        ]
+    est = build(
+        opts.estimator,
+        opts.rate_hz,
+        declared_noise(scenario, spec),
+        paper_parameters(),
+        opts.model,
+        opts.sliding,
+    )
     result: dict[str, object] = {
         "scenario": scenario.name,
         "description": scenario.description,
@@ -194,5 +288,5 @@ def simulate(opts: SimulateOptions) -> dict[str, object]:
     }
     if opts.figures and run_paper is not run:
         result["paper_noise_metrics"] = metrics_of(scenario, truth, run_paper).as_dict()
-    (opts.out_dir / "metrics.json").write_text(json.dumps(_jsonable(result), indent=2))
+    (opts.out_dir / "metrics.json").write_text(json.dumps(jsonable(result), indent=2))
     return result

@@ -139,7 +139,9 @@ class PlantParams:
             if f.name != "drag_kg_per_m" and value <= 0.0:
                 raise ValueError(f"plant parameter {f.name} must be > 0, got {value!r}")
         if self.drag_kg_per_m < 0.0:
-            raise ValueError(f"plant parameter drag_kg_per_m must be >= 0, got {self.drag_kg_per_m!r}")
+            raise ValueError(
+                f"plant parameter drag_kg_per_m must be >= 0, got {self.drag_kg_per_m!r}"
+            )
         if self.mu_static < self.mu_coulomb:
             raise ValueError("plant parameter mu_static must be >= mu_coulomb")
 
@@ -278,7 +280,9 @@ class QuarterCarPlant:
         jw, jr, m = p.hub_inertia_kgm2, p.ring_inertia_kgm2, p.mass_kg
         sech2 = 1.0 - direction * direction
         jac = np.zeros((N_PLANT_STATES, N_PLANT_STATES))
-        jac[0, 0] = (-dfx_dv - 2.0 * p.drag_kg_per_m * v - p.rolling_s_per_m * m * p.gravity_mps2) / m
+        jac[0, 0] = (
+            -dfx_dv - 2.0 * p.drag_kg_per_m * v - p.rolling_s_per_m * m * p.gravity_mps2
+        ) / m
         jac[0, 2] = -dfx_dwr / m
         jac[0, 4] = -dfx_dz / m
         jac[1, 1] = (-ct - tb * sech2 / BRAKE_DIRECTION_SPEED_RADPS) / jw
@@ -323,7 +327,9 @@ class QuarterCarPlant:
         """
         return self._step(q, step_s, brake_cmd_nm, xi, 0)
 
-    def _step(self, q: np.ndarray, step_s: float, brake_cmd_nm: float, xi: float, depth: int) -> np.ndarray:
+    def _step(
+        self, q: np.ndarray, step_s: float, brake_cmd_nm: float, xi: float, depth: int
+    ) -> np.ndarray:
         result = self._try_step(q, step_s, brake_cmd_nm, xi)
         if result is not None:
             return result
@@ -333,7 +339,9 @@ class QuarterCarPlant:
         mid = self._step(q, half, brake_cmd_nm, xi, depth + 1)
         return self._step(mid, half, brake_cmd_nm, xi, depth + 1)
 
-    def _try_step(self, q: np.ndarray, step_s: float, brake_cmd_nm: float, xi: float) -> np.ndarray | None:
+    def _try_step(
+        self, q: np.ndarray, step_s: float, brake_cmd_nm: float, xi: float
+    ) -> np.ndarray | None:
         gh = SDIRK_GAMMA * step_s
         _, jac = self._rhs_jac(q, brake_cmd_nm, xi, need_jac=True)
         assert jac is not None
@@ -351,7 +359,10 @@ class QuarterCarPlant:
     def _solve_stage(
         self, base: np.ndarray, gh: float, iteration_inv: np.ndarray, brake_cmd_nm: float, xi: float
     ) -> np.ndarray | None:
-        """Solve Y = base + gh f(Y) by simplified Newton; the stage slope f(Y), or None if it fails."""
+        """Solve Y = base + gh f(Y) by simplified Newton.
+
+        Returns the stage slope f(Y), or None if it fails.
+        """
         y = base.copy()
         for _ in range(NEWTON_MAX_ITER):
             f = self.rhs(y, brake_cmd_nm, xi)

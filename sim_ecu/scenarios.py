@@ -78,10 +78,18 @@ class SensorSpec:
     brake_lsb_nm: float
 
     def __post_init__(self) -> None:
-        for name in ("speed_rate_hz", "wheel_rate_hz", "brake_rate_hz", "speed_lsb_mps", "wheel_lsb_radps",
-                     "brake_lsb_nm"):
+        for name in (
+            "speed_rate_hz",
+            "wheel_rate_hz",
+            "brake_rate_hz",
+            "speed_lsb_mps",
+            "wheel_lsb_radps",
+            "brake_lsb_nm",
+        ):
             if not (math.isfinite(getattr(self, name)) and getattr(self, name) > 0.0):
-                raise ValueError(f"sensor {name} must be finite and > 0, got {getattr(self, name)!r}")
+                raise ValueError(
+                    f"sensor {name} must be finite and > 0, got {getattr(self, name)!r}"
+                )
         if not (math.isfinite(self.level) and self.level >= 0.0):
             raise ValueError(f"sensor noise level must be finite and >= 0, got {self.level!r}")
 
@@ -140,7 +148,9 @@ class Scenario:
             raise ValueError(f"scenario {self.name}: the road must start at t = 0")
         starts = [seg.start_s for seg in self.road]
         if starts != sorted(starts) or len(set(starts)) != len(starts):
-            raise ValueError(f"scenario {self.name}: road segments must be in strictly increasing time order")
+            raise ValueError(
+                f"scenario {self.name}: road segments must be in strictly increasing time order"
+            )
         if any(not (seg.xi > 0.0 and math.isfinite(seg.xi)) for seg in self.road):
             raise ValueError(f"scenario {self.name}: every xi must be finite and > 0")
         times = [t for t, _ in self.brake_points]
@@ -179,7 +189,7 @@ class Scenario:
 
 
 def default_sensors(model: NoiseModel = NoiseModel.NONE, seed: int = 1) -> SensorSpec:
-    """Sensors at 1 kHz with the DBC's resolutions (see dbc/friction_plant.dbc)."""
+    """Sensors at 1 kHz with the resolutions of dbc/friction_estimator.dbc."""
     return SensorSpec(
         model=model,
         level=PAPER_NOISE_LEVEL if model is NoiseModel.PAPER else 0.0,
@@ -193,7 +203,9 @@ def default_sensors(model: NoiseModel = NoiseModel.NONE, seed: int = 1) -> Senso
     )
 
 
-def _pulse(start: float, ramp_s: float, hold_s: float, release_s: float, peak_nm: float) -> list[tuple[float, float]]:
+def _pulse(
+    start: float, ramp_s: float, hold_s: float, release_s: float, peak_nm: float
+) -> list[tuple[float, float]]:
     """A brake application: ramp up, hold, release."""
     return [
         (start, 0.0),
@@ -211,20 +223,28 @@ def _scenarios() -> dict[str, Scenario]:
         description="Rath et al. 2014: snow -> wet -> dry at low slip under a steady 150 N m brake",
         duration_s=9.0,
         initial_speed_mps=30.0,
-        road=(RoadSegment(0.0, snow, "snow"), RoadSegment(3.0, wet, "wet"), RoadSegment(6.0, dry, "dry")),
+        road=(
+            RoadSegment(0.0, snow, "snow"),
+            RoadSegment(3.0, wet, "wet"),
+            RoadSegment(6.0, dry, "dry"),
+        ),
         brake_points=((0.0, 0.0), (0.3, 150.0)),
         sensors=sensors,
         observer_start=(25.0, 100.0, 100.0, 0.0, 0.001),
     )
     hard_points: list[tuple[float, float]] = [(0.0, 0.0)]
     hard_road = []
-    for i, (xi, label, peak) in enumerate(((snow, "snow", 280.0), (wet, "wet", 430.0), (dry, "dry", 1000.0))):
+    for i, (xi, label, peak) in enumerate(
+        ((snow, "snow", 280.0), (wet, "wet", 430.0), (dry, "dry", 1000.0))
+    ):
         t0 = 2.5 * i
         hard_road.append(RoadSegment(t0, xi, label))
         hard_points += _pulse(t0 + 0.3, 0.5, 0.15, 0.1, peak)
     hard = Scenario(
         name="hard-braking",
-        description="Brake ramps past the lock torque on snow, wet and dry: slip into the sliding regime",
+        description=(
+            "Brake ramps past the lock torque on snow, wet and dry: slip into the sliding regime"
+        ),
         duration_s=7.5,
         initial_speed_mps=30.0,
         road=tuple(hard_road),
@@ -233,7 +253,9 @@ def _scenarios() -> dict[str, Scenario]:
     )
     jump = Scenario(
         name="mu-jump",
-        description="Dry -> snow step during a 250 N m brake: the tyre enters the sliding regime on snow",
+        description=(
+            "Dry -> snow step during a 250 N m brake: the tyre enters the sliding regime on snow"
+        ),
         duration_s=4.0,
         initial_speed_mps=30.0,
         road=(RoadSegment(0.0, dry, "dry"), RoadSegment(2.0, snow, "snow")),
@@ -251,7 +273,10 @@ def _scenarios() -> dict[str, Scenario]:
     )
     stribeck = Scenario(
         name="paper-vs6.57",
-        description="The paper scenario on a tyre whose Stribeck velocity is 6.57 m/s (observer assumes 12.5)",
+        description=(
+            "The paper scenario on a tyre whose Stribeck velocity is 6.57 m/s "
+            "(observer assumes 12.5)"
+        ),
         duration_s=paper.duration_s,
         initial_speed_mps=paper.initial_speed_mps,
         road=paper.road,
@@ -318,8 +343,16 @@ class Truth:
     def decimate(self, factor: int) -> Truth:
         """Every ``factor``-th sample."""
         sl = slice(None, None, factor)
-        return Truth(self.t_s[sl], self.x[sl], self.brake_cmd_nm[sl], self.xi[sl], self.f3[sl], self.mu[sl],
-                     self.friction_force_n[sl], self.scenario)
+        return Truth(
+            self.t_s[sl],
+            self.x[sl],
+            self.brake_cmd_nm[sl],
+            self.xi[sl],
+            self.f3[sl],
+            self.mu[sl],
+            self.friction_force_n[sl],
+            self.scenario,
+        )
 
 
 def run_plant(
@@ -361,7 +394,11 @@ def run_plant(
     t_end = scenario.duration_s if t_end_s is None else t_end_s
     n = int(round((t_end - t_start_s) / period))
     xi_of = xi_override if xi_override is not None else scenario.xi_at
-    q = initial_state(scenario.initial_speed_mps, params) if state0 is None else np.array(state0, dtype=float)
+    q = (
+        initial_state(scenario.initial_speed_mps, params)
+        if state0 is None
+        else np.array(state0, dtype=float)
+    )
     ts = t_start_s + period * np.arange(n + 1)
     xs = np.empty((n + 1, len(PlantState)))
     xs[0] = q

@@ -19,7 +19,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from .plant import PlantState
-from .scenarios import REALISTIC_SPEED_SIGMA_MPS, REALISTIC_WHEEL_SIGMA_RADPS, NoiseModel, SensorSpec, Truth
+from .scenarios import (
+    REALISTIC_SPEED_SIGMA_MPS,
+    REALISTIC_WHEEL_SIGMA_RADPS,
+    NoiseModel,
+    SensorSpec,
+    Truth,
+)
 
 
 @dataclass(frozen=True)
@@ -46,13 +52,17 @@ class Measurements:
 
 
 def _divisor(observer_rate_hz: float, signal_rate_hz: float, name: str) -> int:
-    """Observer steps per sample of a signal (signals faster than the observer are taken every step)."""
+    """Observer steps per sample of a signal.
+
+    Signals faster than the observer are taken every step.
+    """
     if signal_rate_hz >= observer_rate_hz:
         return 1
     ratio = observer_rate_hz / signal_rate_hz
     if abs(ratio - round(ratio)) > 1e-9:
         raise ValueError(
-            f"{name} rate {signal_rate_hz:g} Hz must divide the observer rate {observer_rate_hz:g} Hz"
+            f"{name} rate {signal_rate_hz:g} Hz must divide "
+            f"the observer rate {observer_rate_hz:g} Hz"
         )
     return int(round(ratio))
 
@@ -99,8 +109,12 @@ def measure(truth: Truth, spec: SensorSpec, observer_rate_hz: float) -> Measurem
     return Measurements(truth.t_s, v, w, tb, fv, fw, fb)
 
 
-def sensor_sigmas(spec: SensorSpec, typical_speed_mps: float, typical_wheel_radps: float) -> tuple[float, float]:
-    """Standard deviations of the speed and wheel signals under a noise model (for the estimator's design).
+def sensor_sigmas(
+    spec: SensorSpec, typical_speed_mps: float, typical_wheel_radps: float
+) -> tuple[float, float]:
+    """Standard deviations of the speed and wheel signals under a noise model.
+
+    For the estimator's design.
 
     Parameters
     ----------

@@ -9,7 +9,7 @@ import pytest
 from sim_ecu.scenarios import Truth, get_scenario, run_plant
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def truth_of(name: str, rate_hz: float) -> Truth:
     """Plant trajectory of a built-in scenario, sampled at rate_hz (cached)."""
     return run_plant(get_scenario(name), rate_hz)

@@ -10,13 +10,26 @@ from estimator_svc.simulate import TRACE_COLUMNS
 
 
 def _run(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "estimator_svc.cli", *args], capture_output=True, text=True,
-                          timeout=600)
+    return subprocess.run(
+        [sys.executable, "-m", "estimator_svc.cli", *args],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
 
 
 def test_simulate_writes_trace_metrics_and_figures(tmp_path: Path) -> None:
     out = tmp_path / "ice"
-    res = _run("simulate", "--scenario", "ice", "--sensor-noise", "realistic", "--out", str(out), "--no-progress")
+    res = _run(
+        "simulate",
+        "--scenario",
+        "ice",
+        "--sensor-noise",
+        "realistic",
+        "--out",
+        str(out),
+        "--no-progress",
+    )
     assert res.returncode == 0, res.stderr
     assert "ice" in res.stdout and "median" in res.stdout
     with (out / "trace.csv").open() as f:
@@ -37,5 +50,14 @@ def test_bad_arguments_fail_with_a_message(tmp_path: Path) -> None:
     assert res.returncode == 2 and "moon" in res.stderr
     res = _run("simulate", "--noise", "1.5", "--out", str(tmp_path))
     assert res.returncode == 2 and "--noise" in res.stderr
-    res = _run("simulate", "--model", "full", "--sliding", "wheel-speed", "--out", str(tmp_path), "--no-figures")
+    res = _run(
+        "simulate",
+        "--model",
+        "full",
+        "--sliding",
+        "wheel-speed",
+        "--out",
+        str(tmp_path),
+        "--no-figures",
+    )
     assert res.returncode == 2 and "zero" in res.stderr

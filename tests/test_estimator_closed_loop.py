@@ -11,9 +11,16 @@ from estimator_svc.core import estimator as est_mod
 from estimator_svc.core import observer as obs
 from estimator_svc.core.estimator import EstimatorKind
 from estimator_svc.core.params import paper_parameters
-from estimator_svc.offline import build, run_estimator
+from estimator_svc.offline import build
 from estimator_svc.simulate import declared_noise, estimate, metrics_of
-from sim_ecu.scenarios import NoiseModel, RoadSegment, Scenario, default_sensors, get_scenario, run_plant
+from sim_ecu.scenarios import (
+    NoiseModel,
+    RoadSegment,
+    Scenario,
+    default_sensors,
+    get_scenario,
+    run_plant,
+)
 from sim_ecu.sensors import measure
 from tests.conftest import truth_of
 
@@ -53,16 +60,28 @@ def test_batch_equals_scalar(paper_truth_1khz) -> None:
     meas = measure(paper_truth_1khz, spec, 1000.0)
     est = build(EstimatorKind.IMPLICIT_STA, 1000.0, declared_noise(sc, spec), paper_parameters())
     n_steps = 1500
-    first = obs.Measurement(float(meas.v_mps[0]), float(meas.wr_radps[0]), float(meas.tb_nm[0]), True)
+    first = obs.Measurement(
+        float(meas.v_mps[0]), float(meas.wr_radps[0]), float(meas.tb_nm[0]), True
+    )
     s_one = est_mod.initial_state(est, first)
     batch = 3
-    first_b = obs.Measurement(np.full(batch, first.v_mps), np.full(batch, first.wr_radps),
-                              np.full(batch, first.tb_nm), np.ones(batch, dtype=bool))
+    first_b = obs.Measurement(
+        np.full(batch, first.v_mps),
+        np.full(batch, first.wr_radps),
+        np.full(batch, first.tb_nm),
+        np.ones(batch, dtype=bool),
+    )
     s_b = est_mod.initial_state(est, first_b)
     for k in range(1, n_steps):
-        m = obs.Measurement(float(meas.v_mps[k]), float(meas.wr_radps[k]), float(meas.tb_nm[k]), True)
-        mb = obs.Measurement(np.full(batch, m.v_mps), np.full(batch, m.wr_radps), np.full(batch, m.tb_nm),
-                             np.ones(batch, dtype=bool))
+        m = obs.Measurement(
+            float(meas.v_mps[k]), float(meas.wr_radps[k]), float(meas.tb_nm[k]), True
+        )
+        mb = obs.Measurement(
+            np.full(batch, m.v_mps),
+            np.full(batch, m.wr_radps),
+            np.full(batch, m.tb_nm),
+            np.ones(batch, dtype=bool),
+        )
         s_one, o1 = est_mod.step(s_one, m, est)
         s_b, ob = est_mod.step(s_b, mb, est)
     # numpy's vectorised arithmetic and Python floats round alike to within a few ulps per
@@ -106,17 +125,29 @@ def random_scenarios(draw):  # type: ignore[no-untyped-def]
     n_seg = draw(st.integers(1, 3))
     xis = [draw(st.floats(0.8, 10.0)) for _ in range(n_seg)]
     starts = sorted({0.0} | {round(draw(st.floats(0.1, 1.4)), 3) for _ in range(n_seg - 1)})
-    road = tuple(RoadSegment(s, xi, f"xi={xi:.2f}") for s, xi in zip(starts, xis))
+    # Coinciding start times collapse in the set: fewer starts than xis, by design.
+    road = tuple(RoadSegment(s, xi, f"xi={xi:.2f}") for s, xi in zip(starts, xis, strict=False))
     times = sorted(round(draw(st.floats(0.0, 1.5)), 3) for _ in range(4))
     torques = [draw(st.floats(0.0, 1500.0)) for _ in range(4)]
     model = draw(st.sampled_from(list(NoiseModel)))
-    sensors = dataclasses.replace(default_sensors(model, draw(st.integers(0, 2**31 - 1))),
-                                  level=0.05 if model is NoiseModel.PAPER else 0.0)
-    return Scenario("random", "hypothesis", 1.5, draw(st.floats(8.0, 40.0)), road,
-                    tuple(zip(times, torques)), sensors), draw(st.sampled_from([1000.0, 500.0, 200.0, 100.0]))
+    sensors = dataclasses.replace(
+        default_sensors(model, draw(st.integers(0, 2**31 - 1))),
+        level=0.05 if model is NoiseModel.PAPER else 0.0,
+    )
+    return Scenario(
+        "random",
+        "hypothesis",
+        1.5,
+        draw(st.floats(8.0, 40.0)),
+        road,
+        tuple(zip(times, torques, strict=True)),
+        sensors,
+    ), draw(st.sampled_from([1000.0, 500.0, 200.0, 100.0]))
 
 
-@settings(max_examples=25, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
+@settings(
+    max_examples=25, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow]
+)
 @given(random_scenarios())
 def test_no_nan_or_inf_on_random_scenarios(case) -> None:
     sc, rate = case
@@ -127,4 +158,6 @@ def test_no_nan_or_inf_on_random_scenarios(case) -> None:
     assert np.all(np.isfinite(run.xi_hi[1:])) and np.all(np.isfinite(run.mu[1:]))
     # Whatever is published as valid has a positive estimate inside its own band.
     v = run.valid
-    assert np.all(run.xi[v] > 0.0) and np.all((run.xi_lo[v] <= run.xi[v]) & (run.xi[v] <= run.xi_hi[v]))
+    assert np.all(run.xi[v] > 0.0) and np.all(
+        (run.xi_lo[v] <= run.xi[v]) & (run.xi[v] <= run.xi_hi[v])
+    )

@@ -38,7 +38,9 @@ def test_errors_and_coverage() -> None:
     m = run_metrics(t, truth, est, est - 0.03, est + 0.03, obs, obs, [(0.0, 1.0, "wet")])
     p = m.plateaus[0]
     assert p.median_err == pytest.approx(0.01)
-    assert p.observable_fraction == pytest.approx(0.499, abs=1e-9)  # t > 0.5 on a 1 ms grid: 499 of 1000
+    assert p.observable_fraction == pytest.approx(
+        0.499, abs=1e-9
+    )  # t > 0.5 on a 1 ms grid: 499 of 1000
     assert p.coverage == 1.0 and m.coverage == 1.0
     m2 = run_metrics(t, truth, est, est - 0.01, est + 0.01, obs, obs, [(0.0, 1.0, "wet")])
     assert m2.coverage == 0.0  # the band (+/- 0.01) misses the 0.02 error everywhere

@@ -51,6 +51,7 @@ two of margin. The paper's fixed K1 = 1, K2 = 25 cover delta up to 3.5 only.
 from __future__ import annotations
 
 import enum
+import functools
 import math
 from dataclasses import dataclass
 
@@ -102,7 +103,12 @@ class NoiseSpec:
     bristle_sigma_m_per_s: float
 
     def __post_init__(self) -> None:
-        for name in ("speed_sigma_mps", "wheel_sigma_radps", "torque_sigma_nm", "bristle_sigma_m_per_s"):
+        for name in (
+            "speed_sigma_mps",
+            "wheel_sigma_radps",
+            "torque_sigma_nm",
+            "bristle_sigma_m_per_s",
+        ):
             value = getattr(self, name)
             if not math.isfinite(value) or value <= 0.0:
                 raise ValueError(f"noise {name} must be finite and > 0, got {value!r}")
@@ -300,7 +306,7 @@ class ObserverDesign:
         """Injection columns g(w) = Gamma1(w) Ep / E1 on the grid, shape (n_grid, n)."""
         return self.step_table[:, :, -1]
 
-    @property
+    @functools.cached_property
     def sliding_index(self) -> int:
         """Position of the state the sliding output measures."""
         i = self.ss.index
@@ -331,7 +337,8 @@ class ObserverDesign:
                 f"min sigma_min(A22 - H22 - jwI) = {c.min_singular_distance:.4g}: "
                 f"{'holds' if c.holds else 'FAILS'}",
                 f"largest zero of the sampled sliding channel: {self.max_sampled_zero:.6f}",
-                f"STA gains at zero slip: K1 = {g_low.k1:.4g}, K2 = {g_low.k2:.4g}, K3 = {g_low.k3:.4g} "
+                f"STA gains at zero slip: K1 = {g_low.k1:.4g}, K2 = {g_low.k2:.4g}, "
+                f"K3 = {g_low.k3:.4g} "
                 f"(margin {sta_robustness_margin(g_low, self.schedule.delta(0.0), zeta1):.3f}); "
                 f"at {cap:g} m/s and above: K1 = {g_high.k1:.4g}, K2 = {g_high.k2:.4g} "
                 f"(margin {sta_robustness_margin(g_high, self.schedule.delta(cap), zeta1):.3f})",
@@ -374,8 +381,13 @@ def _hold_matrices(a: np.ndarray, step_s: float) -> tuple[np.ndarray, np.ndarray
     return em[:n, :n], em[:n, n : 2 * n], em[:n, 2 * n :]
 
 
-def _reduced(ss: StateSpace, t: np.ndarray, omega: float, other: Output) -> tuple[np.ndarray, np.ndarray, float]:
-    """A22, C22 of the transformed system at wheel speed omega, and alpha of o = alpha s + C22 x2."""
+def _reduced(
+    ss: StateSpace, t: np.ndarray, omega: float, other: Output
+) -> tuple[np.ndarray, np.ndarray, float]:
+    """A22, C22 of the transformed system at wheel speed omega.
+
+    Also alpha, of o = alpha s + C22 x2.
+    """
     t_inv = np.linalg.inv(t)
     a_bar = t @ linear_part(ss, omega) @ t_inv
     c_bar = ss.c[other] @ t_inv
@@ -392,7 +404,10 @@ def _lipschitz_l2(ss: StateSpace, t: np.ndarray, max_speed_mps: float) -> float:
 
 
 def _min_singular_distance(a_cl: np.ndarray) -> float:
-    """min over w >= 0 of sigma_min(A - j w I), on a log grid that includes the modal frequencies."""
+    """min over w >= 0 of sigma_min(A - j w I).
+
+    Evaluated on a log grid that includes the modal frequencies.
+    """
     eig = np.linalg.eigvals(a_cl)
     grid = np.concatenate([[0.0], np.logspace(-3, 5, 801), np.abs(eig.imag)])
     eye = np.eye(a_cl.shape[0])
@@ -569,11 +584,13 @@ def build_design(
     injection_dir = ss.e / ss.e1
     inj = gam @ injection_dir
     max_zero = max(
-        float(np.max(np.abs(sampled_zero_dynamics(phi[i], inj[i], row)))) for i in (0, n_grid // 4, n_grid - 1)
+        float(np.max(np.abs(sampled_zero_dynamics(phi[i], inj[i], row))))
+        for i in (0, n_grid // 4, n_grid - 1)
     )
     if not max_zero < 1.0:
         raise DesignError(
-            f"the {kind.value} model sampled at {period_s * 1e3:.4g} ms has a zero at |z| = {max_zero:.3g} "
+            f"the {kind.value} model sampled at {period_s * 1e3:.4g} ms has a zero at "
+            f"|z| = {max_zero:.3g} "
             f"in its {sliding.value} channel: holding that output to its samples diverges; "
             "use the rigid-wheel model or slide on the vehicle speed"
         )

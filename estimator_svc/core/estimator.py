@@ -98,7 +98,10 @@ class EstimatorConfig:
         if not (self.period_s > 0.0 and math.isfinite(self.period_s)):
             raise ValueError(f"estimator period_s must be finite and > 0, got {self.period_s!r}")
         if not (self.max_internal_step_s > 0.0 and math.isfinite(self.max_internal_step_s)):
-            raise ValueError(f"estimator max_internal_step_s must be finite and > 0, got {self.max_internal_step_s!r}")
+            raise ValueError(
+                "estimator max_internal_step_s must be finite and > 0, "
+                f"got {self.max_internal_step_s!r}"
+            )
 
     @property
     def substeps(self) -> int:
@@ -161,10 +164,10 @@ class EstimatorState(NamedTuple):
     obs: obs.ObserverState
     rec: rec.RecoveryState
     lpf: np.ndarray | None
-    innov_mean: _num.Num
-    sliding_mean: _num.Num
-    acquisitions: _num.Num
-    warmup_s: _num.Num
+    innov_mean: _num.FloatOrArray
+    sliding_mean: _num.FloatOrArray
+    acquisitions: _num.FloatOrArray
+    warmup_s: _num.FloatOrArray
     anchor: EstimatorState | None = None
     pending: tuple[obs.Measurement, ...] = ()
 
@@ -174,8 +177,8 @@ class EstimatorOutput(NamedTuple):
 
     estimate: rec.Estimate
     x: np.ndarray
-    nu: _num.Num
-    e_sliding: _num.Num
+    nu: _num.FloatOrArray
+    e_sliding: _num.FloatOrArray
     in_sliding_set: bool | np.ndarray
     settled: bool | np.ndarray
 
@@ -183,8 +186,15 @@ class EstimatorOutput(NamedTuple):
 def build_estimator(config: EstimatorConfig, params: QuarterVehicleParams) -> Estimator:
     """Design the observer and prepare the recovery for one configuration."""
     h = config.period_s / config.substeps
-    design = build_design(params, h, config.sliding, config.model, config.noise, config.schedule,
-                          measurement_rate_hz=1.0 / config.period_s)
+    design = build_design(
+        params,
+        h,
+        config.sliding,
+        config.model,
+        config.noise,
+        config.schedule,
+        measurement_rate_hz=1.0 / config.period_s,
+    )
     recovery = config.recovery
     if config.kind is EstimatorKind.SMO_LPF:
         recovery = rec.RecoveryConfig(**{**recovery.__dict__, "kind": rec.Recovery.POINTWISE})
@@ -200,22 +210,38 @@ def build_estimator(config: EstimatorConfig, params: QuarterVehicleParams) -> Es
     z_noise = dz_ds * sigma_s
     smoothing = (h / 2.0) * (z_noise / (SMOOTH_Z_RELATIVE * SMOOTH_Z_REFERENCE_M)) ** 2
     smoothing = min(max(smoothing, recovery.smoothing_s), MAX_SMOOTHING_S)
-    n_block = max(1, int(round(recovery.block_s / h))) if recovery.kind is rec.Recovery.INTEGRAL_KF else 1
+    n_block = (
+        max(1, int(round(recovery.block_s / h))) if recovery.kind is rec.Recovery.INTEGRAL_KF else 1
+    )
     # Variance of one block mean of I = int f3_hat dt: the sliding output's noise over E1,
     # averaged over the independent samples in a block (sub-steps share one sample).
     r_design = (sigma_s / design.e1) ** 2 / max(1.0, n_block / config.substeps)
-    slow_sd = math.sqrt(design.other_error_var) * (1.0 if config.sliding is SlidingOutput.WHEEL_SPEED else r)
+    slow_sd = math.sqrt(design.other_error_var) * (
+        1.0 if config.sliding is SlidingOutput.WHEEL_SPEED else r
+    )
     g0, g1 = design.self_gain
     walk = abs(g0 + g1 * NOMINAL_WHEEL_SPEED_RADPS) * sigma_s * math.sqrt(h) / design.e1
     use_correction = walk / CORRECTION_F3_REFERENCE_MPS > CORRECTION_THRESHOLD
     ctx = rec.RecoveryContext(
-        params=params, period_s=h, e1=design.e1, smoothing_s=smoothing, dvr_ds=dvr_ds, dz_ds=dz_ds,
-        sliding_sigma_mps=sigma_s, vr_slow_sigma_mps=slow_sd, vr_slow_time_s=design.other_error_time_s,
+        params=params,
+        period_s=h,
+        e1=design.e1,
+        smoothing_s=smoothing,
+        dvr_ds=dvr_ds,
+        dz_ds=dz_ds,
+        sliding_sigma_mps=sigma_s,
+        vr_slow_sigma_mps=slow_sd,
+        vr_slow_time_s=design.other_error_time_s,
         self_gain=design.self_gain if use_correction else (0.0, 0.0),
-        correction_smoothing_s=min(smoothing, MAX_CORRECTION_SMOOTHING_S), r_design=r_design,
+        correction_smoothing_s=min(smoothing, MAX_CORRECTION_SMOOTHING_S),
+        r_design=r_design,
         block_steps=n_block,
     )
-    sigma_o = config.noise.speed_sigma_mps if design.sliding is SlidingOutput.WHEEL_SPEED else config.noise.wheel_sigma_radps
+    sigma_o = (
+        config.noise.speed_sigma_mps
+        if design.sliding is SlidingOutput.WHEEL_SPEED
+        else config.noise.wheel_sigma_radps
+    )
     sos = None
     if config.kind is EstimatorKind.SMO_LPF:
         import scipy.signal  # design-time only
@@ -231,22 +257,30 @@ def build_estimator(config: EstimatorConfig, params: QuarterVehicleParams) -> Es
     return Estimator(config, params, design, ctx, recovery, sigma_o, settle, se, c, sos)
 
 
-def initial_state(est: Estimator, first: obs.Measurement, x0: np.ndarray | None = None) -> EstimatorState:
+def initial_state(
+    est: Estimator, first: obs.Measurement, x0: np.ndarray | None = None
+) -> EstimatorState:
     """Estimator state at start-up; the observer starts from the measurement unless x0 is given."""
     batch = None if np.ndim(first.v_mps) == 0 else int(np.shape(first.v_mps)[0])
     if x0 is None:
         x0 = obs.state_from_measurement(est.design, first, batch)
     ost = obs.initial_state(est.design, x0, first)
-    rst = rec.initial_recovery_state(est.recovery, obs.sliding_measurement(est.design, first), est.ctx)
+    rst = rec.initial_recovery_state(
+        est.recovery, obs.sliding_measurement(est.design, first), est.ctx
+    )
     zero = 0.0 if batch is None else np.zeros(batch)
     lpf = None
     if est.lpf_sos is not None:
         shape = (est.lpf_sos.shape[0], 2) if batch is None else (est.lpf_sos.shape[0], 2, batch)
         lpf = np.zeros(shape)
-    return EstimatorState(ost, rst, lpf, zero, zero + 1.0, zero, zero + WARMUP_TIME_CONSTANTS * est.ctx.smoothing_s)
+    return EstimatorState(
+        ost, rst, lpf, zero, zero + 1.0, zero, zero + WARMUP_TIME_CONSTANTS * est.ctx.smoothing_s
+    )
 
 
-def _sosfilt_step(sos: np.ndarray, zi: np.ndarray, x: _num.Num) -> tuple[_num.Num, np.ndarray]:
+def _sosfilt_step(
+    sos: np.ndarray, zi: np.ndarray, x: _num.FloatOrArray
+) -> tuple[_num.FloatOrArray, np.ndarray]:
     """One sample through second-order sections (transposed direct form II)."""
     zi = zi.copy()
     for k in range(sos.shape[0]):
@@ -275,7 +309,9 @@ def _uniform(flag: bool | np.ndarray) -> bool | None:
     return None
 
 
-def step(state: EstimatorState, meas: obs.Measurement, est: Estimator) -> tuple[EstimatorState, EstimatorOutput]:
+def step(
+    state: EstimatorState, meas: obs.Measurement, est: Estimator
+) -> tuple[EstimatorState, EstimatorOutput]:
     """Advance the estimator by one period.
 
     The sliding output may arrive more slowly than the period. Between its
@@ -291,35 +327,45 @@ def step(state: EstimatorState, meas: obs.Measurement, est: Estimator) -> tuple[
     if fresh is None:
         return _period(state, meas, est)
     if not fresh:
+        # The anchor is the state at the last fresh sample: the current one, if this is
+        # the first stale period since.
+        anchor = state if state.anchor is None else state.anchor
         new, out = _period(state, meas, est)
-        if state.anchor is not None and len(state.pending) < MAX_PENDING_STEPS:
-            return new._replace(anchor=state.anchor, pending=(*state.pending, meas)), out
+        if len(state.pending) < MAX_PENDING_STEPS:
+            return new._replace(anchor=anchor, pending=(*state.pending, meas)), out
         return new._replace(anchor=None, pending=()), out
-    if state.anchor is None or not state.pending:
-        new, out = _period(state, meas, est)
-        return new._replace(anchor=new, pending=()), out
+    if state.anchor is None:
+        return _period(state, meas, est)
     base = state.anchor
     ms = (*state.pending, meas)
     s0 = obs.sliding_measurement(est.design, base.obs.last)
     s1 = obs.sliding_measurement(est.design, meas)
     n = len(ms)
-    out: EstimatorOutput | None = None
+    last_out: EstimatorOutput | None = None
     for j, m in enumerate(ms, start=1):
         s = s0 + (j / n) * (s1 - s0)
-        base, out = _period(base, _with_sliding(est.design, m, s), est)
-    assert out is not None
-    return base._replace(anchor=base, pending=()), out
+        base, last_out = _period(base, _with_sliding(est.design, m, s), est)
+    assert last_out is not None
+    return base._replace(anchor=None, pending=()), last_out
 
 
-def _with_sliding(design: ObserverDesign, m: obs.Measurement, s: _num.Num) -> obs.Measurement:
+def _with_sliding(
+    design: ObserverDesign, m: obs.Measurement, s: _num.FloatOrArray
+) -> obs.Measurement:
     """A copy of a measurement with the sliding output set to s [m/s] and marked fresh."""
     if design.sliding is SlidingOutput.VEHICLE_SPEED:
-        return m._replace(v_mps=s, fresh_sliding=True if isinstance(s, float) else np.ones(np.shape(s), bool))
+        return m._replace(
+            v_mps=s, fresh_sliding=True if isinstance(s, float) else np.ones(np.shape(s), bool)
+        )
     wheel = s / design.sliding_scale
-    return m._replace(wr_radps=wheel, fresh_sliding=True if isinstance(s, float) else np.ones(np.shape(s), bool))
+    return m._replace(
+        wr_radps=wheel, fresh_sliding=True if isinstance(s, float) else np.ones(np.shape(s), bool)
+    )
 
 
-def _period(state: EstimatorState, meas: obs.Measurement, est: Estimator) -> tuple[EstimatorState, EstimatorOutput]:
+def _period(
+    state: EstimatorState, meas: obs.Measurement, est: Estimator
+) -> tuple[EstimatorState, EstimatorOutput]:
     """One period: its sub-steps on measurements interpolated from the previous period's."""
     n = est.config.substeps
     if n == 1:
@@ -339,7 +385,9 @@ def _period(state: EstimatorState, meas: obs.Measurement, est: Estimator) -> tup
     return state, out
 
 
-def _substep(state: EstimatorState, meas: obs.Measurement, est: Estimator) -> tuple[EstimatorState, EstimatorOutput]:
+def _substep(
+    state: EstimatorState, meas: obs.Measurement, est: Estimator
+) -> tuple[EstimatorState, EstimatorOutput]:
     """One internal step of the observer, the monitors and the recovery."""
     design = est.design
     ost, res = obs.step(state.obs, meas, design, FRONT_END[est.config.kind])
@@ -349,12 +397,16 @@ def _substep(state: EstimatorState, meas: obs.Measurement, est: Estimator) -> tu
 
     # Innovation of the f3-free measured combination, and its running mean.
     o_hat = x @ design.innovation_row
-    s_hat_now = design.sliding_row[design.sliding_index] * (x[design.sliding_index] if one else x[:, design.sliding_index])
-    innov = obs.other_bar(design, meas, float(s_hat_now) if one else s_hat_now) - (float(o_hat) if one else o_hat)
+    s_hat_now = design.sliding_row[design.sliding_index] * (
+        x[design.sliding_index] if one else x[:, design.sliding_index]
+    )
+    innov = obs.other_bar(design, meas, float(s_hat_now) if one else s_hat_now) - (
+        float(o_hat) if one else o_hat
+    )
     h = design.period_s
     c = est.monitor_gain
     innov_mean = state.innov_mean + c * (innov - state.innov_mean)
-    sliding_mean = state.sliding_mean + c * (abs(res.e_sliding) - state.sliding_mean)
+    sliding_mean = state.sliding_mean + c * (_num.absolute(res.e_sliding) - state.sliding_mean)
     se = est.innovation_se
     acquire = abs(innov_mean) > ACQUIRE_SIGMAS * se
     if one:
@@ -367,8 +419,14 @@ def _substep(state: EstimatorState, meas: obs.Measurement, est: Estimator) -> tu
         innov_mean = np.where(acquire, 0.0, innov_mean)
         ost = ost._replace(x=x)
     acquisitions = state.acquisitions + _num.where(acquire, 1.0, 0.0)
-    warmup = _num.where(acquire, WARMUP_TIME_CONSTANTS * est.ctx.smoothing_s, _num.maximum(state.warmup_s - h, 0.0))
-    settled = (abs(innov_mean) < SETTLED_SIGMAS * se) & (sliding_mean < est.sliding_settle_mps) & (warmup <= 0.0)
+    warmup = _num.where(
+        acquire, WARMUP_TIME_CONSTANTS * est.ctx.smoothing_s, _num.maximum(state.warmup_s - h, 0.0)
+    )
+    settled = (
+        (abs(innov_mean) < SETTLED_SIGMAS * se)
+        & (sliding_mean < est.sliding_settle_mps)
+        & (warmup <= 0.0)
+    )
 
     nu = res.nu
     lpf = state.lpf
@@ -381,14 +439,25 @@ def _substep(state: EstimatorState, meas: obs.Measurement, est: Estimator) -> tu
     if one:
         v, w, zz = float(v), float(w), float(zz)
     s_meas = obs.sliding_measurement(design, meas)
-    s_hat = design.sliding_row[design.sliding_index] * (x[design.sliding_index] if one else x[:, design.sliding_index])
+    s_hat = design.sliding_row[design.sliding_index] * (
+        x[design.sliding_index] if one else x[:, design.sliding_index]
+    )
     if one:
         s_hat = float(s_hat)
     rst, estimate = rec.step(
-        state.rec, nu, v - r * w, zz, s_meas, s_hat, abs(meas.wr_radps), meas.fresh_sliding, settled,
-        est.recovery, est.ctx,
+        state.rec,
+        nu,
+        v - r * w,
+        zz,
+        s_meas,
+        s_hat,
+        _num.absolute(meas.wr_radps),
+        meas.fresh_sliding,
+        settled,
+        est.recovery,
+        est.ctx,
     )
-    new = EstimatorState(ost, rst, lpf, innov_mean, sliding_mean, acquisitions, warmup, state.anchor, state.pending)
+    new = EstimatorState(ost, rst, lpf, innov_mean, sliding_mean, acquisitions, warmup)
     return new, EstimatorOutput(estimate, x, res.nu, res.e_sliding, res.in_sliding_set, settled)
 
 

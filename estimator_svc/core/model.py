@@ -31,6 +31,7 @@ from __future__ import annotations
 import enum
 from dataclasses import dataclass
 from enum import IntEnum
+from typing import overload
 
 import numpy as np
 
@@ -58,6 +59,10 @@ class Output(IntEnum):
     WR = 1
 
 
+@overload
+def stribeck(vr_mps: float, p: QuarterVehicleParams) -> float: ...
+@overload
+def stribeck(vr_mps: np.ndarray, p: QuarterVehicleParams) -> np.ndarray: ...
 def stribeck(vr_mps: _num.Num, p: QuarterVehicleParams) -> _num.Num:
     """Stribeck curve h(vr) [-] of the LuGre model (4).
 
@@ -74,7 +79,9 @@ def stribeck(vr_mps: _num.Num, p: QuarterVehicleParams) -> _num.Num:
     )
 
 
-def physical_rhs(x: np.ndarray, brake_torque_nm: float, xi: float, p: QuarterVehicleParams) -> np.ndarray:
+def physical_rhs(
+    x: np.ndarray, brake_torque_nm: float, xi: float, p: QuarterVehicleParams
+) -> np.ndarray:
     """Time derivative of the state from the physical equations (2)-(4).
 
     Parameters
@@ -92,12 +99,22 @@ def physical_rhs(x: np.ndarray, brake_torque_nm: float, xi: float, p: QuarterVeh
     r = p.wheel_radius_m
     vr = v - r * wr
     h = stribeck(vr, p)
-    dz = vr - p.lugre_stiffness_per_m * xi * abs(vr) * z / h - p.load_distribution_per_m * r * abs(wr) * z
+    dz = (
+        vr
+        - p.lugre_stiffness_per_m * xi * abs(vr) * z / h
+        - p.load_distribution_per_m * r * abs(wr) * z
+    )
     fx = p.normal_load_n * (
         p.lugre_stiffness_per_m * z + p.lugre_damping_s_per_m * dz + p.lugre_viscous_s_per_m * vr
     )
-    twist_torque = p.torsional_stiffness_nm_per_rad * th + p.torsional_damping_nms_per_rad * (wr - ww)
-    dv = (-fx - p.air_drag_kg_per_m * v * v - p.rolling_resistance_s_per_m * p.mass_kg * p.gravity_mps2 * v) / p.mass_kg
+    twist_torque = p.torsional_stiffness_nm_per_rad * th + p.torsional_damping_nms_per_rad * (
+        wr - ww
+    )
+    dv = (
+        -fx
+        - p.air_drag_kg_per_m * v * v
+        - p.rolling_resistance_s_per_m * p.mass_kg * p.gravity_mps2 * v
+    ) / p.mass_kg
     dww = (twist_torque - brake_torque_nm) / p.hub_inertia_kgm2
     dwr = (r * fx - twist_torque) / p.ring_inertia_kgm2
     return np.array([dv, dww, dwr, wr - ww, dz])
@@ -186,7 +203,9 @@ class StateSpace:
         """Bp(x, Tb) of (5) for one state vector."""
         i = self.index
         v, w, z = float(x[i.v]), float(x[i.wheel]), float(x[i.z])
-        return self.brake_dir * brake_torque_nm + self.drag_dir * (v * v) + self.f2_dir * (abs(w) * z)
+        return (
+            self.brake_dir * brake_torque_nm + self.drag_dir * (v * v) + self.f2_dir * (abs(w) * z)
+        )
 
     def rhs(self, x: np.ndarray, brake_torque_nm: float, xi: float) -> np.ndarray:
         """Time derivative of the state from the state-space form (5)."""
@@ -258,9 +277,10 @@ def rigid_twist_rad(
     equation gives Kt th = Tb + Jw a = (Jr Tb + Jw r Fx) / J.
     """
     j = p.wheel_inertia_kgm2
-    return (p.ring_inertia_kgm2 * brake_torque_nm + p.hub_inertia_kgm2 * p.wheel_radius_m * friction_force_n) / (
-        j * p.torsional_stiffness_nm_per_rad
-    )
+    return (
+        p.ring_inertia_kgm2 * brake_torque_nm
+        + p.hub_inertia_kgm2 * p.wheel_radius_m * friction_force_n
+    ) / (j * p.torsional_stiffness_nm_per_rad)
 
 
 def separating_transform(e: np.ndarray, sliding_row: np.ndarray) -> np.ndarray:

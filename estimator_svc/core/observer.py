@@ -120,7 +120,7 @@ class StepResult(NamedTuple):
     in_sliding_set: bool | np.ndarray
 
 
-def _step_matrix(design: ObserverDesign, omega: _num.Num) -> np.ndarray:
+def _step_matrix(design: ObserverDesign, omega: _num.FloatOrArray) -> np.ndarray:
     """The packed step matrix [Phi | Gamma1 B | Gamma2 B | g] at wheel speed omega.
 
     Linear interpolation on the grid; shape (n, n + 7), or (N, n, n + 7) for a batch.
@@ -134,14 +134,16 @@ def _step_matrix(design: ObserverDesign, omega: _num.Num) -> np.ndarray:
     return design.step_table[idx] + (pos - idx)[:, None, None] * design.step_table_diff[idx]
 
 
-def sliding_measurement(design: ObserverDesign, m: Measurement) -> _num.Num:
+def sliding_measurement(design: ObserverDesign, m: Measurement) -> _num.FloatOrArray:
     """The measured sliding output s in m/s (v, or the scaled wheel speed)."""
     if design.sliding is SlidingOutput.VEHICLE_SPEED:
         return m.v_mps
     return design.sliding_scale * m.wr_radps
 
 
-def other_bar(design: ObserverDesign, m: Measurement, s_hat: _num.Num | None = None) -> _num.Num:
+def other_bar(
+    design: ObserverDesign, m: Measurement, s_hat: _num.FloatOrArray | None = None
+) -> _num.FloatOrArray:
     """The f3-free measured combination o_bar = o - alpha s.
 
     Where the sliding output has no fresh sample and ``s_hat`` (the observer's own
@@ -155,7 +157,7 @@ def other_bar(design: ObserverDesign, m: Measurement, s_hat: _num.Num | None = N
     return o - design.other_coeff * s
 
 
-def _component(x: np.ndarray, i: int) -> _num.Num:
+def _component(x: np.ndarray, i: int) -> _num.FloatOrArray:
     """One state component: a float for x of shape (n,), an array (N,) for (N, n)."""
     if x.ndim == 1:
         return float(x[i])
@@ -176,13 +178,21 @@ def initial_state(design: ObserverDesign, x0: np.ndarray, first: Measurement) ->
     """
     x = np.array(x0, dtype=float)
     if x.shape[-1] != design.ss.n:
-        raise ValueError(f"initial state has {x.shape[-1]} components, the {design.ss.kind.value} model {design.ss.n}")
+        raise ValueError(
+            f"initial state has {x.shape[-1]} components, "
+            f"the {design.ss.kind.value} model {design.ss.n}"
+        )
     zero = 0.0 if x.ndim == 1 else np.zeros(x.shape[0])
     return ObserverState(x=x, w=zero, slip_sched=zero, last=first)
 
 
-def state_from_measurement(design: ObserverDesign, m: Measurement, batch: int | None = None) -> np.ndarray:
-    """A start-up estimate from one measurement: speeds measured, no twist, no bristle deflection."""
+def state_from_measurement(
+    design: ObserverDesign, m: Measurement, batch: int | None = None
+) -> np.ndarray:
+    """A start-up estimate from one measurement.
+
+    Speeds measured, no twist, no bristle deflection.
+    """
     shape = (design.ss.n,) if batch is None else (batch, design.ss.n)
     x = np.zeros(shape)
     i = design.ss.index
@@ -213,7 +223,7 @@ def step(
     h = design.period_s
     last = state.last
     x = state.x
-    omega = 0.5 * (abs(last.wr_radps) + abs(meas.wr_radps))
+    omega = 0.5 * (_num.absolute(last.wr_radps) + _num.absolute(meas.wr_radps))
     m = _step_matrix(design, omega)
     n = ss.n
 
@@ -239,7 +249,9 @@ def step(
     s_meas = sliding_measurement(design, meas)
 
     sched = design.schedule
-    delta = sched.delta0_mps3 + sched.delta_slope_mps3_per_mps * _num.minimum(state.slip_sched, sched.vr_cap_mps)
+    delta = sched.delta0_mps3 + sched.delta_slope_mps3_per_mps * _num.minimum(
+        state.slip_sched, sched.vr_cap_mps
+    )
     k1 = STA_C1 * _num.sqrt(delta)
     k2 = STA_C2 * delta
     k3 = 2.0 * sched.zeta1_per_s
@@ -249,7 +261,7 @@ def step(
     if front_end is FrontEnd.IMPLICIT_STA:
         e_free = c * _component(x_free, pivot) - s_meas
         _, nu_new, w_new, s = implicit_sta_step(e_free, state.w, gamma, h, k1, k2, k3)
-        in_set = abs(s) < 1.0
+        in_set = _num.absolute(s) < 1.0
         nu_hold = state.w
     else:
         e_prev = c * _component(x, pivot) - sliding_measurement(design, last)
@@ -267,7 +279,9 @@ def step(
     x_new = x_free + (g * nu if x.ndim == 1 else g * np.asarray(nu)[:, None])
     e_sliding = c * _component(x_new, pivot) - s_meas
 
-    vr_abs = abs(_component(x_new, idx.v) - ss.params.wheel_radius_m * _component(x_new, idx.wheel))
+    vr_abs = _num.absolute(
+        _component(x_new, idx.v) - ss.params.wheel_radius_m * _component(x_new, idx.wheel)
+    )
     decay = math.exp(-h / sched.release_time_s)
     released = state.slip_sched * decay
     slip_sched = _num.where(vr_abs > released, vr_abs, released)

@@ -80,8 +80,11 @@ class SurfaceClass(enum.IntEnum):
 
 # Class boundaries are the geometric means of neighbouring reference xi values
 # (dry 1, wet 2.5, snow 4, ice 8).
-SURFACE_BOUNDS = ((math.sqrt(1.0 * 2.5), SurfaceClass.DRY), (math.sqrt(2.5 * 4.0), SurfaceClass.WET),
-                  (math.sqrt(4.0 * 8.0), SurfaceClass.SNOW))
+SURFACE_BOUNDS = (
+    (math.sqrt(1.0 * 2.5), SurfaceClass.DRY),
+    (math.sqrt(2.5 * 4.0), SurfaceClass.WET),
+    (math.sqrt(4.0 * 8.0), SurfaceClass.SNOW),
+)
 
 
 def classify_surface(xi: float, valid: bool) -> SurfaceClass:
@@ -157,14 +160,29 @@ class RecoveryConfig:
     min_noise_fraction: float
 
     def __post_init__(self) -> None:
-        positive = ("smoothing_s", "min_slip_mps", "min_bristle_m", "xi_prior", "xi_prior_std",
-                    "valid_relative_std", "cusum_threshold", "xi_jump_std", "min_noise_fraction")
+        positive = (
+            "smoothing_s",
+            "min_slip_mps",
+            "min_bristle_m",
+            "xi_prior",
+            "xi_prior_std",
+            "valid_relative_std",
+            "cusum_threshold",
+            "xi_jump_std",
+            "min_noise_fraction",
+        )
         for name in positive:
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0.0):
                 raise ValueError(f"recovery {name} must be finite and > 0, got {value!r}")
-        for name in ("xi_random_walk_per_sqrt_s", "xi_unobserved_walk_per_sqrt_s", "max_lag_fraction",
-                     "f3_relative_noise", "xi_relative_floor", "cusum_drift"):
+        for name in (
+            "xi_random_walk_per_sqrt_s",
+            "xi_unobserved_walk_per_sqrt_s",
+            "max_lag_fraction",
+            "f3_relative_noise",
+            "xi_relative_floor",
+            "cusum_drift",
+        ):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0.0):
                 raise ValueError(f"recovery {name} must be finite and >= 0, got {value!r}")
@@ -186,7 +204,8 @@ def default_recovery_config(kind: Recovery = Recovery.INTEGRAL_KF) -> RecoveryCo
         xi_unobserved_walk_per_sqrt_s=0.5,
         max_lag_fraction=0.25,
         f3_relative_noise=0.02,
-        xi_relative_floor=0.01,
+        # Model error: a Stribeck velocity of 6.57 instead of 12.5 m/s biases xi by 1.4-2%.
+        xi_relative_floor=0.02,
         valid_relative_std=0.1,
         cusum_drift=1.0,
         cusum_threshold=12.0,
@@ -198,41 +217,41 @@ def default_recovery_config(kind: Recovery = Recovery.INTEGRAL_KF) -> RecoveryCo
 class RecoveryState(NamedTuple):
     """State of the recovery between steps (floats, or arrays (N,) for a batch)."""
 
-    nu_f: _num.Num
-    nu_cf: _num.Num
-    vr_f: _num.Num
-    vr_ff: _num.Num
-    z_f: _num.Num
-    z_ff: _num.Num
-    phi_f: _num.Num
-    phi_prev: _num.Num
-    var_vr: _num.Num
-    var_z: _num.Num
-    cov_vz: _num.Num
-    s_f: _num.Num
-    s_ff: _num.Num
-    s_fff: _num.Num
-    s_prev1: _num.Num
-    s_prev2: _num.Num
-    s_noise_var: _num.Num
-    cum_i: _num.Num
-    cum_psi: _num.Num
-    blk_i: _num.Num
-    blk_psi: _num.Num
-    blk_obs: _num.Num
+    nu_f: _num.FloatOrArray
+    nu_cf: _num.FloatOrArray
+    vr_f: _num.FloatOrArray
+    vr_ff: _num.FloatOrArray
+    z_f: _num.FloatOrArray
+    z_ff: _num.FloatOrArray
+    phi_f: _num.FloatOrArray
+    phi_prev: _num.FloatOrArray
+    var_vr: _num.FloatOrArray
+    var_z: _num.FloatOrArray
+    cov_vz: _num.FloatOrArray
+    s_f: _num.FloatOrArray
+    s_ff: _num.FloatOrArray
+    s_fff: _num.FloatOrArray
+    s_prev1: _num.FloatOrArray
+    s_prev2: _num.FloatOrArray
+    s_noise_var: _num.FloatOrArray
+    cum_i: _num.FloatOrArray
+    cum_psi: _num.FloatOrArray
+    blk_i: _num.FloatOrArray
+    blk_psi: _num.FloatOrArray
+    blk_obs: _num.FloatOrArray
     blk_n: int
-    psi_prev: _num.Num
-    started: _num.Num
-    t_est: _num.Num
-    xi: _num.Num
-    p_tt: _num.Num
-    p_tx: _num.Num
-    p_xx: _num.Num
-    r_meas: _num.Num
-    cusum_pos: _num.Num
-    cusum_neg: _num.Num
-    changes: _num.Num
-    primed: _num.Num
+    psi_prev: _num.FloatOrArray
+    started: _num.FloatOrArray
+    t_est: _num.FloatOrArray
+    xi: _num.FloatOrArray
+    p_tt: _num.FloatOrArray
+    p_tx: _num.FloatOrArray
+    p_xx: _num.FloatOrArray
+    r_meas: _num.FloatOrArray
+    cusum_pos: _num.FloatOrArray
+    cusum_neg: _num.FloatOrArray
+    changes: _num.FloatOrArray
+    primed: _num.FloatOrArray
 
 
 class Estimate(NamedTuple):
@@ -249,17 +268,19 @@ class Estimate(NamedTuple):
     rel_std : relative standard deviation of xi [-]
     """
 
-    xi: _num.Num
-    xi_lo: _num.Num
-    xi_hi: _num.Num
-    mu: _num.Num
-    f3: _num.Num
+    xi: _num.FloatOrArray
+    xi_lo: _num.FloatOrArray
+    xi_hi: _num.FloatOrArray
+    mu: _num.FloatOrArray
+    f3: _num.FloatOrArray
     observable: bool | np.ndarray
     valid: bool | np.ndarray
-    rel_std: _num.Num
+    rel_std: _num.FloatOrArray
 
 
-def initial_recovery_state(cfg: RecoveryConfig, s_meas: _num.Num, ctx: RecoveryContext) -> RecoveryState:
+def initial_recovery_state(
+    cfg: RecoveryConfig, s_meas: _num.FloatOrArray, ctx: RecoveryContext
+) -> RecoveryState:
     """Recovery state at start-up.
 
     Parameters
@@ -275,12 +296,41 @@ def initial_recovery_state(cfg: RecoveryConfig, s_meas: _num.Num, ctx: RecoveryC
     r_design = ctx.r_design
     s0 = s_meas + zero
     return RecoveryState(
-        nu_f=zero, nu_cf=zero, vr_f=zero, vr_ff=zero, z_f=zero, z_ff=zero, phi_f=zero, phi_prev=zero, var_vr=zero,
-        var_z=zero, cov_vz=zero, s_f=s0, s_ff=s0, s_fff=s0, s_prev1=s0, s_prev2=s0,
-        s_noise_var=zero + ctx.sliding_sigma_mps**2, cum_i=zero, cum_psi=zero, blk_i=zero, blk_psi=zero,
-        blk_obs=zero, blk_n=0, psi_prev=zero, started=zero, t_est=zero, xi=zero + cfg.xi_prior,
-        p_tt=zero + 1.0, p_tx=zero, p_xx=zero + cfg.xi_prior_std**2, r_meas=zero + r_design,
-        cusum_pos=zero, cusum_neg=zero, changes=zero, primed=zero,
+        nu_f=zero,
+        nu_cf=zero,
+        vr_f=zero,
+        vr_ff=zero,
+        z_f=zero,
+        z_ff=zero,
+        phi_f=zero,
+        phi_prev=zero,
+        var_vr=zero,
+        var_z=zero,
+        cov_vz=zero,
+        s_f=s0,
+        s_ff=s0,
+        s_fff=s0,
+        s_prev1=s0,
+        s_prev2=s0,
+        s_noise_var=zero + ctx.sliding_sigma_mps**2,
+        cum_i=zero,
+        cum_psi=zero,
+        blk_i=zero,
+        blk_psi=zero,
+        blk_obs=zero,
+        blk_n=0,
+        psi_prev=zero,
+        started=zero,
+        t_est=zero,
+        xi=zero + cfg.xi_prior,
+        p_tt=zero + 1.0,
+        p_tx=zero,
+        p_xx=zero + cfg.xi_prior_std**2,
+        r_meas=zero + r_design,
+        cusum_pos=zero,
+        cusum_neg=zero,
+        changes=zero,
+        primed=zero,
     )
 
 
@@ -342,12 +392,12 @@ INNOVATION_GATE = 3.0
 
 def step(
     st: RecoveryState,
-    nu: _num.Num,
-    vr: _num.Num,
-    z: _num.Num,
-    s_meas: _num.Num,
-    s_hat: _num.Num,
-    wheel_abs_radps: _num.Num,
+    nu: _num.FloatOrArray,
+    vr: _num.FloatOrArray,
+    z: _num.FloatOrArray,
+    s_meas: _num.FloatOrArray,
+    s_hat: _num.FloatOrArray,
+    wheel_abs_radps: _num.FloatOrArray,
     fresh: bool | np.ndarray,
     settled: bool | np.ndarray,
     cfg: RecoveryConfig,
@@ -384,12 +434,19 @@ def step(
     # The smoothers start at the first sample of a settled observer (and follow the
     # estimate without memory until then), so they carry no start-up transient.
     first = (st.primed <= 0.0) | _num.logical_not(settled)
-    vr0 = _num.where(first, vr, st.vr_f)
-    z0 = _num.where(first, z, st.z_f)
+    if first is True or first is False:
+        # One trace: branch once instead of selecting element by element.
+        if first:
+            vr0, vr00, z0, z00 = vr, vr, z, z
+        else:
+            vr0, vr00, z0, z00 = st.vr_f, st.vr_ff, st.z_f, st.z_ff
+    else:
+        vr0, vr00 = _num.where(first, vr, st.vr_f), _num.where(first, vr, st.vr_ff)
+        z0, z00 = _num.where(first, z, st.z_f), _num.where(first, z, st.z_ff)
     vr_f = vr0 + a * (vr - vr0)
-    vr_ff = _num.where(first, vr, st.vr_ff) + a * (vr_f - _num.where(first, vr, st.vr_ff))
+    vr_ff = vr00 + a * (vr_f - vr00)
     z_f = z0 + a * (z - z0)
-    z_ff = _num.where(first, z, st.z_ff) + a * (z_f - _num.where(first, z, st.z_ff))
+    z_ff = z00 + a * (z_f - z00)
     a_c = h / (ctx.correction_smoothing_s + h)
     s_f = st.s_f + a_c * (s_hat - st.s_f)
     s_ff = st.s_ff + a_c * (s_f - st.s_ff)
@@ -400,7 +457,9 @@ def step(
     # White-noise variance from second differences: var(s_k - 2 s_k-1 + s_k-2) = 6 var(n).
     d2 = s_meas - 2.0 * st.s_prev1 + st.s_prev2
     b = h / (NOISE_ESTIMATE_TIME_S + h)
-    s_noise_var = _num.where(fresh, st.s_noise_var + b * (d2 * d2 / 6.0 - st.s_noise_var), st.s_noise_var)
+    s_noise_var = _num.where(
+        fresh, st.s_noise_var + b * (d2 * d2 / 6.0 - st.s_noise_var), st.s_noise_var
+    )
     s_prev1 = _num.where(fresh, s_meas, st.s_prev1)
     s_prev2 = _num.where(fresh, st.s_prev1, st.s_prev2)
     # Noise that vr_hat and z_hat share (both follow s in the sliding mode), measured as
@@ -416,7 +475,7 @@ def step(
     # level come from the smoothed slip, and E[vr z] = vr0 z0 + cov(vr, z) is corrected
     # with the measured covariance. It is then smoothed like the injection, so that
     # F(xi phi) = xi F(phi) holds on any slip profile.
-    vr_abs = abs(vr_f)
+    vr_abs = _num.absolute(vr_f)
     sgn = _num.sign(vr_f)
     h_vr = stribeck(vr_f, p)
     phi_end = sgn * (vr * z - cov_vz) / h_vr
@@ -430,8 +489,8 @@ def step(
     # lag-free estimate 2 F - F(F) disagree), the regressor is not trusted. The difference
     # also carries noise (about a / 2 of the slip noise's variance): allow three deviations.
     lag_noise = 3.0 * _num.sqrt(var_vr * a * 0.5)
-    steady = abs(vr_f - vr_ff) <= cfg.max_lag_fraction * vr_abs + lag_noise
-    observable = (vr_abs >= cfg.min_slip_mps) & (abs(z_f) >= cfg.min_bristle_m) & steady
+    steady = _num.absolute(vr_f - vr_ff) <= cfg.max_lag_fraction * vr_abs + lag_noise
+    observable = (vr_abs >= cfg.min_slip_mps) & (_num.absolute(z_f) >= cfg.min_bristle_m) & steady
     g0, g1 = ctx.self_gain
     # The injection, corrected for the model's self-feedback on the noise of s, smoothed
     # like the regressor so that both carry the same lag.
@@ -442,8 +501,22 @@ def step(
 
     if cfg.kind is Recovery.POINTWISE:
         return _pointwise(
-            st, nu_f, vr_f, vr_ff, z_f, s_noise_var, s_prev1, s_prev2, nu_f / ctx.e1, phi, phi_end, h_vr, observable,
-            settled, cfg, h,
+            st,
+            nu_f,
+            vr_f,
+            vr_ff,
+            z_f,
+            s_noise_var,
+            s_prev1,
+            s_prev2,
+            nu_f / ctx.e1,
+            phi,
+            phi_end,
+            h_vr,
+            observable,
+            settled,
+            cfg,
+            h,
         )
 
     cum_i = st.cum_i + h * f3_now
@@ -453,16 +526,45 @@ def step(
     blk_obs = st.blk_obs + _num.where(observable, 1.0, 0.0)
     blk_n = st.blk_n + 1
     new = RecoveryState(
-        nu_f=nu_f, nu_cf=nu_cf, vr_f=vr_f, vr_ff=vr_ff, z_f=z_f, z_ff=z_ff, phi_f=phi, phi_prev=phi_end, var_vr=var_vr, var_z=var_z,
-        cov_vz=cov_vz, s_f=s_f, s_ff=s_ff, s_fff=s_fff, s_prev1=s_prev1, s_prev2=s_prev2,
-        s_noise_var=s_noise_var, cum_i=cum_i, cum_psi=cum_psi, blk_i=blk_i, blk_psi=blk_psi, blk_obs=blk_obs,
-        blk_n=blk_n, psi_prev=st.psi_prev, started=st.started, t_est=st.t_est, xi=st.xi, p_tt=st.p_tt,
-        p_tx=st.p_tx, p_xx=st.p_xx, r_meas=st.r_meas, cusum_pos=st.cusum_pos, cusum_neg=st.cusum_neg,
-        changes=st.changes, primed=0.0 * st.primed + 1.0,
+        nu_f=nu_f,
+        nu_cf=nu_cf,
+        vr_f=vr_f,
+        vr_ff=vr_ff,
+        z_f=z_f,
+        z_ff=z_ff,
+        phi_f=phi,
+        phi_prev=phi_end,
+        var_vr=var_vr,
+        var_z=var_z,
+        cov_vz=cov_vz,
+        s_f=s_f,
+        s_ff=s_ff,
+        s_fff=s_fff,
+        s_prev1=s_prev1,
+        s_prev2=s_prev2,
+        s_noise_var=s_noise_var,
+        cum_i=cum_i,
+        cum_psi=cum_psi,
+        blk_i=blk_i,
+        blk_psi=blk_psi,
+        blk_obs=blk_obs,
+        blk_n=blk_n,
+        psi_prev=st.psi_prev,
+        started=st.started,
+        t_est=st.t_est,
+        xi=st.xi,
+        p_tt=st.p_tt,
+        p_tx=st.p_tx,
+        p_xx=st.p_xx,
+        r_meas=st.r_meas,
+        cusum_pos=st.cusum_pos,
+        cusum_neg=st.cusum_neg,
+        changes=st.changes,
+        primed=0.0 * st.primed + 1.0,
     )
     # Relative error of the smoothed regressor, from the measured noise of vr and z.
     rel_reg2 = var_vr * smooth_factor / _num.maximum(vr_abs, cfg.min_slip_mps) ** 2 + (
-        var_z * smooth_factor / _num.maximum(abs(z_f), cfg.min_bristle_m) ** 2
+        var_z * smooth_factor / _num.maximum(_num.absolute(z_f), cfg.min_bristle_m) ** 2
     )
     # The correction leaves a random walk from the smoothed part of the noise of s.
     a11 = g0 + g1 * wheel_abs_radps
@@ -470,7 +572,7 @@ def step(
     # Sensitivity of xi to the slow slip error: d xi / d v = xi (1 / (sigma0 f3) - 1 / vr),
     # with f3 from the model (xi_hat phi) rather than the noisy injection. Low-slip data
     # are the most sensitive: the filter weighs them down by this error too.
-    f3_model = abs(new.xi * phi)
+    f3_model = _num.absolute(new.xi * phi)
     sens = 1.0 / _num.maximum(p.lugre_stiffness_per_m * f3_model, 1e-9) - 1.0 / _num.maximum(
         vr_abs, cfg.min_slip_mps
     )
@@ -482,11 +584,16 @@ def step(
 
 
 def _publish(
-    st: RecoveryState, h_vr: _num.Num, f3_f: _num.Num, observable: bool | np.ndarray,
-    settled: bool | np.ndarray, cfg: RecoveryConfig, extra_rel_var: _num.Num,
+    st: RecoveryState,
+    h_vr: _num.FloatOrArray,
+    f3_f: _num.FloatOrArray,
+    observable: bool | np.ndarray,
+    settled: bool | np.ndarray,
+    cfg: RecoveryConfig,
+    extra_rel_var: _num.FloatOrArray,
 ) -> Estimate:
     xi = st.xi
-    xi_safe = _num.maximum(abs(xi), 1e-6)
+    xi_safe = _num.maximum(_num.absolute(xi), 1e-6)
     var = st.p_xx + (cfg.xi_relative_floor**2 + extra_rel_var) * xi * xi
     std = _num.sqrt(_num.maximum(var, 0.0))
     rel = std / xi_safe
@@ -496,14 +603,33 @@ def _publish(
     suspect = (st.cusum_pos > SUSPECT_FRACTION * cfg.cusum_threshold) | (
         st.cusum_neg > SUSPECT_FRACTION * cfg.cusum_threshold
     )
-    valid = observable & settled & (rel <= cfg.valid_relative_std) & (xi > 0.0) & _num.logical_not(suspect)
-    return Estimate(xi=xi, xi_lo=lo, xi_hi=hi, mu=h_vr / xi_safe, f3=f3_f, observable=observable,
-                    valid=valid, rel_std=rel)
+    valid = (
+        observable
+        & settled
+        & (rel <= cfg.valid_relative_std)
+        & (xi > 0.0)
+        & _num.logical_not(suspect)
+    )
+    return Estimate(
+        xi=xi,
+        xi_lo=lo,
+        xi_hi=hi,
+        mu=h_vr / xi_safe,
+        f3=f3_f,
+        observable=observable,
+        valid=valid,
+        rel_std=rel,
+    )
 
 
 def _kf_block(
-    st: RecoveryState, settled: bool | np.ndarray, rel_reg2: _num.Num, slow_rel2: _num.Num,
-    rw_var: _num.Num, cfg: RecoveryConfig, ctx: RecoveryContext,
+    st: RecoveryState,
+    settled: bool | np.ndarray,
+    rel_reg2: _num.FloatOrArray,
+    slow_rel2: _num.FloatOrArray,
+    rw_var: _num.FloatOrArray,
+    cfg: RecoveryConfig,
+    ctx: RecoveryContext,
 ) -> RecoveryState:
     """One Kalman update of [T, xi] with the block means of I and Psi.
 
@@ -554,7 +680,9 @@ def _kf_block(
     c = dt / (R_ADAPT_TIME_S + dt)
     # Smoothing correlates neighbouring blocks: weigh the measured variance up by the
     # number of blocks per smoothing time so the long-run information stays right.
-    r_target = _num.maximum((innov * innov - p_tt) * corr_blocks, cfg.min_noise_fraction * ctx.r_design)
+    r_target = _num.maximum(
+        (innov * innov - p_tt) * corr_blocks, cfg.min_noise_fraction * ctx.r_design
+    )
     r_meas = _num.where(gate, r + c * (r_target - r), r)
     # Two-sided CUSUM on the normalised innovation (only while xi is learnt).
     active = obs & started
@@ -572,10 +700,23 @@ def _kf_block(
     changes = st.changes + _num.where(alarm, 1.0, 0.0)
     # Re-base the cumulative integrals on this block's mean so they stay small.
     return st._replace(
-        cum_i=st.cum_i - i_mean, cum_psi=st.cum_psi - psi_mean, blk_i=0.0 * st.blk_i, blk_psi=0.0 * st.blk_psi,
-        blk_obs=0.0 * st.blk_obs, blk_n=0, psi_prev=0.0 * psi_mean, started=0.0 * st.started + 1.0,
-        t_est=t_new - i_mean, xi=xi_new, p_tt=pt, p_tx=ptx, p_xx=px, r_meas=r_meas, cusum_pos=cp,
-        cusum_neg=cn, changes=changes,
+        cum_i=st.cum_i - i_mean,
+        cum_psi=st.cum_psi - psi_mean,
+        blk_i=0.0 * st.blk_i,
+        blk_psi=0.0 * st.blk_psi,
+        blk_obs=0.0 * st.blk_obs,
+        blk_n=0,
+        psi_prev=0.0 * psi_mean,
+        started=0.0 * st.started + 1.0,
+        t_est=t_new - i_mean,
+        xi=xi_new,
+        p_tt=pt,
+        p_tx=ptx,
+        p_xx=px,
+        r_meas=r_meas,
+        cusum_pos=cp,
+        cusum_neg=cn,
+        changes=changes,
     )
 
 
@@ -587,12 +728,25 @@ POINTWISE_VARIANCE_TIME_S = 0.2
 
 
 def _pointwise(
-    st: RecoveryState, nu_f: _num.Num, vr_f: _num.Num, vr_ff: _num.Num, z_f: _num.Num, s_noise_var: _num.Num,
-    s_prev1: _num.Num, s_prev2: _num.Num, f3_f: _num.Num, phi: _num.Num, phi_end: _num.Num, h_vr: _num.Num,
-    observable: bool | np.ndarray, settled: bool | np.ndarray, cfg: RecoveryConfig, period_s: float,
+    st: RecoveryState,
+    nu_f: _num.FloatOrArray,
+    vr_f: _num.FloatOrArray,
+    vr_ff: _num.FloatOrArray,
+    z_f: _num.FloatOrArray,
+    s_noise_var: _num.FloatOrArray,
+    s_prev1: _num.FloatOrArray,
+    s_prev2: _num.FloatOrArray,
+    f3_f: _num.FloatOrArray,
+    phi: _num.FloatOrArray,
+    phi_end: _num.FloatOrArray,
+    h_vr: _num.FloatOrArray,
+    observable: bool | np.ndarray,
+    settled: bool | np.ndarray,
+    cfg: RecoveryConfig,
+    period_s: float,
 ) -> tuple[RecoveryState, Estimate]:
     """(31) on the smoothed injection, held while not observable; band from a running variance."""
-    phi_safe = _num.where(abs(phi) > 0.0, phi, 1.0 + 0.0 * phi)
+    phi_safe = _num.where(_num.absolute(phi) > 0.0, phi, 1.0 + 0.0 * phi)
     xi_raw = f3_f / phi_safe
     use = observable & settled
     xi = _num.where(use, xi_raw, st.xi)
@@ -600,7 +754,19 @@ def _pointwise(
     c = period_s / (POINTWISE_VARIANCE_TIME_S + period_s)
     mean = _num.where(use, st.p_tx + c * (xi - st.p_tx), st.p_tx)
     var = _num.where(use, st.p_xx + c * ((xi - mean) ** 2 - st.p_xx), st.p_xx)
-    new = st._replace(nu_f=nu_f, vr_f=vr_f, vr_ff=vr_ff, z_f=z_f, phi_f=phi, phi_prev=phi_end, s_prev1=s_prev1,
-                      s_prev2=s_prev2, s_noise_var=s_noise_var, xi=xi, p_tx=mean, p_xx=var,
-                      primed=0.0 * st.primed + 1.0)
+    new = st._replace(
+        nu_f=nu_f,
+        vr_f=vr_f,
+        vr_ff=vr_ff,
+        z_f=z_f,
+        phi_f=phi,
+        phi_prev=phi_end,
+        s_prev1=s_prev1,
+        s_prev2=s_prev2,
+        s_noise_var=s_noise_var,
+        xi=xi,
+        p_tx=mean,
+        p_xx=var,
+        primed=0.0 * st.primed + 1.0,
+    )
     return new, _publish(new, h_vr, f3_f, observable, settled, cfg, 0.0 * var)

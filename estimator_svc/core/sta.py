@@ -131,14 +131,14 @@ def design_sta_gains(delta: float, zeta1: float) -> StaGains:
 
 
 def implicit_sta_step(
-    e_free: _num.Num,
-    w: _num.Num,
-    gamma: float | _num.Num,
+    e_free: _num.FloatOrArray,
+    w: _num.FloatOrArray,
+    gamma: _num.FloatOrArray,
     step_s: float,
-    k1: float | _num.Num,
-    k2: float | _num.Num,
-    k3: float | _num.Num,
-) -> tuple[_num.Num, _num.Num, _num.Num, _num.Num]:
+    k1: _num.FloatOrArray,
+    k2: _num.FloatOrArray,
+    k3: _num.FloatOrArray,
+) -> tuple[_num.FloatOrArray, _num.FloatOrArray, _num.FloatOrArray, _num.FloatOrArray]:
     """One backward-Euler STA step in closed form.
 
     Parameters
@@ -162,7 +162,7 @@ def implicit_sta_step(
     """
     b = e_free + gamma * w
     q = gamma * step_s * k2
-    abs_b = abs(b)
+    abs_b = _num.absolute(b)
     inside = abs_b <= q
     a2 = 1.0 + gamma * k3
     a1 = gamma * k1
@@ -180,13 +180,13 @@ def implicit_sta_step(
 
 
 def explicit_sta_step(
-    e_now: _num.Num,
-    w: _num.Num,
+    e_now: _num.FloatOrArray,
+    w: _num.FloatOrArray,
     step_s: float,
-    k1: float | _num.Num,
-    k2: float | _num.Num,
-    k3: float | _num.Num,
-) -> tuple[_num.Num, _num.Num]:
+    k1: _num.FloatOrArray,
+    k2: _num.FloatOrArray,
+    k3: _num.FloatOrArray,
+) -> tuple[_num.FloatOrArray, _num.FloatOrArray]:
     """One forward-Euler STA step: the injection over the step and the new integral state.
 
     Parameters
@@ -201,5 +201,5 @@ def explicit_sta_step(
         STA gains.
     """
     s = _num.sign(e_now)
-    nu = -k1 * _num.sqrt(abs(e_now)) * s - k3 * e_now + w
+    nu = -k1 * _num.sqrt(_num.absolute(e_now)) * s - k3 * e_now + w
     return nu, w - step_s * k2 * s

@@ -23,17 +23,23 @@ def test_hold_matrices_match_quadrature() -> None:
     phi, g1, g2 = _hold_matrices(a, h)
     np.testing.assert_allclose(phi, expm(a * h), rtol=1e-12, atol=1e-15)
     np.testing.assert_allclose(g1, quad_vec(lambda s: expm(a * s), 0, h)[0], rtol=1e-10, atol=1e-15)
-    np.testing.assert_allclose(g2, quad_vec(lambda s: expm(a * s) * (h - s) / h, 0, h)[0], rtol=1e-10, atol=1e-15)
+    np.testing.assert_allclose(
+        g2, quad_vec(lambda s: expm(a * s) * (h - s) / h, 0, h)[0], rtol=1e-10, atol=1e-15
+    )
 
 
 @pytest.mark.parametrize("rate_hz", RATES_HZ)
 @pytest.mark.parametrize(
     ("kind", "sliding"),
-    [(ModelKind.RIGID, SlidingOutput.WHEEL_SPEED), (ModelKind.RIGID, SlidingOutput.VEHICLE_SPEED),
-     (ModelKind.FULL, SlidingOutput.VEHICLE_SPEED)],
+    [
+        (ModelKind.RIGID, SlidingOutput.WHEEL_SPEED),
+        (ModelKind.RIGID, SlidingOutput.VEHICLE_SPEED),
+        (ModelKind.FULL, SlidingOutput.VEHICLE_SPEED),
+    ],
 )
-def test_design_holds_condition_21_and_is_stable_at_every_rate(rate_hz: float, kind: ModelKind,
-                                                              sliding: SlidingOutput) -> None:
+def test_design_holds_condition_21_and_is_stable_at_every_rate(
+    rate_hz: float, kind: ModelKind, sliding: SlidingOutput
+) -> None:
     d = build_design(paper_parameters(), 1.0 / rate_hz, sliding, kind)
     assert d.check21.holds
     assert np.all(d.check21.closed_loop_eigenvalues.real < 0.0)

@@ -3,8 +3,14 @@
 import numpy as np
 import pytest
 
-from estimator_svc.core.design import sliding_row, SlidingOutput
-from estimator_svc.core.model import ModelKind, physical_rhs, separating_transform, state_space, stribeck
+from estimator_svc.core.design import SlidingOutput, sliding_row
+from estimator_svc.core.model import (
+    ModelKind,
+    physical_rhs,
+    separating_transform,
+    state_space,
+    stribeck,
+)
 from estimator_svc.core.params import paper_parameters
 
 
@@ -36,9 +42,19 @@ def _rigid_physics(x: np.ndarray, tb: float, xi: float) -> np.ndarray:
     v, w, z = x
     vr = v - p.wheel_radius_m * w
     h = stribeck(vr, p)
-    dz = vr - p.lugre_stiffness_per_m * xi * abs(vr) * z / h - p.load_distribution_per_m * p.wheel_radius_m * abs(w) * z
-    fx = p.normal_load_n * (p.lugre_stiffness_per_m * z + p.lugre_damping_s_per_m * dz + p.lugre_viscous_s_per_m * vr)
-    dv = (-fx - p.air_drag_kg_per_m * v * v - p.rolling_resistance_s_per_m * p.mass_kg * p.gravity_mps2 * v) / p.mass_kg
+    dz = (
+        vr
+        - p.lugre_stiffness_per_m * xi * abs(vr) * z / h
+        - p.load_distribution_per_m * p.wheel_radius_m * abs(w) * z
+    )
+    fx = p.normal_load_n * (
+        p.lugre_stiffness_per_m * z + p.lugre_damping_s_per_m * dz + p.lugre_viscous_s_per_m * vr
+    )
+    dv = (
+        -fx
+        - p.air_drag_kg_per_m * v * v
+        - p.rolling_resistance_s_per_m * p.mass_kg * p.gravity_mps2 * v
+    ) / p.mass_kg
     dw = (p.wheel_radius_m * fx - tb) / p.wheel_inertia_kgm2
     return np.array([dv, dw, dz])
 
@@ -56,7 +72,9 @@ def test_rigid_state_space_equals_rigid_physics() -> None:
 
 @pytest.mark.parametrize("kind", list(ModelKind))
 @pytest.mark.parametrize("sliding", list(SlidingOutput))
-def test_transform_confines_the_unknown_input_to_the_sliding_coordinate(kind: ModelKind, sliding: SlidingOutput) -> None:
+def test_transform_confines_the_unknown_input_to_the_sliding_coordinate(
+    kind: ModelKind, sliding: SlidingOutput
+) -> None:
     ss = state_space(paper_parameters(), kind)
     row, _, _ = sliding_row(ss, sliding)
     t = separating_transform(ss.e, row)

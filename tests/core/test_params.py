@@ -14,8 +14,13 @@ def test_paper_values_and_derived_quantities() -> None:
 
 @pytest.mark.parametrize(
     ("field", "value"),
-    [("mass_kg", -1.0), ("wheel_radius_m", 0.0), ("lugre_stiffness_per_m", float("nan")),
-     ("air_drag_kg_per_m", -0.1), ("stribeck_velocity_mps", float("inf"))],
+    [
+        ("mass_kg", -1.0),
+        ("wheel_radius_m", 0.0),
+        ("lugre_stiffness_per_m", float("nan")),
+        ("air_drag_kg_per_m", -0.1),
+        ("stribeck_velocity_mps", float("inf")),
+    ],
 )
 def test_invalid_values_are_rejected_with_the_field_name(field: str, value: float) -> None:
     with pytest.raises(ValueError, match=field):

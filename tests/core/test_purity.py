@@ -7,7 +7,18 @@ import sys
 
 import estimator_svc.core
 
-FORBIDDEN = {"can", "cantools", "zenoh", "mcap", "time", "logging", "socket", "os", "threading", "asyncio"}
+FORBIDDEN = {
+    "can",
+    "cantools",
+    "zenoh",
+    "mcap",
+    "time",
+    "logging",
+    "socket",
+    "os",
+    "threading",
+    "asyncio",
+}
 
 
 def test_core_source_imports_nothing_forbidden() -> None:

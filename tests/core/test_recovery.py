@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from estimator_svc.core import recovery as rec
-from estimator_svc.core.params import paper_parameters
 from estimator_svc.core.model import stribeck
+from estimator_svc.core.params import paper_parameters
 
 H = 1e-3
 E1 = 686.7
@@ -15,9 +15,19 @@ E1 = 686.7
 
 def _ctx(sigma_s: float = 1e-4) -> rec.RecoveryContext:
     return rec.RecoveryContext(
-        params=paper_parameters(), period_s=H, e1=E1, smoothing_s=0.02, dvr_ds=42.0, dz_ds=0.1456,
-        sliding_sigma_mps=sigma_s, vr_slow_sigma_mps=0.0, vr_slow_time_s=0.2, self_gain=(0.0, 0.0), correction_smoothing_s=0.01,
-        r_design=(sigma_s / E1) ** 2 / 10, block_steps=10,
+        params=paper_parameters(),
+        period_s=H,
+        e1=E1,
+        smoothing_s=0.02,
+        dvr_ds=42.0,
+        dz_ds=0.1456,
+        sliding_sigma_mps=sigma_s,
+        vr_slow_sigma_mps=0.0,
+        vr_slow_time_s=0.2,
+        self_gain=(0.0, 0.0),
+        correction_smoothing_s=0.01,
+        r_design=(sigma_s / E1) ** 2 / 10,
+        block_steps=10,
     )
 
 
@@ -54,13 +64,36 @@ def test_xi_is_held_and_flagged_when_not_observable() -> None:
     st = rec.initial_recovery_state(cfg, 0.0, ctx)
     p = paper_parameters()
     for _ in range(800):
-        st, e = rec.step(st, E1 * 2.5 * 0.5 * 9e-4 / stribeck(0.5, p), 0.5, 9e-4, 0.0, 0.0, 80.0, True, True, cfg, ctx)
+        st, e = rec.step(
+            st,
+            E1 * 2.5 * 0.5 * 9e-4 / stribeck(0.5, p),
+            0.5,
+            9e-4,
+            0.0,
+            0.0,
+            80.0,
+            True,
+            True,
+            cfg,
+            ctx,
+        )
     learnt = e.xi
     # The slip drops below the observability threshold (consistent data, 200 steps = ten
     # smoothing times) ...
     for _ in range(200):
-        st, e = rec.step(st, E1 * 2.5 * 0.001 * 9e-4 / stribeck(0.001, p), 0.001, 9e-4, 0.0, 0.0, 80.0,
-                         True, True, cfg, ctx)
+        st, e = rec.step(
+            st,
+            E1 * 2.5 * 0.001 * 9e-4 / stribeck(0.001, p),
+            0.001,
+            9e-4,
+            0.0,
+            0.0,
+            80.0,
+            True,
+            True,
+            cfg,
+            ctx,
+        )
     held = e.xi
     assert held == pytest.approx(learnt, rel=1e-3)
     for _ in range(1500):
@@ -74,8 +107,14 @@ def test_xi_is_held_and_flagged_when_not_observable() -> None:
 
 @pytest.mark.parametrize(
     ("xi", "cls"),
-    [(1.0, rec.SurfaceClass.DRY), (2.5, rec.SurfaceClass.WET), (4.0, rec.SurfaceClass.SNOW),
-     (8.0, rec.SurfaceClass.ICE), (1.5, rec.SurfaceClass.DRY), (1.6, rec.SurfaceClass.WET)],
+    [
+        (1.0, rec.SurfaceClass.DRY),
+        (2.5, rec.SurfaceClass.WET),
+        (4.0, rec.SurfaceClass.SNOW),
+        (8.0, rec.SurfaceClass.ICE),
+        (1.5, rec.SurfaceClass.DRY),
+        (1.6, rec.SurfaceClass.WET),
+    ],
 )
 def test_surface_classes(xi: float, cls: rec.SurfaceClass) -> None:
     assert rec.classify_surface(xi, True) is cls

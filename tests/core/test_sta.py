@@ -25,7 +25,9 @@ def disturbance(t: float) -> float:
     return 3.0 + 2.0 * math.sin(20.0 * t)
 
 
-def run(implicit: bool, steps: int = 3000, e0: float = 0.5, delta: float = DELTA) -> tuple[np.ndarray, np.ndarray]:
+def run(
+    implicit: bool, steps: int = 3000, e0: float = 0.5, delta: float = DELTA
+) -> tuple[np.ndarray, np.ndarray]:
     """de/dt = nu + disturbance, integrated exactly over each step with nu held."""
     g = design_sta_gains(delta, 0.0)
     e, w = e0, 0.0
@@ -55,7 +57,9 @@ def test_implicit_step_reaches_zero_in_finite_time_and_holds_it_exactly() -> Non
     # and the injection is the discrete equivalent value: minus the disturbance's mean over
     # the step, so within h * max|d'| / 2 = 0.02 of -disturbance(t).
     t = (np.arange(e.size) + 0.5) * H
-    np.testing.assert_allclose(nu[hit + 1 :], -np.array([disturbance(x) for x in t[hit + 1 :]]), atol=0.021)
+    np.testing.assert_allclose(
+        nu[hit + 1 :], -np.array([disturbance(x) for x in t[hit + 1 :]]), atol=0.021
+    )
 
 
 def test_explicit_step_chatters_where_implicit_does_not() -> None:
@@ -76,11 +80,16 @@ def test_explicit_step_chatters_where_implicit_does_not() -> None:
 
 @settings(max_examples=200, deadline=None, derandomize=True)
 @given(
-    e_free=st.floats(-10.0, 10.0), w=st.floats(-100.0, 100.0), gamma=st.floats(1e-5, 1e-2),
-    k1=st.floats(0.1, 500.0), k2=st.floats(1.0, 1e5), k3=st.floats(0.0, 500.0),
+    e_free=st.floats(-10.0, 10.0),
+    w=st.floats(-100.0, 100.0),
+    gamma=st.floats(1e-5, 1e-2),
+    k1=st.floats(0.1, 500.0),
+    k2=st.floats(1.0, 1e5),
+    k3=st.floats(0.0, 500.0),
 )
-def test_implicit_step_solves_its_own_equation(e_free: float, w: float, gamma: float, k1: float, k2: float,
-                                               k3: float) -> None:
+def test_implicit_step_solves_its_own_equation(
+    e_free: float, w: float, gamma: float, k1: float, k2: float, k3: float
+) -> None:
     e, nu, w_next, s = implicit_sta_step(e_free, w, gamma, H, k1, k2, k3)
     # nu is the law evaluated at e_next with the selected s in Sign(e_next) ...
     law = -k1 * math.sqrt(abs(e)) * s - k3 * e + w_next

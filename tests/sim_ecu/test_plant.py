@@ -12,8 +12,16 @@ def test_analytic_jacobian_matches_central_differences(xi: float) -> None:
     plant = QuarterCarPlant(default_plant_params())
     rng = np.random.default_rng(3)
     for _ in range(20):
-        q = np.array([rng.uniform(5, 35), rng.uniform(0, 110), rng.uniform(0, 110), rng.normal(0, 3e-4),
-                      rng.normal(0, 1e-3), rng.uniform(0, 1200)])
+        q = np.array(
+            [
+                rng.uniform(5, 35),
+                rng.uniform(0, 110),
+                rng.uniform(0, 110),
+                rng.normal(0, 3e-4),
+                rng.normal(0, 1e-3),
+                rng.uniform(0, 1200),
+            ]
+        )
         cmd = rng.uniform(0, 1200)
         jac = plant.jacobian(q, cmd, xi)
         num = np.empty_like(jac)
@@ -38,9 +46,16 @@ def test_integrator_matches_radau_at_tight_tolerance(xi: float, peak_nm: float) 
         return peak_nm * min(t / 0.5, 1.0)
 
     t_end = 1.0
-    sol = solve_ivp(lambda t, y: plant.rhs(y, cmd(t), xi), (0.0, t_end), initial_state(30.0, params),
-                    method="Radau", rtol=1e-10, atol=1e-13, jac=lambda t, y: plant.jacobian(y, cmd(t), xi),
-                    dense_output=True)
+    sol = solve_ivp(
+        lambda t, y: plant.rhs(y, cmd(t), xi),
+        (0.0, t_end),
+        initial_state(30.0, params),
+        method="Radau",
+        rtol=1e-10,
+        atol=1e-13,
+        jac=lambda t, y: plant.jacobian(y, cmd(t), xi),
+        dense_output=True,
+    )
     h = 1e-4
     q = initial_state(30.0, params)
     worst = 0.0

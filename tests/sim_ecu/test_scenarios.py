@@ -4,7 +4,14 @@ import numpy as np
 import pytest
 
 from sim_ecu.plant import PlantState
-from sim_ecu.scenarios import CORE_SCENARIOS, SCENARIOS, RoadSegment, Scenario, default_sensors, get_scenario
+from sim_ecu.scenarios import (
+    CORE_SCENARIOS,
+    SCENARIOS,
+    RoadSegment,
+    Scenario,
+    default_sensors,
+    get_scenario,
+)
 from tests.conftest import truth_of
 
 
@@ -43,7 +50,11 @@ def test_unknown_scenario_names_the_known_ones() -> None:
 
 def test_scenario_validation() -> None:
     with pytest.raises(ValueError, match="start at t = 0"):
-        Scenario("x", "", 1.0, 10.0, (RoadSegment(0.5, 1.0, "dry"),), ((0.0, 0.0),), default_sensors())
+        Scenario(
+            "x", "", 1.0, 10.0, (RoadSegment(0.5, 1.0, "dry"),), ((0.0, 0.0),), default_sensors()
+        )
     with pytest.raises(ValueError, match="xi"):
-        Scenario("x", "", 1.0, 10.0, (RoadSegment(0.0, -1.0, "dry"),), ((0.0, 0.0),), default_sensors())
+        Scenario(
+            "x", "", 1.0, 10.0, (RoadSegment(0.0, -1.0, "dry"),), ((0.0, 0.0),), default_sensors()
+        )
     assert set(CORE_SCENARIOS) <= set(SCENARIOS)

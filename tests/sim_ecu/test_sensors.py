@@ -26,15 +26,18 @@ def test_realistic_noise_statistics_and_quantisation(paper_truth_1khz) -> None:
     assert np.std(dv) == pytest.approx(0.1, rel=0.03)
     assert np.std(dw) == pytest.approx(0.02, rel=0.03)
     # Values are on the DBC's grid.
-    np.testing.assert_allclose(np.round(m.wr_radps / spec.wheel_lsb_radps) * spec.wheel_lsb_radps, m.wr_radps,
-                               atol=1e-12)
+    np.testing.assert_allclose(
+        np.round(m.wr_radps / spec.wheel_lsb_radps) * spec.wheel_lsb_radps, m.wr_radps, atol=1e-12
+    )
 
 
 def test_paper_noise_is_bounded_multiplicative(paper_truth_1khz) -> None:
     spec = get_scenario("paper").with_sensors(model=NoiseModel.PAPER, level=0.05).sensors
     m = measure(paper_truth_1khz, spec, 1000.0)
     ratio = m.v_mps / paper_truth_1khz.x[:, 0] - 1.0
-    assert np.max(np.abs(ratio)) <= 0.05 + 1e-12 and np.std(ratio) == pytest.approx(0.05 / np.sqrt(3), rel=0.05)
+    assert np.max(np.abs(ratio)) <= 0.05 + 1e-12 and np.std(ratio) == pytest.approx(
+        0.05 / np.sqrt(3), rel=0.05
+    )
 
 
 def test_slower_signals_are_held_between_their_samples(paper_truth_1khz) -> None:
