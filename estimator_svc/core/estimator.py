@@ -114,13 +114,16 @@ SMOOTH_Z_REFERENCE_M = 5e-4
 """The regressor's smoothing keeps the noise on z below 10% of 5e-4 m (a low-slip z)."""
 MAX_SMOOTHING_S = 0.1
 """Longest smoothing of the regressor [s]."""
-MAX_CORRECTION_SMOOTHING_S = 0.01
-"""Longest smoothing of s in the integral's correction term [s]."""
+MIN_CORRECTION_SMOOTHING_S = 0.01
+MAX_CORRECTION_SMOOTHING_S = 0.2
+"""Range of the smoothing of s in the integral's correction term [s]."""
 CORRECTION_F3_REFERENCE_MPS = 1e-4
 CORRECTION_THRESHOLD = 0.01
 """The self-feedback correction of the integral is used only where, without it, the
-random walk it removes would exceed 1% of an f3 of 1e-3 m/s over one second: its
-smoother lags on a curving wheel speed, which costs more than it saves at low noise."""
+random walk it removes would exceed 1% of an f3 of 1e-4 m/s over one second. Its smoother
+lags on a curving wheel speed, so it is as short as that 1% allows: the residual walk
+shrinks as sqrt(h / (2 tau)), giving tau = (h / 2) (walk / (1% f3_ref))^2, within the range
+above (10 ms at realistic sensor noise, 0.2 s at the paper's 5%)."""
 WARMUP_TIME_CONSTANTS = 2.0
 """After start or a re-acquisition the recovery waits this many smoothing times."""
 
@@ -128,7 +131,7 @@ SETTLE_TIME_S = 0.05
 """Time constant of the convergence monitors [s]."""
 SETTLED_SIGMAS = 5.0
 """The observer counts as settled while its mean innovation is within this many standard errors."""
-ACQUIRE_SIGMAS = 20.0
+ACQUIRE_SIGMAS = 8.0
 """A mean innovation beyond this many standard errors is re-acquired at once."""
 SETTLED_SLIDING_MPS = 2e-3
 """Mean |sliding error| below which the sliding mode counts as established [m/s],
@@ -151,6 +154,12 @@ class Estimator:
     """Standard error of the running mean of the innovation."""
     monitor_gain: float
     """Gain of the convergence monitors' running means per step."""
+    slow_decay: float
+    """Per-step decay of the reduced-order error variance, exp(-2 h / T_slow)."""
+    slow_scale: float
+    """Factor from the other output's error to the slip error [m/s per unit].
+
+    1 when sliding on the wheel speed (the other output is v), r when sliding on v."""
     lpf_sos: np.ndarray | None = field(default=None)
 
 
@@ -168,6 +177,9 @@ class EstimatorState(NamedTuple):
     sliding_mean: _num.FloatOrArray
     acquisitions: _num.FloatOrArray
     warmup_s: _num.FloatOrArray
+    slow_var: _num.FloatOrArray
+    """Variance of the reduced-order estimate's error (the other output's units): from its
+    start-up or re-acquisition value it decays to the design's steady value."""
     anchor: EstimatorState | None = None
     pending: tuple[obs.Measurement, ...] = ()
 
@@ -221,7 +233,11 @@ def build_estimator(config: EstimatorConfig, params: QuarterVehicleParams) -> Es
     )
     g0, g1 = design.self_gain
     walk = abs(g0 + g1 * NOMINAL_WHEEL_SPEED_RADPS) * sigma_s * math.sqrt(h) / design.e1
-    use_correction = walk / CORRECTION_F3_REFERENCE_MPS > CORRECTION_THRESHOLD
+    walk_ratio = walk / (CORRECTION_THRESHOLD * CORRECTION_F3_REFERENCE_MPS)
+    use_correction = walk_ratio > 1.0
+    correction_smoothing = min(
+        max(0.5 * h * walk_ratio**2, MIN_CORRECTION_SMOOTHING_S), MAX_CORRECTION_SMOOTHING_S
+    )
     ctx = rec.RecoveryContext(
         params=params,
         period_s=h,
@@ -233,7 +249,7 @@ def build_estimator(config: EstimatorConfig, params: QuarterVehicleParams) -> Es
         vr_slow_sigma_mps=slow_sd,
         vr_slow_time_s=design.other_error_time_s,
         self_gain=design.self_gain if use_correction else (0.0, 0.0),
-        correction_smoothing_s=min(smoothing, MAX_CORRECTION_SMOOTHING_S),
+        correction_smoothing_s=correction_smoothing,
         r_design=r_design,
         block_steps=n_block,
     )
@@ -254,7 +270,11 @@ def build_estimator(config: EstimatorConfig, params: QuarterVehicleParams) -> Es
         settle = max(settle, 2.0 * rho_max * h)
     c = h / (SETTLE_TIME_S + h)
     se = sigma_o * math.sqrt(c / (2.0 - c))
-    return Estimator(config, params, design, ctx, recovery, sigma_o, settle, se, c, sos)
+    slow_decay = math.exp(-2.0 * h / design.other_error_time_s)
+    slow_scale = 1.0 if config.sliding is SlidingOutput.WHEEL_SPEED else r
+    return Estimator(
+        config, params, design, ctx, recovery, sigma_o, settle, se, c, slow_decay, slow_scale, sos
+    )
 
 
 def initial_state(
@@ -262,6 +282,7 @@ def initial_state(
 ) -> EstimatorState:
     """Estimator state at start-up; the observer starts from the measurement unless x0 is given."""
     batch = None if np.ndim(first.v_mps) == 0 else int(np.shape(first.v_mps)[0])
+    x0_given = x0 is not None
     if x0 is None:
         x0 = obs.state_from_measurement(est.design, first, batch)
     ost = obs.initial_state(est.design, x0, first)
@@ -273,8 +294,20 @@ def initial_state(
     if est.lpf_sos is not None:
         shape = (est.lpf_sos.shape[0], 2) if batch is None else (est.lpf_sos.shape[0], 2, batch)
         lpf = np.zeros(shape)
+    # Started from a measurement, the reduced-order error is one sample's noise; started
+    # from a given state it may be anything up to what re-acquisition tolerates.
+    start_var = (
+        est.innovation_sigma**2 if x0_given is False else (ACQUIRE_SIGMAS * est.innovation_se) ** 2
+    )
     return EstimatorState(
-        ost, rst, lpf, zero, zero + 1.0, zero, zero + WARMUP_TIME_CONSTANTS * est.ctx.smoothing_s
+        ost,
+        rst,
+        lpf,
+        zero,
+        zero + 1.0,
+        zero,
+        zero + WARMUP_TIME_CONSTANTS * est.ctx.smoothing_s,
+        zero + est.design.other_error_var + start_var,
     )
 
 
@@ -422,6 +455,12 @@ def _substep(
     warmup = _num.where(
         acquire, WARMUP_TIME_CONSTANTS * est.ctx.smoothing_s, _num.maximum(state.warmup_s - h, 0.0)
     )
+    p_ss = design.other_error_var
+    slow_var = _num.where(
+        acquire,
+        p_ss + (ACQUIRE_SIGMAS * se) ** 2,
+        p_ss + (state.slow_var - p_ss) * est.slow_decay,
+    )
     settled = (
         (abs(innov_mean) < SETTLED_SIGMAS * se)
         & (sliding_mean < est.sliding_settle_mps)
@@ -456,8 +495,9 @@ def _substep(
         settled,
         est.recovery,
         est.ctx,
+        _num.sqrt(slow_var) * est.slow_scale,
     )
-    new = EstimatorState(ost, rst, lpf, innov_mean, sliding_mean, acquisitions, warmup)
+    new = EstimatorState(ost, rst, lpf, innov_mean, sliding_mean, acquisitions, warmup, slow_var)
     return new, EstimatorOutput(estimate, x, res.nu, res.e_sliding, res.in_sliding_set, settled)
 
 

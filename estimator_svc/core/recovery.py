@@ -402,6 +402,7 @@ def step(
     settled: bool | np.ndarray,
     cfg: RecoveryConfig,
     ctx: RecoveryContext,
+    vr_slow_sigma_mps: _num.FloatOrArray | None = None,
 ) -> tuple[RecoveryState, Estimate]:
     """Advance the recovery by one observer step.
 
@@ -427,6 +428,9 @@ def step(
         Recovery tuning.
     ctx : RecoveryContext
         Design constants.
+    vr_slow_sigma_mps : float or ndarray, optional
+        Current standard deviation of the slow slip error [m/s] (large while the
+        reduced-order observer converges); the design's steady value if omitted.
     """
     p = ctx.params
     h = ctx.period_s
@@ -576,7 +580,8 @@ def step(
     sens = 1.0 / _num.maximum(p.lugre_stiffness_per_m * f3_model, 1e-9) - 1.0 / _num.maximum(
         vr_abs, cfg.min_slip_mps
     )
-    slow_rel = sens * ctx.vr_slow_sigma_mps
+    slow_sd = ctx.vr_slow_sigma_mps if vr_slow_sigma_mps is None else vr_slow_sigma_mps
+    slow_rel = sens * slow_sd
     if blk_n >= ctx.block_steps:
         new = _kf_block(new, settled, rel_reg2, slow_rel * slow_rel, rw_var, cfg, ctx)
     f3_pub = nu_f / ctx.e1
