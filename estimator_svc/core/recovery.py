@@ -194,7 +194,7 @@ def default_recovery_config(kind: Recovery = Recovery.INTEGRAL_KF) -> RecoveryCo
     """Defaults used by the service and the benchmark."""
     return RecoveryConfig(
         kind=kind,
-        smoothing_s=0.02,
+        smoothing_s=0.01,
         block_s=0.01,
         min_slip_mps=0.03,
         min_bristle_m=5e-5,
@@ -252,6 +252,11 @@ class RecoveryState(NamedTuple):
     cusum_neg: _num.FloatOrArray
     changes: _num.FloatOrArray
     primed: _num.FloatOrArray
+    r_fast: _num.FloatOrArray
+    r_slow: _num.FloatOrArray
+    r_var: _num.FloatOrArray
+    r_count: _num.FloatOrArray
+    jump_run: _num.FloatOrArray
 
 
 class Estimate(NamedTuple):
@@ -331,6 +336,11 @@ def initial_recovery_state(
         cusum_neg=zero,
         changes=zero,
         primed=zero,
+        r_fast=zero,
+        r_slow=zero,
+        r_var=zero,
+        r_count=zero,
+        jump_run=zero,
     )
 
 
@@ -564,6 +574,11 @@ def step(
         cusum_pos=st.cusum_pos,
         cusum_neg=st.cusum_neg,
         changes=st.changes,
+        r_fast=st.r_fast,
+        r_slow=st.r_slow,
+        r_var=st.r_var,
+        r_count=st.r_count,
+        jump_run=st.jump_run,
         primed=0.0 * st.primed + 1.0,
     )
     # Relative error of the smoothed regressor, from the measured noise of vr and z.
@@ -605,8 +620,10 @@ def _publish(
     lo = _num.maximum(xi - Z90 * std, 0.0)
     hi = xi + Z90 * std
     # A CUSUM half way to its alarm means the road may have changed: do not vouch for xi then.
-    suspect = (st.cusum_pos > SUSPECT_FRACTION * cfg.cusum_threshold) | (
-        st.cusum_neg > SUSPECT_FRACTION * cfg.cusum_threshold
+    suspect = (
+        (st.cusum_pos > SUSPECT_FRACTION * cfg.cusum_threshold)
+        | (st.cusum_neg > SUSPECT_FRACTION * cfg.cusum_threshold)
+        | (st.jump_run > 0.0)
     )
     valid = (
         observable
@@ -693,7 +710,39 @@ def _kf_block(
     active = obs & started
     cp = _num.where(active, _num.maximum(st.cusum_pos + u - cfg.cusum_drift, 0.0), st.cusum_pos)
     cn = _num.where(active, _num.maximum(st.cusum_neg - u - cfg.cusum_drift, 0.0), st.cusum_neg)
-    alarm = (cp > cfg.cusum_threshold) | (cn > cfg.cusum_threshold)
+    # Step detector on the block's own ratio r = dI / dPsi: a 2-block mean against a
+    # 10-block mean, in units of r's measured scatter. A slow bias (the slow speed error)
+    # shifts both means alike, so it neither hides a jump nor raises a false one.
+    nonzero = _num.absolute(dpsi) > 0.0
+    usable = active & nonzero
+    ratio = i_mean / _num.where(nonzero, dpsi, 1.0 + 0.0 * dpsi)
+    fresh_r = usable & (st.r_count <= 0.0)
+    r_fast = _num.where(
+        usable, _num.where(fresh_r, ratio, st.r_fast + RATIO_FAST * (ratio - st.r_fast)), st.r_fast
+    )
+    r_slow0 = _num.where(fresh_r, ratio, st.r_slow)
+    floor2 = (RATIO_FLOOR_REL * st.xi) ** 2
+    spread = _num.sqrt((floor2 + _num.maximum(st.r_var - floor2, 0.0)) * RATIO_DIFF_GAIN)
+    gap = _num.absolute(r_fast - r_slow0)
+    jump = (
+        usable
+        & (st.r_count >= RATIO_MIN_BLOCKS)
+        & (gap > RATIO_JUMP_SIGMAS * spread)
+        & (gap > RATIO_JUMP_MIN_REL * _num.absolute(st.xi))
+    )
+    jump_run = _num.where(jump, st.jump_run + 1.0, 0.0 * st.jump_run)
+    calm = usable & _num.logical_not(jump)
+    resid = ratio - r_slow0
+    r_slow = _num.where(calm, r_slow0 + RATIO_SLOW * resid, r_slow0)
+    r_var = _num.where(
+        calm & (st.r_count > 0.0), st.r_var + RATIO_VAR * (resid * resid - st.r_var), st.r_var
+    )
+    r_count = _num.where(usable, st.r_count + 1.0, st.r_count)
+    step_alarm = jump_run >= RATIO_JUMP_BLOCKS
+    alarm = (cp > cfg.cusum_threshold) | (cn > cfg.cusum_threshold) | step_alarm
+    # After a change the ratio's history restarts at the new level.
+    r_slow = _num.where(alarm, r_fast, r_slow)
+    jump_run = _num.where(alarm, 0.0 * jump_run, jump_run)
     # A detected change restarts the filter from this block: T at the measurement, xi
     # uncertain again, so the innovation built up under the old xi does not leak in.
     px = _num.where(alarm, px + cfg.xi_jump_std**2, px)
@@ -722,8 +771,27 @@ def _kf_block(
         cusum_pos=cp,
         cusum_neg=cn,
         changes=changes,
+        r_fast=r_fast,
+        r_slow=r_slow,
+        r_var=r_var,
+        r_count=r_count,
+        jump_run=jump_run,
     )
 
+
+RATIO_FAST = 0.5
+RATIO_SLOW = 0.1
+RATIO_VAR = 0.05
+"""Gains per block of the ratio's 2-block mean, 10-block mean and 20-block variance."""
+RATIO_DIFF_GAIN = RATIO_FAST / (2.0 - RATIO_FAST) + RATIO_SLOW / (2.0 - RATIO_SLOW)
+"""Variance of (fast mean - slow mean) per unit variance of a white ratio series."""
+RATIO_JUMP_SIGMAS = 8.0
+RATIO_JUMP_MIN_REL = 0.1
+RATIO_JUMP_BLOCKS = 1
+RATIO_MIN_BLOCKS = 5
+RATIO_FLOOR_REL = 0.01
+"""A step counts when the two means differ by 6 scatters and by 10% of xi, on two blocks
+in a row, after five blocks of history; the scatter is at least 1% of xi."""
 
 SUSPECT_FRACTION = 0.5
 """Fraction of the CUSUM threshold above which a published estimate is not valid."""
