@@ -430,12 +430,7 @@ def _substep(
 
     # Innovation of the f3-free measured combination, and its running mean.
     o_hat = x @ design.innovation_row
-    s_hat_now = design.sliding_row[design.sliding_index] * (
-        x[design.sliding_index] if one else x[:, design.sliding_index]
-    )
-    innov = obs.other_bar(design, meas, float(s_hat_now) if one else s_hat_now) - (
-        float(o_hat) if one else o_hat
-    )
+    innov = res.o_bar - (float(o_hat) if one else o_hat)
     h = design.period_s
     c = est.monitor_gain
     innov_mean = state.innov_mean + c * (innov - state.innov_mean)
@@ -477,7 +472,7 @@ def _substep(
     zz = x[idx.z] if one else x[:, idx.z]
     if one:
         v, w, zz = float(v), float(w), float(zz)
-    s_meas = obs.sliding_measurement(design, meas)
+    s_meas = res.s_meas
     s_hat = design.sliding_row[design.sliding_index] * (
         x[design.sliding_index] if one else x[:, design.sliding_index]
     )

@@ -113,11 +113,17 @@ class StepResult(NamedTuple):
         Sliding error at the end of the step (after the injection) [m/s].
     in_sliding_set : bool or ndarray
         Whether the implicit step ended inside the discrete sliding set.
+    o_bar : float or ndarray
+        The f3-free measured combination at the new instant (see `other_bar`).
+    s_meas : float or ndarray
+        The measured sliding output at the new instant [m/s].
     """
 
     nu: float | np.ndarray
     e_sliding: float | np.ndarray
     in_sliding_set: bool | np.ndarray
+    o_bar: float | np.ndarray
+    s_meas: float | np.ndarray
 
 
 def _step_matrix(design: ObserverDesign, omega: _num.FloatOrArray) -> np.ndarray:
@@ -233,7 +239,8 @@ def step(
     c = float(design.sliding_row[pivot])
     s_hat = c * _component(x, pivot)
     o_prev = other_bar(design, last, s_hat)
-    do = other_bar(design, meas, s_hat) - o_prev
+    o_now = other_bar(design, meas, s_hat)
+    do = o_now - o_prev
     if x.ndim == 1:
         vec = np.empty(n + 6)
         vec[:n] = x
@@ -286,4 +293,6 @@ def step(
     released = state.slip_sched * decay
     slip_sched = _num.where(vr_abs > released, vr_abs, released)
     new_state = ObserverState(x=x_new, w=w, slip_sched=slip_sched, last=meas)
-    return new_state, StepResult(nu=nu, e_sliding=e_sliding, in_sliding_set=in_set)
+    return new_state, StepResult(
+        nu=nu, e_sliding=e_sliding, in_sliding_set=in_set, o_bar=o_now, s_meas=s_meas
+    )
