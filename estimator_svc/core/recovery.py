@@ -35,13 +35,20 @@ two-state Kalman filter over blocks of ``block_steps`` observer steps.
   by the declared noise) by the same filter as the injection, so that
   F(xi phi) = xi F(phi) holds on any slip profile.
 * The band's variance is the posterior variance of xi, plus the effect of
-  the slow error of the reduced-order speed estimate (its steady variance
-  from the Kalman design, through d xi / d v = xi (1 / (sigma0 f3) - 1 / vr):
+  the slow error of the reduced-order speed estimate (its current variance,
+  passed in by the estimator, through d xi / d v = xi (1 / (sigma0 f3) - 1 / vr):
   the slip is read against that estimate) and a relative floor for model
-  error. A two-sided CUSUM on the normalised innovations detects surface
-  changes and re-opens the xi covariance.
+  error. The same slow-error term weighs the filter's process noise, so
+  low-slip data, whose xi is most sensitive to it, count for less.
+* Surface changes restart the filter (T at the measurement, the xi covariance
+  re-opened). A step detector compares a 2-block mean of the block ratio
+  dI / dPsi with a 10-block mean in units of its measured scatter (a slow bias
+  moves both alike); a two-sided CUSUM on the normalised innovations catches
+  slower changes. While either is half way to an alarm the estimate is not
+  published as valid.
 * When |vr| or z is too small (not observable), the filter still tracks T
-  but its gain on xi is zero: xi is held, and its variance grows slowly.
+  but its gain on xi is zero: xi is held, and its variance grows at
+  `xi_unobserved_walk_per_sqrt_s` because the road may change unseen.
 """
 
 from __future__ import annotations
