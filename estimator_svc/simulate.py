@@ -25,7 +25,7 @@ from sim_ecu.sensors import Measurements, measure, sensor_sigmas
 
 from . import metrics as met
 from .core.design import NoiseSpec, SlidingOutput, default_noise_spec
-from .core.estimator import EstimatorKind
+from .core.estimator import Estimator, EstimatorKind
 from .core.model import ModelKind
 from .core.params import paper_parameters
 from .offline import EstimatorRun, build, run_estimator
@@ -107,10 +107,15 @@ def estimate(
     model: ModelKind = ModelKind.RIGID,
     sliding: SlidingOutput = SlidingOutput.WHEEL_SPEED,
     progress: Progress | None = None,
+    est: Estimator | None = None,
 ) -> tuple[Measurements, EstimatorRun]:
-    """Measure the truth under ``spec`` and run one estimator over it."""
+    """Measure the truth under ``spec`` and run one estimator over it (``est`` if given, else
+    one built for the kind, rate, declared noise, model and sliding output)."""
     meas = measure(truth, spec, rate_hz)
-    est = build(kind, rate_hz, declared_noise(scenario, spec), paper_parameters(), model, sliding)
+    if est is None:
+        est = build(
+            kind, rate_hz, declared_noise(scenario, spec), paper_parameters(), model, sliding
+        )
     fresh = meas.fresh_v if sliding is SlidingOutput.VEHICLE_SPEED else meas.fresh_wr
     run = run_estimator(
         est,
@@ -219,8 +224,16 @@ def simulate(opts: SimulateOptions) -> dict[str, object]:
     started = time.perf_counter()
     truth = run_plant(scenario, opts.rate_hz, progress=progress.fraction_callback(n_steps))
     progress.complete_part(n_steps)
+    est = build(
+        opts.estimator,
+        opts.rate_hz,
+        declared_noise(scenario, spec),
+        paper_parameters(),
+        opts.model,
+        opts.sliding,
+    )
     meas, run = estimate(
-        scenario, truth, spec, opts.estimator, opts.rate_hz, opts.model, opts.sliding, progress
+        scenario, truth, spec, opts.estimator, opts.rate_hz, opts.model, opts.sliding, progress, est
     )
     _, run_smo = estimate(
         scenario,
@@ -261,14 +274,6 @@ def simulate(opts: SimulateOptions) -> dict[str, object]:
         figures = [
             p.name for p in write_figures(opts.out_dir, truth, run, run_paper, run_smo, label, e1)
         ]
-    est = build(
-        opts.estimator,
-        opts.rate_hz,
-        declared_noise(scenario, spec),
-        paper_parameters(),
-        opts.model,
-        opts.sliding,
-    )
     result: dict[str, object] = {
         "scenario": scenario.name,
         "description": scenario.description,

@@ -30,6 +30,6 @@ def test_bounds_are_ordered_and_scale_with_noise() -> None:
         assert p.known_state > 5.0 * r.known_state
         # Ten times fewer samples of white noise: sqrt(10) = 3.16 times the bound (the
         # sensitivities are smooth, so decimation loses only the sample count).
-        assert s.known_state / r.known_state == np.clip(s.known_state / r.known_state, 2.9, 3.4)
+        assert 2.9 <= s.known_state / r.known_state <= 3.4
     # Dry at low slip is much harder to identify than snow.
     assert real[1].known_state > 10.0 * real[0].known_state

@@ -54,13 +54,15 @@ import enum
 import functools
 import math
 from dataclasses import dataclass
+from typing import overload
 
 import numpy as np
 import scipy.linalg
 
+from . import _num
 from .model import ModelKind, Output, StateSpace, separating_transform, state_space
 from .params import QuarterVehicleParams
-from .sta import STA_C1, STA_C2, StaGains, sta_robustness_margin
+from .sta import StaGains, design_sta_gains, sta_robustness_margin
 
 
 class SlidingOutput(enum.Enum):
@@ -149,14 +151,19 @@ class GainSchedule:
             if not getattr(self, name) >= 0.0:
                 raise ValueError(f"gain schedule {name} must be >= 0, got {getattr(self, name)!r}")
 
-    def delta(self, vr_abs_mps: float) -> float:
-        """Perturbation derivative bound at a slip speed [m/s^3]."""
-        return self.delta0_mps3 + self.delta_slope_mps3_per_mps * min(vr_abs_mps, self.vr_cap_mps)
+    @overload
+    def delta(self, vr_abs_mps: float) -> float: ...
+    @overload
+    def delta(self, vr_abs_mps: np.ndarray) -> np.ndarray: ...
+    def delta(self, vr_abs_mps: _num.FloatOrArray) -> _num.FloatOrArray:
+        """Perturbation derivative bound at a slip speed, elementwise [m/s^3]."""
+        return self.delta0_mps3 + self.delta_slope_mps3_per_mps * _num.minimum(
+            vr_abs_mps, self.vr_cap_mps
+        )
 
     def gains(self, vr_abs_mps: float) -> StaGains:
         """STA gains at a slip speed."""
-        d = self.delta(vr_abs_mps)
-        return StaGains(k1=STA_C1 * math.sqrt(d), k2=STA_C2 * d, k3=2.0 * self.zeta1_per_s)
+        return design_sta_gains(self.delta(vr_abs_mps), self.zeta1_per_s)
 
 
 def default_noise_spec() -> NoiseSpec:

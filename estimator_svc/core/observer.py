@@ -41,7 +41,7 @@ import numpy as np
 
 from . import _num
 from .design import ObserverDesign, SlidingOutput
-from .sta import STA_C1, STA_C2, explicit_sta_step, implicit_sta_step
+from .sta import explicit_sta_step, implicit_sta_step, scheduled_gains
 
 
 class FrontEnd(enum.Enum):
@@ -256,12 +256,7 @@ def step(
     s_meas = sliding_measurement(design, meas)
 
     sched = design.schedule
-    delta = sched.delta0_mps3 + sched.delta_slope_mps3_per_mps * _num.minimum(
-        state.slip_sched, sched.vr_cap_mps
-    )
-    k1 = STA_C1 * _num.sqrt(delta)
-    k2 = STA_C2 * delta
-    k3 = 2.0 * sched.zeta1_per_s
+    k1, k2, k3 = scheduled_gains(sched.delta(state.slip_sched), sched.zeta1_per_s)
     fresh = meas.fresh_sliding
 
     in_set: bool | np.ndarray

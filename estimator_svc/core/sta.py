@@ -115,6 +115,14 @@ STA_C2 = 2.0
 _ROOT_FLOOR = 1e-300
 
 
+def scheduled_gains(
+    delta: _num.FloatOrArray, zeta1: float
+) -> tuple[_num.FloatOrArray, _num.FloatOrArray, float]:
+    """(K1, K2, K3) = (c1 sqrt(delta), c2 delta, 2 zeta1), elementwise: the loop's form of
+    `design_sta_gains`, without the validation a frozen record costs per step."""
+    return STA_C1 * _num.sqrt(delta), STA_C2 * delta, 2.0 * zeta1
+
+
 def design_sta_gains(delta: float, zeta1: float) -> StaGains:
     """STA gains meeting the conditions with a factor two of margin.
 
@@ -127,7 +135,8 @@ def design_sta_gains(delta: float, zeta1: float) -> StaGains:
     """
     if delta <= 0.0 or not math.isfinite(delta):
         raise ValueError(f"perturbation bound delta must be finite and > 0, got {delta!r}")
-    return StaGains(k1=STA_C1 * math.sqrt(delta), k2=STA_C2 * delta, k3=2.0 * zeta1)
+    k1, k2, k3 = scheduled_gains(delta, zeta1)
+    return StaGains(k1=float(k1), k2=float(k2), k3=k3)
 
 
 def implicit_sta_step(
