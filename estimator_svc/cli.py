@@ -3,7 +3,11 @@
 Sub-commands:
 
 * ``simulate``: the plant and the estimator offline, writing ``trace.csv``,
-  ``metrics.json`` and the paper's figures.
+  ``metrics.json`` and the paper's figures;
+* ``run``: the service on a CAN bus, from a configuration file;
+* ``check-config``: validate a configuration (and its DBC mapping) without starting;
+* ``demo``: the simulated ECU and the service on an in-process virtual bus,
+  with a live view, a summary and a plot.
 """
 
 from __future__ import annotations
@@ -78,7 +82,111 @@ def build_parser() -> argparse.ArgumentParser:
         "--no-figures", action="store_true", help="skip the PNG figures and their extra runs"
     )
     sim.add_argument("--no-progress", action="store_true", help="no progress bar")
+    _add_service_parsers(sub)
     return parser
+
+
+def _add_service_parsers(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    run = sub.add_parser("run", help="run the service on a CAN bus")
+    run.add_argument("--config", type=Path, required=True, help="TOML configuration file")
+    run.add_argument("--duration", type=_positive_float, help="stop after this many seconds")
+    run.add_argument("--stats-out", type=Path, help="write the final counters as JSON here")
+    run.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
+    chk = sub.add_parser("check-config", help="validate a configuration file and its mapping")
+    chk.add_argument("config", type=Path, help="TOML configuration file")
+    demo = sub.add_parser(
+        "demo", help="simulated ECU and service on an in-process virtual bus (no kernel CAN)"
+    )
+    demo.add_argument("--scenario", default="paper", choices=sorted(SCENARIOS))
+    demo.add_argument("--seconds", type=_positive_float, help="run length (default: scenario's)")
+    demo.add_argument(
+        "--noise",
+        default="realistic",
+        choices=[m.value for m in NoiseModel],
+        help="sensor noise of the simulated ECU (default realistic)",
+    )
+    demo.add_argument("--out", type=Path, default=Path("out/demo"), help="output directory")
+    demo.add_argument("--no-live", action="store_true", help="no live view")
+
+
+def _load_checked(path: Path):  # type: ignore[no-untyped-def]
+    from .can.mapping import resolve
+    from .config import load
+
+    cfg = load(path)
+    return cfg, resolve(cfg)
+
+
+def _run_check_config(args: argparse.Namespace) -> int:
+    from .config import ConfigError
+
+    try:
+        cfg, mapping = _load_checked(args.config)
+    except ConfigError as exc:
+        print(f"estimator-svc: config error: {exc}", file=sys.stderr)
+        return 2
+    ins = ", ".join(
+        f"{b.name}={b.message}.{b.signal.name} [{b.unit or '-'}]" for b in mapping.inputs.values()
+    )
+    print(f"{args.config}: ok; bus {cfg.bus.interface} {cfg.bus.channel}; inputs {ins}")
+    return 0
+
+
+def _run_service(args: argparse.Namespace) -> int:
+    import logging
+
+    import can
+
+    from .config import ConfigError
+    from .service import Service, apply_realtime
+
+    logging.basicConfig(level=args.log_level, format="%(levelname)s %(name)s: %(message)s")
+    log = logging.getLogger("estimator_svc")
+    try:
+        cfg, mapping = _load_checked(args.config)
+        svc = Service(cfg, mapping=mapping)
+    except (ConfigError, DesignError) as exc:
+        print(f"estimator-svc: config error: {exc}", file=sys.stderr)
+        return 2
+    svc.install_signal_handlers()
+    apply_realtime(cfg.loop.realtime_priority, cfg.loop.cpu_affinity)
+    try:
+        svc.open()
+    except (can.CanError, OSError, ValueError) as exc:
+        print(
+            f"estimator-svc: cannot open {cfg.bus.interface} {cfg.bus.channel}: {exc}",
+            file=sys.stderr,
+        )
+        return 1
+    est = mapping.estimate
+    log.info(
+        "running on %s %s: inputs %s; period %g ms; estimate %s every %d period(s)%s",
+        cfg.bus.interface,
+        cfg.bus.channel,
+        ", ".join(f"{m.db.name} (timeout {m.timeout_s * 1e3:g} ms)" for m in mapping.rx.values()),
+        cfg.loop.period_ms,
+        f"0x{est.frame_id:X}" if est else "none",
+        cfg.loop.publish_divisor,
+        " (listen-only)" if cfg.bus.listen_only else "",
+    )
+    summary_ = svc.run(args.duration)
+    log.info(
+        "stopped: %d estimates, %d frames sent, %d overruns",
+        summary_["estimates"],
+        summary_["tx"]["sent"],
+        summary_["loop"]["overruns"],
+    )
+    if args.stats_out is not None:
+        args.stats_out.parent.mkdir(parents=True, exist_ok=True)
+        args.stats_out.write_text(json.dumps(summary_, indent=2) + "\n")
+    return 0
+
+
+def _run_demo(args: argparse.Namespace) -> int:
+    from .demo import run_demo
+
+    run_demo(args.scenario, args.seconds, NoiseModel(args.noise), args.out, not args.no_live)
+    return 0
 
 
 def _run_simulate(args: argparse.Namespace) -> int:
@@ -151,9 +259,13 @@ def summary(result: dict[str, object]) -> str:
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``estimator-svc``."""
     args = build_parser().parse_args(argv)
-    if args.command == "simulate":
-        return _run_simulate(args)
-    return 2
+    commands = {
+        "simulate": _run_simulate,
+        "run": _run_service,
+        "check-config": _run_check_config,
+        "demo": _run_demo,
+    }
+    return commands[args.command](args)
 
 
 if __name__ == "__main__":

@@ -5,18 +5,23 @@ Sub-commands:
 * ``list``: the built-in scenarios, one line each;
 * ``record``: run the plant through a scenario and write its ground truth
   (states, brake torque command and actuator output, xi, f3, mu, friction
-  force) as CSV, for scoring an estimator run.
+  force) as CSV, for scoring an estimator run;
+* ``run``: send the scenario's sensor frames on a CAN bus in real time, with
+  optional faults, and record the ground truth it used (CSV or MCAP).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import signal
 import sys
+import threading
 from pathlib import Path
 
 import numpy as np
 
-from .scenarios import SCENARIOS, Truth, get_scenario, run_plant
+from .scenarios import SCENARIOS, NoiseModel, Truth, default_sensors, get_scenario, run_plant
 
 TRUTH_COLUMNS = (
     "t_s",
@@ -63,7 +68,10 @@ def main(argv: list[str] | None = None) -> int:
         "--rate-hz", type=float, default=1000.0, help="sample rate of the trajectory [Hz]"
     )
     rec.add_argument("--out", type=Path, required=True, help="CSV file to write")
+    _add_run_parser(sub)
     args = parser.parse_args(argv)
+    if args.command == "run":
+        return _run(args)
     if args.command == "list":
         for name, sc in SCENARIOS.items():
             surfaces = " -> ".join(f"{seg.label} (xi {seg.xi:g})" for seg in sc.road)
@@ -81,6 +89,168 @@ def main(argv: list[str] | None = None) -> int:
     args.out.parent.mkdir(parents=True, exist_ok=True)
     write_truth_csv(args.out, truth)
     print(f"wrote {truth.t_s.size} samples of {scenario.name} to {args.out}")
+    return 0
+
+
+def _window(text: str) -> tuple[float, float]:
+    start, _, dur = text.partition(":")
+    try:
+        a, b = float(start), float(dur) if dur else float("inf")
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected START[:DURATION] in s, got {text!r}") from None
+    if a < 0 or not b > 0:
+        raise argparse.ArgumentTypeError(f"need START >= 0 and DURATION > 0, got {text!r}")
+    return a, b
+
+
+def _stuck(text: str) -> tuple[str, tuple[float, float]]:
+    sensor, _, rest = text.partition(":")
+    return sensor, _window(rest)
+
+
+def _cycle(text: str) -> tuple[str, float]:
+    name, eq, ms = text.partition("=")
+    try:
+        value = float(ms)
+    except ValueError:
+        value = -1.0
+    if not eq or not value > 0:
+        raise argparse.ArgumentTypeError(f"expected MESSAGE=MS with MS > 0, got {text!r}")
+    return name, value * 1e-3
+
+
+def _add_run_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    from .ecu import DEFAULT_BRAKE_GAIN_NM_PER_BAR, PLANT_MESSAGES, SENSORS
+
+    run = sub.add_parser(
+        "run",
+        help="send a scenario's sensor frames on a CAN bus in real time",
+        description=(
+            "Integrate the scenario's plant (cached after the first run) and send its sensor "
+            "frames at the DBC cycle times, with counters and checksums, optionally with faults."
+        ),
+    )
+    run.add_argument("--scenario", required=True, help="scenario name (see 'sim-ecu list')")
+    run.add_argument("--interface", default="socketcan", help="python-can interface")
+    run.add_argument("--channel", default="vcan0", help="python-can channel")
+    run.add_argument(
+        "--noise",
+        choices=[m.value for m in NoiseModel],
+        default="none",
+        help="sensor noise model (default none; frames are quantised by the DBC anyway)",
+    )
+    run.add_argument("--noise-level", type=float, default=0.05, help="level of --noise paper")
+    run.add_argument("--seed", type=int, default=1, help="seed of the sensor noise")
+    run.add_argument("--corner", default="FL", help="corner the plant is (FL, FR, RL, RR)")
+    run.add_argument("--duration", type=float, help="run length [s]; repeats the scenario")
+    run.add_argument(
+        "--cycle-ms",
+        type=_cycle,
+        action="append",
+        default=[],
+        metavar="MESSAGE=MS",
+        help=f"cycle time of one message (of {', '.join(PLANT_MESSAGES)})",
+    )
+    run.add_argument("--all-cycles-ms", type=float, help="cycle time of every plant message [ms]")
+    run.add_argument("--jitter-ms", type=float, default=0.0, help="delay frames by U(0, J) ms")
+    run.add_argument("--drop", type=float, default=0.0, help="drop frames with probability P")
+    run.add_argument(
+        "--stuck",
+        type=_stuck,
+        action="append",
+        default=[],
+        metavar="SENSOR:START[:DURATION]",
+        help=f"freeze a sensor ({', '.join(SENSORS)})",
+    )
+    run.add_argument(
+        "--pause",
+        type=_window,
+        action="append",
+        default=[],
+        metavar="START[:DURATION]",
+        help="send nothing for a while (s of scenario time)",
+    )
+    run.add_argument(
+        "--brake-gain",
+        type=float,
+        default=DEFAULT_BRAKE_GAIN_NM_PER_BAR,
+        help="brake torque per bar for the BrakePressure frame [N m/bar]",
+    )
+    run.add_argument("--truth", type=Path, help="write the ground truth used (.csv or .mcap)")
+    run.add_argument("--start-delay", type=float, default=0.0, help="wait before sending [s]")
+    run.add_argument("--quiet", action="store_true", help="no summary line at the end")
+
+
+def _run(args: argparse.Namespace) -> int:
+    import can
+
+    from .ecu import EcuConfig, Faults, SimulatedEcu, Window, cached_truth
+    from .truth_log import write_truth
+
+    try:
+        scenario = get_scenario(args.scenario)
+        sensors = default_sensors(NoiseModel(args.noise), args.seed)
+        if sensors.model is NoiseModel.PAPER:
+            from dataclasses import replace
+
+            sensors = replace(sensors, level=args.noise_level)
+        cycles = dict(args.cycle_ms)
+        if args.all_cycles_ms is not None:
+            from .ecu import PLANT_MESSAGES
+
+            cycles = {name: args.all_cycles_ms * 1e-3 for name in PLANT_MESSAGES} | cycles
+        faults = Faults(
+            jitter_s=args.jitter_ms * 1e-3,
+            drop_probability=args.drop,
+            stuck=tuple((s, Window(*w)) for s, w in args.stuck),
+            pauses=tuple(Window(*w) for w in args.pause),
+            seed=args.seed + 1000,
+        )
+        cfg = EcuConfig(
+            scenario=scenario,
+            sensors=sensors,
+            corner=args.corner,
+            duration_s=args.duration,
+            cycle_s=cycles,
+            brake_gain_nm_per_bar=args.brake_gain,
+            faults=faults,
+        )
+        ecu = SimulatedEcu(cfg, cached_truth(scenario))
+    except ValueError as exc:
+        print(f"sim-ecu: {exc}", file=sys.stderr)
+        return 2
+    stop = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: stop.set())
+    try:
+        bus = can.Bus(
+            interface=args.interface,
+            channel=args.channel,
+            receive_own_messages=False,
+            ignore_config=True,
+        )
+    except (can.CanError, OSError, ValueError) as exc:
+        print(f"sim-ecu: cannot open {args.interface} {args.channel}: {exc}", file=sys.stderr)
+        return 1
+    try:
+        if args.start_delay > 0:
+            stop.wait(args.start_delay)
+        stats = ecu.run(bus, stop)
+    finally:
+        bus.shutdown()
+    if args.truth is not None:
+        write_truth(args.truth, ecu)
+    if not args.quiet:
+        print(
+            json.dumps(
+                {
+                    "sent": stats.sent,
+                    "dropped": stats.dropped,
+                    "paused": stats.paused,
+                    "send_errors": stats.send_errors,
+                }
+            )
+        )
     return 0
 
 

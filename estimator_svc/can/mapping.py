@@ -1,0 +1,352 @@
+"""Resolve the configuration against the DBC: which frames carry which inputs, and how.
+
+Nothing here knows the project's own message names: every name comes from
+the configuration and is looked up in the loaded databases, and every
+mismatch (a missing message or signal, an unknown unit, a checksum that is
+not a whole byte) is a `ConfigError` that names the configuration key.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import cantools
+from cantools.database.can import Database
+from cantools.database.can import Message as DbcMessage
+from cantools.database.can import Signal as DbcSignal
+
+from ..config import ConfigError, E2EConfig, InputSource, ServiceConfig
+from . import e2e, units
+
+CYCLE_TIME_ATTRIBUTE = "GenMsgCycleTime"
+INVALID_VALUE_ATTRIBUTE = "GenSigInvalidValue"
+FALLBACK_CYCLE_S = 0.01
+"""Cycle time assumed for a message whose DBC gives none [s]."""
+
+
+@dataclass(frozen=True)
+class Protection:
+    """Where a message's counter and checksum are and how the checksum is computed."""
+
+    counter: str | None
+    counter_bits: int
+    checksum: str | None
+    checksum_byte: int
+    checksum_fn: e2e.ChecksumFn | None
+    algorithm: str
+
+
+@dataclass(frozen=True)
+class SignalCheck:
+    """A mapped signal's raw invalid value and physical range, from the DBC."""
+
+    name: str
+    scale: float
+    offset: float
+    invalid_raw: int | None
+    minimum: float | None
+    maximum: float | None
+
+    def physical(self, raw: float) -> float:
+        return raw * self.scale + self.offset
+
+    def in_range(self, value: float) -> bool:
+        # Half a resolution step of tolerance: the range is given in physical units
+        # and the largest raw value may round just past it.
+        tol = 0.5 * abs(self.scale)
+        if self.minimum is not None and value < self.minimum - tol:
+            return False
+        return not (self.maximum is not None and value > self.maximum + tol)
+
+
+@dataclass(frozen=True)
+class Binding:
+    """One observer input: the signal carrying it and the factor to the observer's unit."""
+
+    name: str
+    message: str
+    signal: SignalCheck
+    factor: float
+    unit: str
+    """The DBC's unit string (for messages)."""
+
+
+@dataclass(frozen=True)
+class RxMessage:
+    """A received message with its checks."""
+
+    db: DbcMessage
+    frame_id: int
+    is_extended: bool
+    length: int
+    cycle_s: float
+    timeout_s: float
+    protection: Protection
+    bindings: tuple[Binding, ...]
+
+
+@dataclass(frozen=True)
+class TxMessage:
+    """A transmitted message: output field -> signal, with its protection and cycle time."""
+
+    db: DbcMessage
+    frame_id: int
+    is_extended: bool
+    length: int
+    cycle_s: float | None
+    protection: Protection
+    fields: dict[str, str]
+    signals: dict[str, DbcSignal]
+
+
+@dataclass(frozen=True)
+class Mapping:
+    """Everything the receive and transmit paths need from the DBC."""
+
+    db: Database
+    rx: dict[tuple[int, bool], RxMessage]
+    inputs: dict[str, Binding]
+    input_message: dict[str, RxMessage]
+    estimate: TxMessage | None
+    status: TxMessage | None
+
+    def can_filters(self) -> list[dict[str, int | bool]]:
+        """Kernel filters that pass exactly the mapped input frames."""
+        return [
+            {
+                "can_id": fid,
+                "can_mask": 0x1FFFFFFF if ext else 0x7FF,
+                "extended": ext,
+            }
+            for (fid, ext) in sorted(self.rx)
+        ]
+
+
+def load_databases(paths: tuple[Path, ...]) -> Database:
+    """Load DBC files strictly and merge them into one database."""
+    db = Database(strict=True)
+    for path in paths:
+        try:
+            part = cantools.database.load_file(str(path), strict=True)
+        except Exception as exc:  # cantools raises several types for a bad file
+            raise ConfigError("dbc.files", f"cannot load {path}: {exc}") from None
+        if not isinstance(part, Database):
+            raise ConfigError("dbc.files", f"{path} is not a CAN database")
+        for msg in part.messages:
+            for other in db.messages:
+                if (
+                    other.frame_id == msg.frame_id
+                    and other.is_extended_frame == msg.is_extended_frame
+                ):
+                    raise ConfigError(
+                        "dbc.files",
+                        f"frame 0x{msg.frame_id:X} is defined twice ({other.name}, {msg.name})",
+                    )
+        db.messages.extend(part.messages)
+    db.refresh()
+    return db
+
+
+def attribute(obj: DbcMessage | DbcSignal, name: str) -> float | None:
+    data = getattr(obj, "dbc", None)
+    if data is None or name not in data.attributes:
+        return None
+    return float(data.attributes[name].value)
+
+
+def cycle_time_s(msg: DbcMessage) -> float | None:
+    """The message's GenMsgCycleTime [s], None if absent or zero."""
+    ms = msg.cycle_time if msg.cycle_time else attribute(msg, CYCLE_TIME_ATTRIBUTE)
+    return float(ms) * 1e-3 if ms else None
+
+
+def _message(db: Database, name: str, key: str) -> DbcMessage:
+    try:
+        return db.get_message_by_name(name)
+    except KeyError:
+        close = [m.name for m in db.messages if m.name.lower() == name.lower()]
+        hint = f" (did you mean {close[0]}?)" if close else ""
+        raise ConfigError(key, f"message {name!r} is not in the DBC{hint}") from None
+
+
+def _signal(msg: DbcMessage, name: str, key: str) -> DbcSignal:
+    for sig in msg.signals:
+        if sig.name == name:
+            return sig
+    known = ", ".join(s.name for s in msg.signals)
+    raise ConfigError(key, f"signal {name!r} is not in message {msg.name} (it has: {known})")
+
+
+def _check_of(sig: DbcSignal) -> SignalCheck:
+    invalid = attribute(sig, INVALID_VALUE_ATTRIBUTE)
+    # A DBC range of [0|0] means "no range given".
+    lo, hi = sig.minimum, sig.maximum
+    if lo is not None and hi is not None and lo == hi == 0:
+        lo = hi = None
+    return SignalCheck(
+        name=sig.name,
+        scale=float(sig.scale),
+        offset=float(sig.offset),
+        invalid_raw=None if invalid is None else int(invalid),
+        minimum=None if lo is None else float(lo),
+        maximum=None if hi is None else float(hi),
+    )
+
+
+def _byte_of(sig: DbcSignal, key: str) -> int:
+    aligned = sig.start % 8 == (0 if sig.byte_order == "little_endian" else 7)
+    if sig.length != 8 or not aligned:
+        raise ConfigError(key, f"checksum signal {sig.name} must be 8 bits on a byte boundary")
+    return sig.start // 8
+
+
+def _find_suffix(msg: DbcMessage, suffix: str) -> str | None:
+    found = [s.name for s in msg.signals if suffix and s.name.endswith(suffix)]
+    if len(found) > 1:
+        raise ConfigError(
+            f"e2e.messages.{msg.name}",
+            f"several signals end with {suffix!r} ({', '.join(found)}); name one",
+        )
+    return found[0] if found else None
+
+
+def protection_of(msg: DbcMessage, cfg: E2EConfig) -> Protection:
+    """The counter and checksum of a message, by configured name or by suffix."""
+    override = cfg.messages.get(msg.name)
+    key = f"e2e.messages.{msg.name}"
+    algorithm = override.algorithm if override and override.algorithm else cfg.algorithm
+    counter = override.counter if override and override.counter else None
+    checksum = override.checksum if override and override.checksum else None
+    if counter is None:
+        counter = _find_suffix(msg, cfg.counter_suffix)
+    if checksum is None and algorithm != "none":
+        checksum = _find_suffix(msg, cfg.checksum_suffix)
+    counter_bits = _signal(msg, counter, f"{key}.counter").length if counter else 0
+    fn = e2e.CHECKSUMS[algorithm]
+    byte = -1
+    if checksum is not None and fn is not None:
+        byte = _byte_of(_signal(msg, checksum, f"{key}.checksum"), f"{key}.checksum")
+    else:
+        checksum, fn = None, None
+    return Protection(counter, counter_bits, checksum, byte, fn, algorithm)
+
+
+def _binding(name: str, src: InputSource, msg: DbcMessage, wheel_radius_m: float) -> Binding:
+    key = f"inputs.{name}"
+    sig = _signal(msg, src.signal, f"{key}.signal")
+    unit = sig.unit or ""
+    if src.gain_nm_per_bar is not None and name != "brake":
+        raise ConfigError(f"{key}.gain_nm_per_bar", "only applies to inputs.brake")
+    try:
+        if name == "vehicle_speed":
+            factor = units.factor(unit, units.Quantity.LINEAR_SPEED) if src.scale is None else 1.0
+        elif name == "wheel_speed":
+            quantity = units.classify_speed(unit)
+            if src.scale is not None:
+                factor = 1.0
+            elif quantity is units.Quantity.ANGULAR_SPEED:
+                factor = units.factor(unit, quantity)
+            elif quantity is units.Quantity.LINEAR_SPEED:
+                # A wheel's circumferential speed: divide by the rolling radius.
+                factor = units.factor(unit, quantity) / wheel_radius_m
+            else:
+                raise units.UnitError(
+                    f"unit {unit!r} is neither an angular speed "
+                    f"({', '.join(units.known_units(units.Quantity.ANGULAR_SPEED))}) "
+                    f"nor a linear speed "
+                    f"({', '.join(units.known_units(units.Quantity.LINEAR_SPEED))})"
+                )
+        else:
+            factor = _brake_factor(unit, src, key)
+    except units.UnitError as exc:
+        raise ConfigError(
+            f"{key}.signal", f"{msg.name}.{sig.name}: {exc}; set {key}.scale to convert by hand"
+        ) from None
+    if src.scale is not None:
+        factor = src.scale * (src.gain_nm_per_bar or 1.0)
+    return Binding(name, msg.name, _check_of(sig), factor, unit)
+
+
+def _brake_factor(unit: str, src: InputSource, key: str) -> float:
+    key_unit = units.normalise(unit)
+    if key_unit in units.known_units(units.Quantity.PRESSURE):
+        if src.gain_nm_per_bar is None:
+            raise ConfigError(
+                f"{key}.gain_nm_per_bar",
+                f"the brake signal is a pressure ({unit}); give the torque per bar",
+            )
+        return units.factor(unit, units.Quantity.PRESSURE) * src.gain_nm_per_bar
+    if src.gain_nm_per_bar is not None:
+        raise ConfigError(
+            f"{key}.gain_nm_per_bar", f"the brake signal is not a pressure (unit {unit!r})"
+        )
+    return units.factor(unit, units.Quantity.TORQUE)
+
+
+def tx_message(
+    db: Database, name: str, cfg: E2EConfig, fields: dict[str, str] | None = None, key: str = ""
+) -> TxMessage:
+    """A message to transmit; ``fields`` maps field names to signals (default: every signal by
+    its own name)."""
+    msg = _message(db, name, f"{key}.message" if key else "message")
+    if fields is None:
+        fields = {s.name: s.name for s in msg.signals}
+    sigs = {field: _signal(msg, sig, f"{key}.signals.{field}") for field, sig in fields.items()}
+    return TxMessage(
+        db=msg,
+        frame_id=msg.frame_id,
+        is_extended=msg.is_extended_frame,
+        length=msg.length,
+        cycle_s=cycle_time_s(msg),
+        protection=protection_of(msg, cfg),
+        fields=dict(fields),
+        signals=sigs,
+    )
+
+
+def resolve(cfg: ServiceConfig, db: Database | None = None) -> Mapping:
+    """Build the mapping of a configuration (loading its DBC files unless ``db`` is given)."""
+    if db is None:
+        db = load_databases(cfg.dbc_files)
+    by_message: dict[str, list[Binding]] = {}
+    timeouts: dict[str, float] = {}
+    inputs = {}
+    for name, src in cfg.inputs.items():
+        msg = _message(db, src.message, f"inputs.{name}.signal")
+        b = _binding(name, src, msg, cfg.vehicle.wheel_radius_m)
+        inputs[name] = b
+        by_message.setdefault(msg.name, []).append(b)
+        cycle = cycle_time_s(msg) or FALLBACK_CYCLE_S
+        timeout = src.timeout_ms * 1e-3 if src.timeout_ms else cfg.timeout_factor * cycle
+        timeouts[msg.name] = min(timeouts.get(msg.name, math.inf), timeout)
+    rx: dict[tuple[int, bool], RxMessage] = {}
+    input_message = {}
+    for name, bindings in by_message.items():
+        msg = db.get_message_by_name(name)
+        cycle = cycle_time_s(msg) or FALLBACK_CYCLE_S
+        r = RxMessage(
+            db=msg,
+            frame_id=msg.frame_id,
+            is_extended=msg.is_extended_frame,
+            length=msg.length,
+            cycle_s=cycle,
+            timeout_s=timeouts[name],
+            protection=protection_of(msg, cfg.e2e),
+            bindings=tuple(bindings),
+        )
+        rx[(msg.frame_id, msg.is_extended_frame)] = r
+        for b in bindings:
+            input_message[b.name] = r
+    estimate = status = None
+    if cfg.estimate is not None:
+        estimate = tx_message(
+            db, cfg.estimate.message, cfg.e2e, cfg.estimate.signals, "outputs.estimate"
+        )
+    if cfg.status is not None:
+        status = tx_message(db, cfg.status.message, cfg.e2e, cfg.status.signals, "outputs.status")
+    for tx in (estimate, status):
+        if tx is not None and (tx.frame_id, tx.is_extended) in rx:
+            raise ConfigError("outputs", f"{tx.db.name} is also mapped as an input")
+    return Mapping(db, rx, inputs, input_message, estimate, status)

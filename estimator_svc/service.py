@@ -1,0 +1,382 @@
+"""The estimator service: CAN in, observer in a fixed-period loop, estimate frames out.
+
+One thread does everything, in this order at every deadline:
+
+1. drain the frames the bus has queued (non-blocking) into the `InputParser`;
+2. time out stale messages and decide whether the inputs are valid;
+3. step the estimator once per elapsed period (more than once after an
+   overrun, with the held inputs), or hold it while the inputs are invalid;
+4. send the estimate frame (every ``publish_divisor`` periods) and the
+   status frame (at its cycle time).
+
+A single thread keeps the pipeline deterministic and free of lock and GIL
+hand-offs; a frame waits at most one period before it is used. While the
+inputs are invalid the last estimate is held and published with its valid
+flag cleared; after an invalid stretch longer than ``max_catch_up`` periods
+the observer restarts from the measurements.
+"""
+
+from __future__ import annotations
+
+import enum
+import logging
+import math
+import signal
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import can
+import numpy as np
+
+from .can.mapping import Mapping, resolve
+from .can.rx import InputParser
+from .can.tx import FrameEncoder
+from .config import CORNERS, ServiceConfig
+from .core import estimator as est_mod
+from .core import observer as obs
+from .core.design import NoiseSpec, default_noise_spec
+from .core.recovery import SurfaceClass, classify_surface
+from .offline import estimator_config
+from .ratekeeper import Ratekeeper, set_realtime, set_timer_slack_ns
+
+log = logging.getLogger("estimator_svc")
+
+MAX_FRAMES_PER_PERIOD = 2000
+"""Frames drained per period at most, so a flood cannot starve the loop."""
+
+LATENCY_WINDOW = 1 << 16
+
+
+class ServiceState(enum.IntEnum):
+    """The service's state as published in the status frame (values are the DBC codes)."""
+
+    STARTING = 0
+    RUNNING = 1
+    DEGRADED = 2
+    INPUTS_INVALID = 3
+    STOPPING = 4
+    FAULT = 5
+
+
+class Published(dict):  # type: ignore[type-arg]
+    """Field values of the last estimate frame (field names of ``outputs.estimate``)."""
+
+
+@dataclass(frozen=True)
+class TickRecord:
+    """What one period did, for live views and recorders."""
+
+    t_s: float
+    """Time since the loop started [s] (period index times period)."""
+    inputs_valid: bool
+    v_mps: float
+    wr_radps: float
+    tb_nm: float
+    xi: float
+    xi_lo: float
+    xi_hi: float
+    mu: float
+    valid: bool
+    observable: bool
+    surface: SurfaceClass
+    state: ServiceState
+    periods: int
+
+
+def open_bus(cfg: ServiceConfig, mapping: Mapping) -> can.BusABC:
+    """Open the bus with every python-can argument explicit (no can.conf, no CAN_* variables)."""
+    kwargs: dict[str, Any] = {
+        "interface": cfg.bus.interface,
+        "channel": cfg.bus.channel,
+        "receive_own_messages": False,
+        "fd": cfg.bus.fd,
+        "can_filters": mapping.can_filters() if cfg.bus.kernel_filters else None,
+        "ignore_config": True,
+    }
+    if cfg.bus.bitrate > 0:
+        kwargs["bitrate"] = cfg.bus.bitrate
+    return can.Bus(**kwargs)
+
+
+def declared_noise(cfg: ServiceConfig) -> NoiseSpec:
+    base = default_noise_spec()
+    return NoiseSpec(
+        cfg.estimator.speed_sigma_mps,
+        cfg.estimator.wheel_sigma_radps,
+        base.torque_sigma_nm,
+        base.bristle_sigma_m_per_s,
+    )
+
+
+class Service:
+    """The friction estimator on a CAN bus.
+
+    Parameters
+    ----------
+    cfg : ServiceConfig
+        Validated configuration.
+    bus : can.BusABC, optional
+        An open bus to use (the caller keeps ownership); opened from the
+        configuration by `run` otherwise.
+    mapping : Mapping, optional
+        Resolved mapping (resolved from the configuration if omitted).
+    estimator : Estimator, optional
+        Built estimator (built from the configuration if omitted).
+    """
+
+    def __init__(
+        self,
+        cfg: ServiceConfig,
+        bus: can.BusABC | None = None,
+        mapping: Mapping | None = None,
+        estimator: est_mod.Estimator | None = None,
+    ) -> None:
+        self.cfg = cfg
+        self.mapping = mapping if mapping is not None else resolve(cfg)
+        self.est = estimator
+        if self.est is None:
+            ecfg = estimator_config(
+                cfg.estimator.kind, 1.0 / cfg.loop.period_s, declared_noise(cfg)
+            )
+            self.est = est_mod.build_estimator(ecfg, cfg.vehicle)
+        self.parser = InputParser(self.mapping)
+        self.bus = bus
+        self._owns_bus = bus is None
+        self.keeper = Ratekeeper(cfg.loop.period_s)
+        self.enc_estimate = FrameEncoder(self.mapping.estimate) if self.mapping.estimate else None
+        self.enc_status = FrameEncoder(self.mapping.status) if self.mapping.status else None
+        status_s = cfg.loop.status_period_ms * 1e-3
+        if status_s <= 0.0 and self.mapping.status is not None:
+            status_s = self.mapping.status.cycle_s or 0.1
+        self.status_every = max(1, round(status_s / cfg.loop.period_s)) if status_s > 0 else 0
+        self.state = ServiceState.STARTING
+        self.est_state: est_mod.EstimatorState | None = None
+        self.invalid_periods = 0
+        self.restarts = 0
+        self.sent = 0
+        self.tx_errors = 0
+        self.estimates = 0
+        self._last_wheel_seq = 0
+        self._corner = CORNERS.index(cfg.estimator.corner)
+        self.published = Published(
+            xi=math.nan,
+            mu=math.nan,
+            confidence=0.0,
+            observable=0,
+            valid=0,
+            surface=int(SurfaceClass.UNKNOWN),
+            corner=self._corner,
+            xi_band=math.nan,
+        )
+        self._band = (math.nan, math.nan)
+        self._latency = np.zeros(LATENCY_WINDOW)
+        self._latency_n = 0
+        self._pending_sources: list[float] = []
+        self.on_tick: Callable[[TickRecord], None] | None = None
+        self.stop_event = threading.Event()
+
+    # -- one period -------------------------------------------------------------------------
+
+    def _drain(self, now_ns: int) -> None:
+        bus = self.bus
+        assert bus is not None
+        feed = self.parser.feed
+        wheel_seq = self.parser.seq("wheel_speed")
+        for _ in range(MAX_FRAMES_PER_PERIOD):
+            msg = bus.recv(timeout=0.0)
+            if msg is None:
+                break
+            feed(msg, now_ns)
+            seq = self.parser.seq("wheel_speed")
+            if seq != wheel_seq:
+                wheel_seq = seq
+                self._pending_sources.append(self.parser.source_timestamp("wheel_speed"))
+
+    def _measurement(self, fresh: bool) -> obs.Measurement:
+        p = self.parser
+        return obs.Measurement(
+            p.value("vehicle_speed"), p.value("wheel_speed"), p.value("brake"), fresh
+        )
+
+    def tick(self, now_ns: int, periods: int, t_s: float) -> TickRecord:
+        """Run one period: drain, validate, estimate, publish."""
+        self._drain(now_ns)
+        p = self.parser
+        p.update(now_ns)
+        inputs_valid = p.valid("vehicle_speed") and p.valid("wheel_speed") and p.valid("brake")
+        assert self.est is not None
+        est = self.est
+        out = None
+        if inputs_valid:
+            seq = p.seq("wheel_speed")
+            fresh = seq != self._last_wheel_seq
+            self._last_wheel_seq = seq
+            if self.est_state is None or self.invalid_periods > self.cfg.loop.max_catch_up:
+                if self.est_state is not None:
+                    self.restarts += 1
+                self.est_state = est_mod.initial_state(est, self._measurement(True))
+            else:
+                stale = self._measurement(False)
+                steps = min(periods + self.invalid_periods, self.cfg.loop.max_catch_up + 1)
+                for _ in range(steps - 1):
+                    self.est_state, out = est_mod.step(self.est_state, stale, est)
+                self.est_state, out = est_mod.step(self.est_state, self._measurement(fresh), est)
+            self.invalid_periods = 0
+        elif self.est_state is not None:
+            self.invalid_periods += periods
+        pub = self.published
+        if out is not None:
+            e = out.estimate
+            valid = bool(e.valid)
+            pub["xi"] = float(e.xi)
+            pub["mu"] = float(e.mu)
+            pub["confidence"] = max(0.0, min(100.0, 100.0 * (1.0 - float(e.rel_std))))
+            pub["observable"] = int(bool(e.observable))
+            pub["valid"] = int(valid)
+            pub["surface"] = int(classify_surface(float(e.xi), valid))
+            pub["xi_band"] = 0.5 * (float(e.xi_hi) - float(e.xi_lo))
+            self._band = (float(e.xi_lo), float(e.xi_hi))
+            self.estimates += 1
+        else:
+            # Held: the last values with the flags cleared, never a new guess.
+            pub["valid"] = 0
+            pub["observable"] = 0
+            pub["surface"] = int(SurfaceClass.UNKNOWN)
+        self.state = self._state(inputs_valid)
+        k = self.keeper.index
+        publish = self.enc_estimate is not None and k % self.cfg.loop.publish_divisor == 0
+        if publish and self._send(self.enc_estimate.frame(pub)):  # type: ignore[union-attr]
+            self._record_latency()
+        if self.enc_status is not None and self.status_every and k % self.status_every == 0:
+            self._send(self.enc_status.frame(self.status_fields()))
+        rec = TickRecord(
+            t_s,
+            inputs_valid,
+            p.value("vehicle_speed"),
+            p.value("wheel_speed"),
+            p.value("brake"),
+            pub["xi"],
+            self._band[0],
+            self._band[1],
+            pub["mu"],
+            bool(pub["valid"]),
+            bool(pub["observable"]),
+            SurfaceClass(pub["surface"]),
+            self.state,
+            periods,
+        )
+        if self.on_tick is not None:
+            self.on_tick(rec)
+        return rec
+
+    def _state(self, inputs_valid: bool) -> ServiceState:
+        if self.est_state is None:
+            return ServiceState.STARTING
+        if not inputs_valid:
+            return ServiceState.INPUTS_INVALID
+        return ServiceState.RUNNING
+
+    def _send(self, msg: can.Message) -> bool:
+        if self.cfg.bus.listen_only:
+            return False
+        assert self.bus is not None
+        try:
+            self.bus.send(msg, timeout=0.0)
+        except can.CanError:
+            self.tx_errors += 1
+            return False
+        self.sent += 1
+        return True
+
+    def _record_latency(self) -> None:
+        if not self._pending_sources:
+            return
+        now = time.time()
+        for ts in self._pending_sources:
+            if math.isfinite(ts) and ts > 0.0:
+                self._latency[self._latency_n % LATENCY_WINDOW] = now - ts
+                self._latency_n += 1
+        self._pending_sources.clear()
+
+    def status_fields(self) -> dict[str, float]:
+        rx = self.parser.stats
+        return {
+            "state": int(self.state),
+            "loop_overruns": min(self.keeper.overruns, 65535),
+            "input_timeouts": min(rx.timeouts, 255),
+            "bad_frames": min(rx.bad_frames + rx.error_frames, 65535),
+        }
+
+    # -- the loop ---------------------------------------------------------------------------
+
+    def open(self) -> None:
+        """Open the configured bus (the service then owns it and shuts it down at the end)."""
+        if self.bus is None:
+            self.bus = open_bus(self.cfg, self.mapping)
+            self._owns_bus = True
+
+    def run(self, duration_s: float | None = None) -> dict[str, Any]:
+        """Run until `stop` (or SIGTERM/SIGINT when installed) or for ``duration_s``."""
+        self.open()
+        set_timer_slack_ns(1)
+        keeper = self.keeper
+        keeper.start()
+        period = self.cfg.loop.period_s
+        end_index = None if duration_s is None else int(round(duration_s / period))
+        try:
+            while not self.stop_event.is_set():
+                tick = keeper.wait()
+                self.tick(tick.now_ns, tick.periods, tick.index * period)
+                if end_index is not None and tick.index >= end_index:
+                    break
+        finally:
+            self.state = ServiceState.STOPPING
+            if self.enc_status is not None and self.bus is not None:
+                self._send(self.enc_status.frame(self.status_fields()))
+            if self._owns_bus and self.bus is not None:
+                self.bus.shutdown()
+                self.bus = None
+        return self.summary()
+
+    def stop(self) -> None:
+        """Ask the loop to stop (thread- and signal-safe)."""
+        self.stop_event.set()
+
+    def install_signal_handlers(self) -> None:
+        """Stop cleanly on SIGTERM and SIGINT."""
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            signal.signal(sig, lambda *_: self.stop())
+
+    def latency_ms(self) -> np.ndarray:
+        """Input frame (wheel speed) to the estimate frame that first used it [ms]."""
+        n = min(self._latency_n, LATENCY_WINDOW)
+        return self._latency[:n] * 1e3
+
+    def summary(self) -> dict[str, Any]:
+        """Counters and timing figures of the run so far."""
+        lat = self.latency_ms()
+        out: dict[str, Any] = {
+            "state": self.state.name.lower(),
+            "loop": self.keeper.stats(),
+            "rx": self.parser.stats.as_dict(),
+            "tx": {"sent": self.sent, "errors": self.tx_errors},
+            "estimates": self.estimates,
+            "restarts": self.restarts,
+            "published": {k: float(v) for k, v in self.published.items()},
+        }
+        if lat.size:
+            out["latency_ms"] = {
+                "n": int(lat.size),
+                "p50": float(np.percentile(lat, 50)),
+                "p99": float(np.percentile(lat, 99)),
+                "max": float(lat.max()),
+            }
+        return out
+
+
+def apply_realtime(priority: int, cpus: tuple[int, ...]) -> None:
+    for problem in set_realtime(priority, cpus):
+        log.warning("%s; running without it", problem)

@@ -1,0 +1,357 @@
+"""The simulated ECU: the plant's sensor frames on a CAN bus, in real time, with faults.
+
+The plant is open loop (the brake command is scripted, nothing the
+estimator sends changes it), so its trajectory is integrated before the
+frames start, at the same 0.1 ms step as offline, and cached on disk; the
+frames then leave at the DBC cycle times on absolute monotonic deadlines,
+each carrying the sensor sample of its send time. Counters and checksums
+are computed per frame, so ``send_periodic`` (which cannot update them) is
+not used.
+
+The simulated corner (FL by default) carries the plant's wheel speed and
+brake torque; the other wheels roll freely at v / r without brake torque;
+brake pressure is the torque divided by a gain.
+
+Faults for hardware-in-the-loop tests: frame jitter (each frame delayed by
+U(0, J)), dropped frames (counters still advance), a stuck sensor (its
+value frozen for a while) and bus pauses (nothing sent, counters advance).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import heapq
+import inspect
+import math
+import os
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import can
+import numpy as np
+
+from estimator_svc.can.mapping import TxMessage, cycle_time_s, load_databases, tx_message
+from estimator_svc.can.tx import FrameEncoder
+from estimator_svc.config import CORNERS, E2EConfig, builtin_dbc_dir
+from estimator_svc.ratekeeper import set_timer_slack_ns
+
+from . import plant as plant_mod
+from . import scenarios as sc_mod
+from .plant import PlantState
+from .scenarios import Scenario, SensorSpec, Truth, run_plant
+from .sensors import Measurements, measure
+
+SAMPLE_RATE_HZ = 1000.0
+"""Rate of the precomputed trajectory and sensor samples [Hz]."""
+
+DEFAULT_BRAKE_GAIN_NM_PER_BAR = 25.0
+SENSORS = ("vehicle-speed", "wheel-speed", "brake-torque")
+DEFAULT_DBC = "friction_estimator.dbc"
+ECU_E2E = E2EConfig("crc8-j1850-id", "_Counter", "_Checksum", {})
+
+# Signals of the project's DBC that the ECU fills, per message; "{c}" is a corner.
+PLANT_MESSAGES = (
+    "VehicleSpeed",
+    "WheelSpeedsFront",
+    "WheelSpeedsRear",
+    "BrakeTorqueFront",
+    "BrakeTorqueRear",
+    "BrakePressure",
+)
+
+
+@dataclass(frozen=True)
+class Window:
+    """A time window [start, start + duration) of the scenario [s]."""
+
+    start_s: float
+    duration_s: float
+
+    def contains(self, t_s: float) -> bool:
+        return self.start_s <= t_s < self.start_s + self.duration_s
+
+
+@dataclass(frozen=True)
+class Faults:
+    """Faults the ECU injects."""
+
+    jitter_s: float = 0.0
+    drop_probability: float = 0.0
+    stuck: tuple[tuple[str, Window], ...] = ()
+    """(sensor, window): the sensor's value is frozen at its value at the window's start."""
+    pauses: tuple[Window, ...] = ()
+    seed: int = 7
+
+    def __post_init__(self) -> None:
+        if not (0.0 <= self.jitter_s < 1.0):
+            raise ValueError(f"jitter must be in [0, 1) s, got {self.jitter_s}")
+        if not (0.0 <= self.drop_probability <= 1.0):
+            raise ValueError(f"drop probability must be in [0, 1], got {self.drop_probability}")
+        for sensor, _ in self.stuck:
+            if sensor not in SENSORS:
+                raise ValueError(f"unknown sensor {sensor!r}; known: {', '.join(SENSORS)}")
+
+
+@dataclass(frozen=True)
+class EcuConfig:
+    """What the simulated ECU sends."""
+
+    scenario: Scenario
+    sensors: SensorSpec
+    corner: str = "FL"
+    duration_s: float | None = None
+    """Run length [s]; the scenario's own by default. Longer runs repeat the scenario."""
+    cycle_s: dict[str, float] = field(default_factory=dict)
+    """Cycle-time overrides by message name [s]."""
+    brake_gain_nm_per_bar: float = DEFAULT_BRAKE_GAIN_NM_PER_BAR
+    faults: Faults = Faults()
+    dbc: Path | None = None
+
+    def __post_init__(self) -> None:
+        if self.corner not in CORNERS:
+            raise ValueError(f"corner must be one of {', '.join(CORNERS)}, got {self.corner!r}")
+        for name, cyc in self.cycle_s.items():
+            if not cyc > 0.0:
+                raise ValueError(f"cycle time of {name} must be > 0, got {cyc}")
+
+
+def _code_hash() -> str:
+    h = hashlib.sha256()
+    for mod in (plant_mod, sc_mod):
+        h.update(inspect.getsource(mod).encode())
+    return h.hexdigest()[:16]
+
+
+def cache_dir() -> Path:
+    """Where precomputed trajectories are kept ($FRICTION_CACHE_DIR, else the XDG cache)."""
+    env = os.environ.get("FRICTION_CACHE_DIR")
+    if env:
+        return Path(env)
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base) / "friction-estimator"
+
+
+def cached_truth(scenario: Scenario, progress: Callable[[float], None] | None = None) -> Truth:
+    """The scenario's trajectory at 1 kHz, from the cache or integrated (and cached)."""
+    key = hashlib.sha256(
+        (repr(asdict(scenario)) + _code_hash() + repr(SAMPLE_RATE_HZ)).encode()
+    ).hexdigest()[:20]
+    path = cache_dir() / "truth" / f"{scenario.name}-{key}.npz"
+    if path.is_file():
+        try:
+            with np.load(path) as z:
+                return Truth(
+                    z["t_s"], z["x"], z["cmd"], z["xi"], z["f3"], z["mu"], z["fx"], scenario
+                )
+        except (OSError, KeyError, ValueError):
+            pass
+    truth = run_plant(scenario, SAMPLE_RATE_HZ, progress=progress)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f"{path.stem}.{os.getpid()}.tmp.npz")
+        np.savez(
+            tmp,
+            t_s=truth.t_s,
+            x=truth.x,
+            cmd=truth.brake_cmd_nm,
+            xi=truth.xi,
+            f3=truth.f3,
+            mu=truth.mu,
+            fx=truth.friction_force_n,
+        )
+        os.replace(tmp, path)
+    except OSError:
+        pass  # a read-only cache only costs the integration next time
+    return truth
+
+
+@dataclass
+class EcuStats:
+    """What the ECU did."""
+
+    sent: dict[str, int] = field(default_factory=dict)
+    dropped: int = 0
+    paused: int = 0
+    send_errors: int = 0
+    lateness_max_us: float = 0.0
+
+
+class SimulatedEcu:
+    """Sends the plant's frames for one scenario.
+
+    Parameters
+    ----------
+    cfg : EcuConfig
+        Scenario, sensors, faults.
+    truth : Truth, optional
+        Precomputed trajectory at 1 kHz (`cached_truth` if omitted).
+    """
+
+    def __init__(self, cfg: EcuConfig, truth: Truth | None = None) -> None:
+        self.cfg = cfg
+        self.truth = truth if truth is not None else cached_truth(cfg.scenario)
+        self.meas: Measurements = measure(self.truth, cfg.sensors, SAMPLE_RATE_HZ)
+        db = load_databases((cfg.dbc or builtin_dbc_dir() / DEFAULT_DBC,))
+        self.messages: dict[str, TxMessage] = {
+            name: tx_message(db, name, ECU_E2E) for name in PLANT_MESSAGES
+        }
+        self.encoders = {name: FrameEncoder(spec) for name, spec in self.messages.items()}
+        self.cycle_s = {
+            name: cfg.cycle_s.get(name, cycle_time_s(spec.db) or 0.01)
+            for name, spec in self.messages.items()
+        }
+        unknown = set(cfg.cycle_s) - set(self.messages)
+        if unknown:
+            raise ValueError(f"no such plant message: {', '.join(sorted(unknown))}")
+        self.radius_m = cfg.scenario.plant_params().radius_m
+        self.duration_s = cfg.duration_s if cfg.duration_s is not None else cfg.scenario.duration_s
+        self.stats = EcuStats(sent={name: 0 for name in self.messages})
+        self._rng = np.random.default_rng(cfg.faults.seed)
+        self._n = self.truth.t_s.shape[0]
+        self.t0_wall_ns = 0
+        self.t0_mono_ns = 0
+
+    # -- values ---------------------------------------------------------------------------
+
+    def _index(self, t_s: float) -> int:
+        """Sample index at scenario time t (the latest sample at or before it)."""
+        k = int(math.floor(t_s * SAMPLE_RATE_HZ + 1e-9))
+        period = self._n - 1
+        return k % period if k >= period else k
+
+    def sensor(self, name: str, t_s: float) -> float:
+        """A sensor's reading at time t, with a stuck fault applied."""
+        for sensor, win in self.cfg.faults.stuck:
+            if sensor == name and win.contains(t_s):
+                t_s = win.start_s
+        k = self._index(t_s)
+        if name == "vehicle-speed":
+            return float(self.meas.v_mps[k])
+        if name == "wheel-speed":
+            return float(self.meas.wr_radps[k])
+        return float(self.meas.tb_nm[k])
+
+    def values(self, message: str, t_s: float) -> dict[str, float]:
+        """Signal values of a plant message at time t (signal names of the project's DBC)."""
+        v = self.sensor("vehicle-speed", t_s)
+        corner = self.cfg.corner
+        free = v / self.radius_m
+        wheel = {c: free for c in CORNERS}
+        wheel[corner] = self.sensor("wheel-speed", t_s)
+        torque = {c: 0.0 for c in CORNERS}
+        torque[corner] = self.sensor("brake-torque", t_s)
+        if message == "VehicleSpeed":
+            return {"VehicleSpeed": v * 3.6}
+        if message == "WheelSpeedsFront":
+            return {"WheelSpeed_FL": wheel["FL"], "WheelSpeed_FR": wheel["FR"]}
+        if message == "WheelSpeedsRear":
+            return {"WheelSpeed_RL": wheel["RL"], "WheelSpeed_RR": wheel["RR"]}
+        if message == "BrakeTorqueFront":
+            return {"BrakeTorque_FL": torque["FL"], "BrakeTorque_FR": torque["FR"]}
+        if message == "BrakeTorqueRear":
+            return {"BrakeTorque_RL": torque["RL"], "BrakeTorque_RR": torque["RR"]}
+        gain = self.cfg.brake_gain_nm_per_bar
+        return {f"BrakePressure_{c}": torque[c] / gain for c in CORNERS}
+
+    def frame(self, message: str, t_s: float) -> can.Message:
+        """The protected frame of a message at time t (advances its counter)."""
+        return self.encoders[message].frame(self.values(message, t_s))
+
+    # -- real time ------------------------------------------------------------------------
+
+    def schedule(self) -> list[tuple[float, int, str]]:
+        """Nominal send times of every frame over the run: (t, order, message)."""
+        events = []
+        for order, (name, cyc) in enumerate(self.cycle_s.items()):
+            n = int(math.floor(self.duration_s / cyc + 1e-9)) + 1
+            events.extend((i * cyc, order, name) for i in range(n))
+        events.sort()
+        return events
+
+    def run(
+        self,
+        bus: can.BusABC,
+        stop: threading.Event | None = None,
+        on_start: Callable[[SimulatedEcu], None] | None = None,
+    ) -> EcuStats:
+        """Send the frames in real time until the run ends or ``stop`` is set."""
+        set_timer_slack_ns(1)
+        faults = self.cfg.faults
+        stop = stop or threading.Event()
+        nominal = self.schedule()
+        queue: list[tuple[float, int, can.Message, str]] = []
+        seq = 0
+        i = 0
+        self.t0_wall_ns = time.time_ns()
+        self.t0_mono_ns = t0 = time.monotonic_ns()
+        if on_start is not None:
+            on_start(self)
+        while (i < len(nominal) or queue) and not stop.is_set():
+            t_next = nominal[i][0] if i < len(nominal) else math.inf
+            if queue and queue[0][0] < t_next:
+                t_next = queue[0][0]
+            now = (time.monotonic_ns() - t0) * 1e-9
+            if t_next > now:
+                time.sleep(min(t_next - now, 0.05))
+                continue
+            self.stats.lateness_max_us = max(self.stats.lateness_max_us, (now - t_next) * 1e6)
+            while i < len(nominal) and nominal[i][0] <= now:
+                t_s, _, name = nominal[i]
+                i += 1
+                msg = self.frame(name, t_s)
+                if any(w.contains(t_s) for w in faults.pauses):
+                    self.stats.paused += 1
+                    continue
+                if faults.drop_probability and self._rng.random() < faults.drop_probability:
+                    self.stats.dropped += 1
+                    continue
+                delay = self._rng.uniform(0.0, faults.jitter_s) if faults.jitter_s else 0.0
+                heapq.heappush(queue, (t_s + delay, seq, msg, name))
+                seq += 1
+            while queue and queue[0][0] <= now:
+                _, _, msg, name = heapq.heappop(queue)
+                try:
+                    bus.send(msg, timeout=0.0)
+                    self.stats.sent[name] += 1
+                except can.CanError:
+                    self.stats.send_errors += 1
+        return self.stats
+
+    def truth_rows(self) -> np.ndarray:
+        """The ground truth over the run as rows [t, wall time, plant state, xi, f3, mu]."""
+        n = int(math.floor(self.duration_s * SAMPLE_RATE_HZ + 1e-9)) + 1
+        t = np.arange(n) / SAMPLE_RATE_HZ
+        k = np.array([self._index(x) for x in t])
+        tr = self.truth
+        return np.column_stack(
+            [
+                t,
+                self.t0_wall_ns * 1e-9 + t,
+                tr.x[k],
+                tr.brake_cmd_nm[k],
+                tr.xi[k],
+                tr.f3[k],
+                tr.mu[k],
+                tr.x[k, PlantState.V] - self.radius_m * tr.x[k, PlantState.WR],
+            ]
+        )
+
+
+TRUTH_FIELDS = (
+    "t_s",
+    "t_wall_s",
+    "v_mps",
+    "ww_radps",
+    "wr_radps",
+    "th_rad",
+    "z_m",
+    "tb_nm",
+    "tb_cmd_nm",
+    "xi",
+    "f3_mps",
+    "mu",
+    "vr_mps",
+)
