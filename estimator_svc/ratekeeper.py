@@ -62,6 +62,7 @@ class Tick:
     """Index of the period this wake-up serves (skipped periods included)."""
     now_ns: int
     lateness_ns: int
+    """Wake-up time minus the deadline it slept for (the first missed one after an overrun)."""
     periods: int
     """Periods since the previous wake-up: 1, or more after an overrun."""
 

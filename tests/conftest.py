@@ -6,12 +6,16 @@ import functools
 
 import pytest
 
+from sim_ecu.ecu import SAMPLE_RATE_HZ, cached_truth
 from sim_ecu.scenarios import Truth, get_scenario, run_plant
 
 
 @functools.cache
 def truth_of(name: str, rate_hz: float) -> Truth:
-    """Plant trajectory of a built-in scenario, sampled at rate_hz (cached)."""
+    """Plant trajectory of a built-in scenario, sampled at rate_hz (cached; at the ECU's
+    rate also on disk, where the simulated ECU finds it)."""
+    if rate_hz == SAMPLE_RATE_HZ:
+        return cached_truth(get_scenario(name))
     return run_plant(get_scenario(name), rate_hz)
 
 

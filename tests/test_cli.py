@@ -61,3 +61,35 @@ def test_bad_arguments_fail_with_a_message(tmp_path: Path) -> None:
         "--no-figures",
     )
     assert res.returncode == 2 and "zero" in res.stderr
+
+
+def test_check_config_accepts_the_defaults_and_names_a_broken_key(tmp_path: Path) -> None:
+    good = tmp_path / "good.toml"
+    good.write_text('[bus]\nchannel = "vcan7"\n')
+    res = _run("check-config", str(good))
+    assert res.returncode == 0, res.stderr
+    assert "wheel_speed=WheelSpeedsFront.WheelSpeed_FL [rad/s]" in res.stdout
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[inputs.wheel_speed]\nsignal = "WheelSpeedsFront.WheelSpeed_XX"\n')
+    res = _run("check-config", str(bad))
+    assert res.returncode == 2
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and "inputs.wheel_speed.signal" in lines[0]
+
+
+def test_run_refuses_a_broken_config_before_opening_the_bus(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[loop]\nperiod_ms = -1\n")
+    res = _run("run", "--config", str(bad))
+    assert res.returncode == 2 and "loop.period_ms" in res.stderr
+
+
+def test_demo_writes_summary_and_plot(tmp_path: Path) -> None:
+    out = tmp_path / "demo"
+    res = _run("demo", "--seconds", "1.5", "--no-live", "--out", str(out))
+    assert res.returncode == 0, res.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["scenario"] == "paper" and summary["estimate_frames"] > 1000
+    assert summary["plateaus"][0]["surface"] == "snow"
+    assert (out / "xi.png").stat().st_size > 10_000
+    assert "median err" in res.stdout

@@ -32,3 +32,37 @@ def test_sensor_quantisation_matches_the_dbc() -> None:
     )
     assert wheel.unit == "rad/s" and spec.wheel_lsb_radps == pytest.approx(wheel.scale, rel=1e-12)
     assert torque.unit == "N m" and spec.brake_lsb_nm == pytest.approx(torque.scale, rel=1e-12)
+
+
+def _every_message() -> list[str]:
+    return [m.name for m in cantools.database.load_file(str(DBC), strict=True).messages]
+
+
+@pytest.mark.parametrize("name", _every_message())
+def test_round_trip_to_exact_bytes(name: str) -> None:
+    """Raw values decode to what was encoded and re-encode to the same bytes, for values at
+    both ends of each signal's raw range and in between."""
+    db = cantools.database.load_file(str(DBC), strict=True)
+    msg = db.get_message_by_name(name)
+    for pattern in (0, 1, 2):
+        raw = {}
+        for sig in msg.signals:
+            top = (1 << sig.length) - 1
+            raw[sig.name] = (0, top, (top * 5) // 11)[pattern]
+        data = msg.encode(raw, scaling=False, strict=False)
+        assert len(data) == msg.length
+        assert msg.decode(data, scaling=False, decode_choices=False) == raw
+        assert (
+            msg.encode(
+                msg.decode(data, scaling=False, decode_choices=False), scaling=False, strict=False
+            )
+            == data
+        )
+
+
+def test_cycle_times_and_invalid_values() -> None:
+    db = cantools.database.load_file(str(DBC), strict=True)
+    cycles = {m.name: m.cycle_time for m in db.messages}
+    assert cycles["WheelSpeedsFront"] == 1 and cycles["FrictionEstimatorStatus"] == 100
+    wheel = db.get_message_by_name("WheelSpeedsFront").get_signal_by_name("WheelSpeed_FL")
+    assert wheel.dbc is not None and wheel.dbc.attributes["GenSigInvalidValue"].value == 65535

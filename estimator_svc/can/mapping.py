@@ -239,14 +239,16 @@ def _binding(name: str, src: InputSource, msg: DbcMessage, wheel_radius_m: float
     unit = sig.unit or ""
     if src.gain_nm_per_bar is not None and name != "brake":
         raise ConfigError(f"{key}.gain_nm_per_bar", "only applies to inputs.brake")
+    if src.scale is not None:
+        # A factor given by hand replaces the unit lookup (DBCs often leave units empty).
+        factor = src.scale * (src.gain_nm_per_bar or 1.0)
+        return Binding(name, msg.name, _check_of(sig), factor, unit)
     try:
         if name == "vehicle_speed":
-            factor = units.factor(unit, units.Quantity.LINEAR_SPEED) if src.scale is None else 1.0
+            factor = units.factor(unit, units.Quantity.LINEAR_SPEED)
         elif name == "wheel_speed":
             quantity = units.classify_speed(unit)
-            if src.scale is not None:
-                factor = 1.0
-            elif quantity is units.Quantity.ANGULAR_SPEED:
+            if quantity is units.Quantity.ANGULAR_SPEED:
                 factor = units.factor(unit, quantity)
             elif quantity is units.Quantity.LINEAR_SPEED:
                 # A wheel's circumferential speed: divide by the rolling radius.
@@ -264,8 +266,6 @@ def _binding(name: str, src: InputSource, msg: DbcMessage, wheel_radius_m: float
         raise ConfigError(
             f"{key}.signal", f"{msg.name}.{sig.name}: {exc}; set {key}.scale to convert by hand"
         ) from None
-    if src.scale is not None:
-        factor = src.scale * (src.gain_nm_per_bar or 1.0)
     return Binding(name, msg.name, _check_of(sig), factor, unit)
 
 

@@ -1,0 +1,163 @@
+"""Configuration validation and its resolution against a DBC."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import pytest
+
+from estimator_svc import config as cfg_mod
+from estimator_svc.can.mapping import resolve
+from estimator_svc.config import ConfigError
+
+# A third-party DBC: wheel speed in rpm, vehicle speed in m/s, brake as a pressure in kPa,
+# a Motorola checksum byte and an XOR checksum. Nothing in it is named like ours.
+OTHER_DBC = """VERSION ""
+
+NS_ :
+
+BS_:
+
+BU_: ESC GW
+
+BO_ 1200 ESP_Speeds: 8 ESC
+ SG_ WhlSpd_FL : 7|16@0+ (0.1,0) [0|6000] "rpm" GW
+ SG_ VehSpd : 23|16@0+ (0.01,0) [0|100] "m/s" GW
+ SG_ ESP_Alive : 51|4@0+ (1,0) [0|15] "" GW
+ SG_ ESP_CRC : 63|8@0+ (1,0) [0|255] "" GW
+
+BO_ 1201 ESP_Brake: 8 ESC
+ SG_ BrkPrs_FL : 0|16@1+ (0.1,0) [0|25000] "kPa" GW
+ SG_ BrkPrs_Mystery : 16|16@1+ (1,0) [0|100] "furlong" GW
+
+BO_ 1202 GW_Friction: 8 GW
+ SG_ Adhesion : 0|16@1+ (0.001,0) [0|60] "" ESC
+ SG_ AdhesionOk : 16|1@1+ (1,0) [0|1] "" ESC
+
+BA_DEF_ BO_ "GenMsgCycleTime" INT 0 65535;
+BA_DEF_DEF_ "GenMsgCycleTime" 0;
+BA_ "GenMsgCycleTime" BO_ 1200 5;
+BA_ "GenMsgCycleTime" BO_ 1201 20;
+"""
+
+OTHER_CONFIG = """
+[dbc]
+files = ["other.dbc"]
+
+[e2e]
+algorithm = "none"
+
+[e2e.messages.ESP_Speeds]
+algorithm = "xor8"
+counter = "ESP_Alive"
+checksum = "ESP_CRC"
+
+[inputs.vehicle_speed]
+signal = "ESP_Speeds.VehSpd"
+
+[inputs.wheel_speed]
+signal = "ESP_Speeds.WhlSpd_FL"
+
+[inputs.brake]
+signal = "ESP_Brake.BrkPrs_FL"
+gain_nm_per_bar = 30.0
+
+[outputs.estimate]
+message = "GW_Friction"
+
+[outputs.estimate.signals]
+xi = "Adhesion"
+mu = ""
+confidence = ""
+observable = ""
+valid = "AdhesionOk"
+surface = ""
+corner = ""
+xi_band = ""
+
+[outputs.status]
+message = ""
+"""
+
+
+def _write(tmp_path: Path, text: str, dbc: str | None = OTHER_DBC) -> Path:
+    if dbc is not None:
+        (tmp_path / "other.dbc").write_text(dbc)
+    path = tmp_path / "svc.toml"
+    path.write_text(text)
+    return path
+
+
+def test_defaults_are_valid() -> None:
+    cfg = cfg_mod.load()
+    assert cfg.loop.period_ms == 1.0
+    m = resolve(cfg)
+    assert {b.message for b in m.inputs.values()} == {
+        "VehicleSpeed",
+        "WheelSpeedsFront",
+        "BrakeTorqueFront",
+    }
+    # Timeouts: 10 cycle times of the DBC's 1 ms.
+    assert all(math.isclose(r.timeout_s, 0.010) for r in m.rx.values())
+
+
+def test_a_foreign_dbc_is_mapped_by_configuration_alone(tmp_path: Path) -> None:
+    cfg = cfg_mod.load(_write(tmp_path, OTHER_CONFIG))
+    m = resolve(cfg)
+    assert m.inputs["wheel_speed"].factor == pytest.approx(2 * math.pi / 60)
+    assert m.inputs["vehicle_speed"].factor == 1.0
+    # kPa -> bar (0.01) times 30 N m/bar.
+    assert m.inputs["brake"].factor == pytest.approx(0.3)
+    speeds = m.input_message["wheel_speed"]
+    assert speeds.protection.counter == "ESP_Alive"
+    assert speeds.protection.checksum_byte == 7
+    assert speeds.timeout_s == pytest.approx(0.05)
+    assert m.input_message["brake"].protection.checksum is None
+    assert m.estimate is not None and m.estimate.fields == {"xi": "Adhesion", "valid": "AdhesionOk"}
+    assert m.status is None
+
+
+@pytest.mark.parametrize(
+    ("patch", "key", "reason"),
+    [
+        ('[loop]\nperiod_ms = "fast"', "loop.period_ms", "must be a number"),
+        ("[loop]\nperiod_ms = 0.0", "loop.period_ms", "must be in"),
+        ("[loop]\nperoid_ms = 1.0", "loop.peroid_ms", "unknown key"),
+        ("[bus]\nfd = 1", "bus.fd", "true or false"),
+        ('[estimator]\nkind = "ekf"', "estimator.kind", "must be one of"),
+        ('[estimator]\ncorner = "XX"', "estimator.corner", "must be one of"),
+        ('[inputs.brake]\nsignal = "NoDot"', "inputs.brake.signal", "MESSAGE.SIGNAL"),
+        ('[dbc]\nfiles = ["missing.dbc"]', "dbc.files", "not found"),
+        ("[vehicle]\nmass_kg = -3.0", "vehicle.mass_kg", "must be in"),
+        ("[loop]\ncpu_affinity = [-1]", "loop.cpu_affinity", "CPU numbers"),
+    ],
+)
+def test_broken_configs_name_the_key(tmp_path: Path, patch: str, key: str, reason: str) -> None:
+    with pytest.raises(ConfigError) as err:
+        cfg_mod.load(_write(tmp_path, patch, dbc=None))
+    assert err.value.key == key
+    assert reason in err.value.reason
+
+
+@pytest.mark.parametrize(
+    ("patch", "key", "reason"),
+    [
+        ('signal = "ESP_Speeds.Nope"', "inputs.wheel_speed.signal", "not in message ESP_Speeds"),
+        ('signal = "ESP_Brake.BrkPrs_Mystery"', "inputs.wheel_speed.signal", "neither an angular"),
+        ('signal = "Nowhere.WhlSpd_FL"', "inputs.wheel_speed.signal", "not in the DBC"),
+    ],
+)
+def test_mapping_errors_name_the_key(tmp_path: Path, patch: str, key: str, reason: str) -> None:
+    text = OTHER_CONFIG.replace('signal = "ESP_Speeds.WhlSpd_FL"', patch)
+    cfg = cfg_mod.load(_write(tmp_path, text))
+    with pytest.raises(ConfigError) as err:
+        resolve(cfg)
+    assert err.value.key == key
+    assert reason in err.value.reason
+
+
+def test_a_pressure_needs_a_gain(tmp_path: Path) -> None:
+    cfg = cfg_mod.load(_write(tmp_path, OTHER_CONFIG.replace("gain_nm_per_bar = 30.0", "")))
+    with pytest.raises(ConfigError, match="inputs.brake.gain_nm_per_bar: the brake signal is a"):
+        resolve(cfg)
