@@ -108,6 +108,12 @@ def _stuck(text: str) -> tuple[str, tuple[float, float]]:
     return sensor, _window(rest)
 
 
+def _corrupt(text: str) -> tuple[str, str, tuple[float, float]]:
+    sensor, _, rest = text.partition(":")
+    kind, _, window = rest.partition(":")
+    return sensor, kind, _window(window)
+
+
 def _cycle(text: str) -> tuple[str, float]:
     name, eq, ms = text.partition("=")
     try:
@@ -163,6 +169,14 @@ def _add_run_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[ty
         help=f"freeze a sensor ({', '.join(SENSORS)})",
     )
     run.add_argument(
+        "--corrupt",
+        type=_corrupt,
+        action="append",
+        default=[],
+        metavar="SENSOR:KIND:START[:DURATION]",
+        help="send a sensor as KIND = invalid (GenSigInvalidValue) or out-of-range",
+    )
+    run.add_argument(
         "--pause",
         type=_window,
         action="append",
@@ -204,6 +218,7 @@ def _run(args: argparse.Namespace) -> int:
             drop_probability=args.drop,
             stuck=tuple((s, Window(*w)) for s, w in args.stuck),
             pauses=tuple(Window(*w) for w in args.pause),
+            corrupt=tuple((s, k, Window(*w)) for s, k, w in args.corrupt),
             seed=args.seed + 1000,
         )
         cfg = EcuConfig(

@@ -14,7 +14,9 @@ brake pressure is the torque divided by a gain.
 
 Faults for hardware-in-the-loop tests: frame jitter (each frame delayed by
 U(0, J)), dropped frames (counters still advance), a stuck sensor (its
-value frozen for a while) and bus pauses (nothing sent, counters advance).
+value frozen for a while), a corrupt sensor (its DBC invalid value, or a
+value past its DBC range, in well-formed frames) and bus pauses (nothing
+sent, counters advance).
 """
 
 from __future__ import annotations
@@ -33,7 +35,14 @@ from pathlib import Path
 import can
 import numpy as np
 
-from estimator_svc.can.mapping import TxMessage, cycle_time_s, load_databases, tx_message
+from estimator_svc.can.mapping import (
+    INVALID_VALUE_ATTRIBUTE,
+    TxMessage,
+    attribute,
+    cycle_time_s,
+    load_databases,
+    tx_message,
+)
 from estimator_svc.can.tx import FrameEncoder
 from estimator_svc.config import CORNERS, E2EConfig, builtin_dbc_dir
 from estimator_svc.ratekeeper import set_timer_slack_ns
@@ -49,6 +58,15 @@ SAMPLE_RATE_HZ = 1000.0
 
 DEFAULT_BRAKE_GAIN_NM_PER_BAR = 25.0
 SENSORS = ("vehicle-speed", "wheel-speed", "brake-torque")
+CORRUPTIONS = ("invalid", "out-of-range")
+"""A corrupt sensor sends its signal's GenSigInvalidValue, or a value past its DBC range."""
+
+# Which signal of the project's DBC carries each sensor of the simulated corner.
+_SENSOR_SIGNAL = {
+    "vehicle-speed": ("VehicleSpeed", "VehicleSpeed"),
+    "wheel-speed": ("WheelSpeedsFront", "WheelSpeed_{c}"),
+    "brake-torque": ("BrakeTorqueFront", "BrakeTorque_{c}"),
+}
 DEFAULT_DBC = "friction_estimator.dbc"
 ECU_E2E = E2EConfig("crc8-j1850-id", "_Counter", "_Checksum", {})
 
@@ -83,6 +101,8 @@ class Faults:
     stuck: tuple[tuple[str, Window], ...] = ()
     """(sensor, window): the sensor's value is frozen at its value at the window's start."""
     pauses: tuple[Window, ...] = ()
+    corrupt: tuple[tuple[str, str, Window], ...] = ()
+    """(sensor, kind, window): the sensor's signal is sent invalid or out of range."""
     seed: int = 7
 
     def __post_init__(self) -> None:
@@ -90,9 +110,12 @@ class Faults:
             raise ValueError(f"jitter must be in [0, 1) s, got {self.jitter_s}")
         if not (0.0 <= self.drop_probability <= 1.0):
             raise ValueError(f"drop probability must be in [0, 1], got {self.drop_probability}")
-        for sensor, _ in self.stuck:
+        for sensor in [s for s, _ in self.stuck] + [s for s, _, _ in self.corrupt]:
             if sensor not in SENSORS:
                 raise ValueError(f"unknown sensor {sensor!r}; known: {', '.join(SENSORS)}")
+        for _, kind, _ in self.corrupt:
+            if kind not in CORRUPTIONS:
+                raise ValueError(f"unknown corruption {kind!r}; known: {', '.join(CORRUPTIONS)}")
 
 
 @dataclass(frozen=True)
@@ -258,7 +281,23 @@ class SimulatedEcu:
 
     def frame(self, message: str, t_s: float) -> can.Message:
         """The protected frame of a message at time t (advances its counter)."""
-        return self.encoders[message].frame(self.values(message, t_s))
+        values = self.values(message, t_s)
+        unclamped: set[str] = set()
+        for sensor, kind, win in self.cfg.faults.corrupt:
+            msg_name, sig_name = _SENSOR_SIGNAL[sensor]
+            sig_name = sig_name.format(c=self.cfg.corner)
+            if msg_name != message or sig_name not in values or not win.contains(t_s):
+                continue
+            sig = self.messages[message].db.get_signal_by_name(sig_name)
+            if kind == "invalid":
+                raw = attribute(sig, INVALID_VALUE_ATTRIBUTE)
+                if raw is None:
+                    continue
+                values[sig_name] = raw * sig.scale + sig.offset
+            else:
+                values[sig_name] = float(sig.maximum) + 10.0 * sig.scale
+            unclamped.add(sig_name)
+        return self.encoders[message].frame(values, frozenset(unclamped))
 
     # -- real time ------------------------------------------------------------------------
 

@@ -3,11 +3,16 @@
 from __future__ import annotations
 
 import functools
+import os
 
 import pytest
 
 from sim_ecu.ecu import SAMPLE_RATE_HZ, cached_truth
 from sim_ecu.scenarios import Truth, get_scenario, run_plant
+
+# The HIL suite needs a real vcan link: tests/hil/test_hil_vcan.py runs it (inside
+# user-mode-linux where the host has none) with HIL_INSIDE=1.
+collect_ignore = [] if os.environ.get("HIL_INSIDE") == "1" else ["hil/inside"]
 
 
 @functools.cache

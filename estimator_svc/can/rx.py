@@ -5,7 +5,8 @@ frame (monotonic, stamped on arrival), its rolling counter, and for each
 mapped signal the last good value. A frame is
 
 * dropped, and counted, if its length differs from the DBC's, its checksum
-  is wrong, its counter repeats the previous one, or it cannot be decoded;
+  is wrong, its counter repeats the previous one or goes backwards (a gap of
+  half the counter's range or more), or it cannot be decoded;
 * accepted with its counter gap counted (frames lost on the way);
 * accepted, with the signal marked unavailable until a good value comes,
   if a mapped signal carries the DBC's invalid value (``GenSigInvalidValue``)
@@ -42,6 +43,8 @@ class RxStats:
     bad_length: int = 0
     bad_checksum: int = 0
     repeated_counter: int = 0
+    stale_counter: int = 0
+    """Frames whose counter went backwards (a replayed or reordered frame)."""
     lost_frames: int = 0
     """Frames missing according to counter gaps."""
     decode_errors: int = 0
@@ -62,6 +65,7 @@ class RxStats:
             self.bad_length
             + self.bad_checksum
             + self.repeated_counter
+            + self.stale_counter
             + self.decode_errors
             + self.invalid_values
             + self.out_of_range
@@ -157,6 +161,10 @@ class InputParser:
                 gap = e2e.counter_gap(ms.counter, counter, prot.counter_bits)
                 if gap < 0:
                     st.repeated_counter += 1
+                    return False
+                if gap >= (1 << prot.counter_bits) // 2:
+                    # More than half the counter's range ahead is taken as behind.
+                    st.stale_counter += 1
                     return False
                 st.lost_frames += gap
             ms.counter = counter

@@ -49,8 +49,11 @@ class FrameEncoder:
             for name, sig in self.spec.signals.items()
         }
 
-    def encode(self, values: dict[str, float]) -> bytes:
-        """Payload for the given output fields (field names, not signal names)."""
+    def encode(self, values: dict[str, float], unclamped: frozenset[str] = frozenset()) -> bytes:
+        """Payload for the given output fields (field names, not signal names).
+
+        Fields named in ``unclamped`` are sent as given (the simulated ECU's corrupt values).
+        """
         data = dict(self._template)
         for name, value in values.items():
             sig = self.spec.fields.get(name)
@@ -58,7 +61,9 @@ class FrameEncoder:
                 continue
             lo, hi, scale, offset, invalid = self._limits[name]
             v = float(value)
-            if math.isnan(v):
+            if name in unclamped:
+                pass
+            elif math.isnan(v):
                 v = invalid * scale + offset if invalid is not None else (lo or 0.0)
             else:
                 v = _clamp(v, lo, hi)
@@ -76,11 +81,13 @@ class FrameEncoder:
             )
         return bytes(payload)
 
-    def frame(self, values: dict[str, float]) -> can.Message:
+    def frame(
+        self, values: dict[str, float], unclamped: frozenset[str] = frozenset()
+    ) -> can.Message:
         """A python-can message for the given output fields."""
         return can.Message(
             arbitration_id=self.spec.frame_id,
             is_extended_id=self.spec.is_extended,
-            data=self.encode(values),
+            data=self.encode(values, unclamped),
             is_fd=self.spec.length > 8,
         )

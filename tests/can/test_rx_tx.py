@@ -82,6 +82,10 @@ def test_bad_frames_are_dropped_and_counted(mapping: Mapping, frames: InputFrame
     assert not p.feed(good, 2 * MS)  # the same counter again
     assert p.stats.repeated_counter == 1
     assert p.value("wheel_speed") == pytest.approx(50.0)
+    newer = frames.frame("WheelSpeedsFront", WheelSpeed_FL=51.0)
+    assert p.feed(newer, 3 * MS)
+    assert not p.feed(good, 4 * MS)  # replayed later: its counter is behind
+    assert p.stats.stale_counter == 1 and p.value("wheel_speed") == pytest.approx(51.0)
 
 
 def test_counter_gaps_count_lost_frames(mapping: Mapping, frames: InputFrames) -> None:

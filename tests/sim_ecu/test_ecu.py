@@ -105,3 +105,27 @@ def test_truth_is_written_as_csv_and_mcap(tmp_path: Path) -> None:
     assert len(msgs) == 501 and meta["sim_ecu"]["scenario"] == "paper"
     first = json.loads(msgs[0][2].data)
     assert first["xi"] == 4.0 and msgs[0][2].log_time == ecu.t0_wall_ns
+
+
+def test_corrupt_sensors_send_invalid_or_out_of_range_values() -> None:
+    from estimator_svc import config as cfg_mod
+    from estimator_svc.can.mapping import resolve
+    from estimator_svc.can.rx import InputParser
+
+    ecu = _ecu(
+        faults=Faults(
+            corrupt=(
+                ("vehicle-speed", "invalid", Window(1.0, 0.01)),
+                ("wheel-speed", "out-of-range", Window(1.0, 0.01)),
+            )
+        )
+    )
+    p = InputParser(resolve(cfg_mod.load()))
+    for k, t in enumerate((0.999, 1.0, 1.005, 1.011)):
+        for name in ("VehicleSpeed", "WheelSpeedsFront", "BrakeTorqueFront"):
+            assert p.feed(ecu.frame(name, t), k)  # well-formed frames: counters, checksums
+        p.update(k)
+        corrupt = 1.0 <= t < 1.01
+        assert p.valid("vehicle_speed") is not corrupt and p.valid("wheel_speed") is not corrupt
+        assert p.valid("brake")
+    assert p.stats.invalid_values == 2 and p.stats.out_of_range == 2
