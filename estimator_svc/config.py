@@ -33,7 +33,7 @@ ESTIMATE_FIELDS = (
     "corner",
     "xi_band",
 )
-STATUS_FIELDS = ("state", "loop_overruns", "input_timeouts", "bad_frames")
+STATUS_FIELDS = ("state", "loop_lag_max", "loop_overruns", "input_timeouts", "bad_frames")
 INPUT_NAMES = ("vehicle_speed", "wheel_speed", "brake")
 
 

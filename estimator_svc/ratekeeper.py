@@ -86,7 +86,8 @@ class Ratekeeper:
         self.overruns = 0
         self.wakeups = 0
         self.max_lateness_ns = 0
-        self._lateness = np.zeros(LATENESS_WINDOW, dtype=np.int64)
+        # Filled now so its pages are resident from the start (memory stays flat).
+        self._lateness = np.full(LATENESS_WINDOW, 0, dtype=np.int64)
         self.busy_ns = 0
         self._work_start_ns = 0
 

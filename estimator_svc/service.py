@@ -19,6 +19,7 @@ the observer restarts from the measurements.
 from __future__ import annotations
 
 import enum
+import gc
 import logging
 import math
 import signal
@@ -61,7 +62,7 @@ class ServiceState(enum.IntEnum):
     FAULT = 5
 
 
-class Published(dict):  # type: ignore[type-arg]
+class Published(dict[str, float]):
     """Field values of the last estimate frame (field names of ``outputs.estimate``)."""
 
 
@@ -144,7 +145,8 @@ class Service:
             self.est = est_mod.build_estimator(ecfg, cfg.vehicle)
         self.parser = InputParser(self.mapping)
         self.bus = bus
-        self._owns_bus = bus is None
+        self._owns_bus = False
+        """True once `open` has opened the bus itself (it is then shut down at the end)."""
         self.keeper = Ratekeeper(cfg.loop.period_s)
         self.enc_estimate = FrameEncoder(self.mapping.estimate) if self.mapping.estimate else None
         self.enc_status = FrameEncoder(self.mapping.status) if self.mapping.status else None
@@ -172,7 +174,11 @@ class Service:
             xi_band=math.nan,
         )
         self._band = (math.nan, math.nan)
-        self._latency = np.zeros(LATENCY_WINDOW)
+        self._lag_ns = 0
+        """Largest wake-up lateness since the last status frame [ns]."""
+        self._status_mark = (0, 0)
+        """Overruns and bad frames at the last status frame (degraded if they moved since)."""
+        self._latency = np.full(LATENCY_WINDOW, 0.0)  # resident from the start
         self._latency_n = 0
         self._pending_sources: list[float] = []
         self.on_tick: Callable[[TickRecord], None] | None = None
@@ -201,8 +207,11 @@ class Service:
             p.value("vehicle_speed"), p.value("wheel_speed"), p.value("brake"), fresh
         )
 
-    def tick(self, now_ns: int, periods: int, t_s: float) -> TickRecord:
-        """Run one period: drain, validate, estimate, publish."""
+    def tick(self, now_ns: int, periods: int, t_s: float) -> TickRecord | None:
+        """Run one period: drain, validate, estimate, publish.
+
+        The period's record is built (and returned) only for an ``on_tick`` listener.
+        """
         self._drain(now_ns)
         p = self.parser
         p.update(now_ns)
@@ -214,14 +223,15 @@ class Service:
             seq = p.seq("wheel_speed")
             fresh = seq != self._last_wheel_seq
             self._last_wheel_seq = seq
-            if self.est_state is None or self.invalid_periods > self.cfg.loop.max_catch_up:
+            # Periods since the observer last stepped: 1, more after an overrun or an outage.
+            gap = periods + self.invalid_periods
+            if self.est_state is None or gap > self.cfg.loop.max_catch_up + 1:
                 if self.est_state is not None:
                     self.restarts += 1
                 self.est_state = est_mod.initial_state(est, self._measurement(True))
             else:
                 stale = self._measurement(False)
-                steps = min(periods + self.invalid_periods, self.cfg.loop.max_catch_up + 1)
-                for _ in range(steps - 1):
+                for _ in range(gap - 1):
                     self.est_state, out = est_mod.step(self.est_state, stale, est)
                 self.est_state, out = est_mod.step(self.est_state, self._measurement(fresh), est)
             self.invalid_periods = 0
@@ -248,10 +258,14 @@ class Service:
         self.state = self._state(inputs_valid)
         k = self.keeper.index
         publish = self.enc_estimate is not None and k % self.cfg.loop.publish_divisor == 0
-        if publish and self._send(self.enc_estimate.frame(pub)):  # type: ignore[union-attr]
-            self._record_latency()
+        if publish:
+            if self._send(self.enc_estimate.frame(pub)):  # type: ignore[union-attr]
+                self._record_latency()
+            self._pending_sources.clear()
         if self.enc_status is not None and self.status_every and k % self.status_every == 0:
             self._send(self.enc_status.frame(self.status_fields()))
+        if self.on_tick is None:
+            return None
         rec = TickRecord(
             t_s,
             inputs_valid,
@@ -264,12 +278,11 @@ class Service:
             pub["mu"],
             bool(pub["valid"]),
             bool(pub["observable"]),
-            SurfaceClass(pub["surface"]),
+            SurfaceClass(int(pub["surface"])),
             self.state,
             periods,
         )
-        if self.on_tick is not None:
-            self.on_tick(rec)
+        self.on_tick(rec)
         return rec
 
     def _state(self, inputs_valid: bool) -> ServiceState:
@@ -277,6 +290,9 @@ class Service:
             return ServiceState.STARTING
         if not inputs_valid:
             return ServiceState.INPUTS_INVALID
+        rx = self.parser.stats
+        if self.keeper.overruns != self._status_mark[0] or rx.bad_frames != self._status_mark[1]:
+            return ServiceState.DEGRADED
         return ServiceState.RUNNING
 
     def _send(self, msg: can.Message) -> bool:
@@ -302,9 +318,14 @@ class Service:
         self._pending_sources.clear()
 
     def status_fields(self) -> dict[str, float]:
+        """The status frame's fields; starts a new lag and degradation window."""
         rx = self.parser.stats
+        lag_ms = self._lag_ns * 1e-6
+        self._lag_ns = 0
+        self._status_mark = (self.keeper.overruns, rx.bad_frames)
         return {
             "state": int(self.state),
+            "loop_lag_max": min(lag_ms, 15.5),
             "loop_overruns": min(self.keeper.overruns, 65535),
             "input_timeouts": min(rx.timeouts, 255),
             "bad_frames": min(rx.bad_frames + rx.error_frames, 65535),
@@ -322,6 +343,11 @@ class Service:
         """Run until `stop` (or SIGTERM/SIGINT when installed) or for ``duration_s``."""
         self.open()
         set_timer_slack_ns(1)
+        # Everything built so far (DBC, design tables, ~50k objects) lives as long as the
+        # service: move it out of the cyclic collector's sight, so that a collection scans
+        # only what the loop allocates instead of pausing the loop for milliseconds.
+        gc.collect()
+        gc.freeze()
         keeper = self.keeper
         keeper.start()
         period = self.cfg.loop.period_s
@@ -329,6 +355,7 @@ class Service:
         try:
             while not self.stop_event.is_set():
                 tick = keeper.wait()
+                self._lag_ns = max(self._lag_ns, tick.lateness_ns)
                 self.tick(tick.now_ns, tick.periods, tick.index * period)
                 if end_index is not None and tick.index >= end_index:
                     break

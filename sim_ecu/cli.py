@@ -21,21 +21,14 @@ from pathlib import Path
 
 import numpy as np
 
-from .scenarios import SCENARIOS, NoiseModel, Truth, default_sensors, get_scenario, run_plant
-
-TRUTH_COLUMNS = (
-    "t_s",
-    "v_mps",
-    "ww_radps",
-    "wr_radps",
-    "th_rad",
-    "z_m",
-    "tb_nm",
-    "tb_cmd_nm",
-    "xi",
-    "f3_mps",
-    "mu",
-    "fx_n",
+from .scenarios import (
+    SCENARIOS,
+    TRUTH_COLUMNS,
+    NoiseModel,
+    Truth,
+    default_sensors,
+    get_scenario,
+    run_plant,
 )
 
 

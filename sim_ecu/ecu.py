@@ -49,8 +49,7 @@ from estimator_svc.ratekeeper import set_timer_slack_ns
 
 from . import plant as plant_mod
 from . import scenarios as sc_mod
-from .plant import PlantState
-from .scenarios import Scenario, SensorSpec, Truth, run_plant
+from .scenarios import TRUTH_COLUMNS, Scenario, SensorSpec, Truth, run_plant
 from .sensors import Measurements, measure
 
 SAMPLE_RATE_HZ = 1000.0
@@ -294,8 +293,10 @@ class SimulatedEcu:
                 if raw is None:
                     continue
                 values[sig_name] = raw * sig.scale + sig.offset
-            else:
+            elif sig.maximum is not None:
                 values[sig_name] = float(sig.maximum) + 10.0 * sig.scale
+            else:
+                continue  # no range, nothing to exceed
             unclamped.add(sig_name)
         return self.encoders[message].frame(values, frozenset(unclamped))
 
@@ -303,7 +304,7 @@ class SimulatedEcu:
 
     def schedule(self) -> list[tuple[float, int, str]]:
         """Nominal send times of every frame over the run: (t, order, message)."""
-        events = []
+        events: list[tuple[float, int, str]] = []
         for order, (name, cyc) in enumerate(self.cycle_s.items()):
             n = int(math.floor(self.duration_s / cyc + 1e-9)) + 1
             events.extend((i * cyc, order, name) for i in range(n))
@@ -360,7 +361,7 @@ class SimulatedEcu:
         return self.stats
 
     def truth_rows(self) -> np.ndarray:
-        """The ground truth over the run as rows [t, wall time, plant state, xi, f3, mu]."""
+        """The ground truth over the run as rows of `TRUTH_FIELDS`."""
         n = int(math.floor(self.duration_s * SAMPLE_RATE_HZ + 1e-9)) + 1
         t = np.arange(n) / SAMPLE_RATE_HZ
         k = np.array([self._index(x) for x in t])
@@ -374,23 +375,10 @@ class SimulatedEcu:
                 tr.xi[k],
                 tr.f3[k],
                 tr.mu[k],
-                tr.x[k, PlantState.V] - self.radius_m * tr.x[k, PlantState.WR],
+                tr.friction_force_n[k],
             ]
         )
 
 
-TRUTH_FIELDS = (
-    "t_s",
-    "t_wall_s",
-    "v_mps",
-    "ww_radps",
-    "wr_radps",
-    "th_rad",
-    "z_m",
-    "tb_nm",
-    "tb_cmd_nm",
-    "xi",
-    "f3_mps",
-    "mu",
-    "vr_mps",
-)
+TRUTH_FIELDS = ("t_s", "t_wall_s", *TRUTH_COLUMNS[1:])
+"""Columns of the truth of a real-time run: ``sim-ecu record``'s with the wall-clock time."""

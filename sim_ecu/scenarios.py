@@ -303,6 +303,23 @@ def get_scenario(name: str) -> Scenario:
         raise ValueError(f"unknown scenario {name!r}; known: {', '.join(SCENARIOS)}") from None
 
 
+TRUTH_COLUMNS = (
+    "t_s",
+    "v_mps",
+    "ww_radps",
+    "wr_radps",
+    "th_rad",
+    "z_m",
+    "tb_nm",
+    "tb_cmd_nm",
+    "xi",
+    "f3_mps",
+    "mu",
+    "fx_n",
+)
+"""Columns of a recorded ground truth (``sim-ecu record``)."""
+
+
 @dataclass(frozen=True)
 class Truth:
     """The plant's trajectory sampled on a fixed grid.

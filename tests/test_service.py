@@ -49,7 +49,9 @@ def ecu() -> SimulatedEcu:
 def _service(**loop: object) -> tuple[Service, ScriptedBus]:
     cfg = cfg_mod.load(overrides={"bus": {"interface": "virtual"}, "loop": loop} if loop else {})
     bus = ScriptedBus()
-    return Service(cfg, bus=bus), bus
+    svc = Service(cfg, bus=bus)
+    svc.on_tick = lambda rec: None  # records are built only for a listener
+    return svc, bus
 
 
 def _last_estimate(svc: Service, bus: ScriptedBus) -> dict[str, float]:
@@ -157,3 +159,23 @@ def test_listen_only_sends_nothing_and_send_errors_are_counted(ecu: SimulatedEcu
     bus2.fail_sends = True
     _drive(svc2, bus2, ecu, 0, 50)
     assert svc2.tx_errors == 51 and svc2.estimates == 49  # 50 estimates + 1 status; 1 start-up
+
+
+def test_status_reports_degraded_after_a_rejected_frame_and_the_loop_lag(
+    ecu: SimulatedEcu,
+) -> None:
+    svc, bus = _service()
+    _drive(svc, bus, ecu, 0, 150)
+    assert svc.state is ServiceState.RUNNING
+    bad = ecu.frame("WheelSpeedsFront", 0.15)
+    bus.rx.append(
+        can.Message(arbitration_id=bad.arbitration_id, is_extended_id=False, data=bad.data[:5])
+    )
+    _drive(svc, bus, ecu, 150, 151)
+    assert svc.state is ServiceState.DEGRADED
+    svc._lag_ns = 2_300_000  # as the loop records a wake-up 2.3 ms late
+    fields = svc.status_fields()
+    assert fields["state"] == ServiceState.DEGRADED and fields["loop_lag_max"] == 2.3
+    assert fields["bad_frames"] == 1
+    _drive(svc, bus, ecu, 151, 152)  # a new status window: healthy again
+    assert svc.state is ServiceState.RUNNING and svc.status_fields()["loop_lag_max"] == 0.0

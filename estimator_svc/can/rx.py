@@ -20,8 +20,10 @@ age and whether it is valid.
 
 from __future__ import annotations
 
+import collections.abc
 import math
 from dataclasses import dataclass, field, fields
+from typing import cast
 
 import can
 
@@ -150,10 +152,12 @@ class InputParser:
             st.bad_checksum += 1
             return False
         try:
-            raw = spec.db.decode(data, decode_choices=False, scaling=False)
+            decoded = spec.db.decode(bytes(data), decode_choices=False, scaling=False)
         except Exception:  # cantools raises DecodeError and others on malformed data
             st.decode_errors += 1
             return False
+        # Raw decoding without choices gives a flat signal -> integer mapping.
+        raw = cast(collections.abc.Mapping[str, int], decoded)
         if prot.counter is not None:
             counter = int(raw[prot.counter])
             fresh_link = ms.last_ns is not None and not ms.timed_out

@@ -24,7 +24,8 @@ def _clamp(value: float, lo: float | None, hi: float | None) -> float:
 class FrameEncoder:
     """Encoder of one output message: field values in, protected CAN frame out.
 
-    Numeric fields are clamped to the signal's DBC range; a NaN field is sent
+    Unmapped signals are sent at their initial value; a mapped field left out of a call keeps
+    its last value. Numeric fields are clamped to the signal's DBC range; a NaN field is sent
     as the signal's invalid value if the DBC has one, else as its minimum.
     """
 
@@ -38,6 +39,8 @@ class FrameEncoder:
             s.name: (s.initial if s.initial is not None else (s.minimum or 0))
             for s in self.spec.db.signals
         }
+        self._data = dict(self._template)
+        """Signal values of the next frame; every mapped field is rewritten by each encode."""
         self._limits = {
             name: (
                 sig.minimum,
@@ -54,12 +57,14 @@ class FrameEncoder:
 
         Fields named in ``unclamped`` are sent as given (the simulated ECU's corrupt values).
         """
-        data = dict(self._template)
+        data = self._data
+        fields = self.spec.fields
+        limits = self._limits
         for name, value in values.items():
-            sig = self.spec.fields.get(name)
+            sig = fields.get(name)
             if sig is None:
                 continue
-            lo, hi, scale, offset, invalid = self._limits[name]
+            lo, hi, scale, offset, invalid = limits[name]
             v = float(value)
             if name in unclamped:
                 pass

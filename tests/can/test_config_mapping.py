@@ -161,3 +161,15 @@ def test_a_pressure_needs_a_gain(tmp_path: Path) -> None:
     cfg = cfg_mod.load(_write(tmp_path, OTHER_CONFIG.replace("gain_nm_per_bar = 30.0", "")))
     with pytest.raises(ConfigError, match="inputs.brake.gain_nm_per_bar: the brake signal is a"):
         resolve(cfg)
+
+
+def test_the_shipped_example_configs_are_valid(tmp_path: Path) -> None:
+    config_dir = Path(__file__).resolve().parents[2] / "config"
+    resolve(cfg_mod.load(config_dir / "vcan.toml"))
+    (tmp_path / "my_car.dbc").write_text(OTHER_DBC)
+    own = cfg_mod.load(
+        config_dir / "own-car.toml", overrides={"dbc": {"files": [str(tmp_path / "my_car.dbc")]}}
+    )
+    m = resolve(own)
+    assert m.inputs["brake"].factor == pytest.approx(0.3)
+    assert m.inputs["brake"].name == "brake" and m.input_message["brake"].timeout_s == 0.1
