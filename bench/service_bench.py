@@ -21,9 +21,7 @@ process pinned to it; the service is pinned to core 0.
 Next to the service, a bare loop on the same deadlines with no work runs in
 the same conditions: what the platform itself gives (lateness, missed
 periods, and the CPU that 1000 wake-ups a second cost on this VM).
-4. Accuracy over the virtual bus against offline ``simulate`` for the same
-   scenario and seed (realistic sensor noise), per plateau, side by side.
-5. With ``--uml``: the service and sim-ecu at 1 ms inside user-mode-linux on
+4. With ``--uml``: the service and sim-ecu at 1 ms inside user-mode-linux on
    real vcan, for reference (not real time there).
 """
 
@@ -37,7 +35,6 @@ import subprocess
 import sys
 import threading
 import time
-from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -191,49 +188,6 @@ def in_process_ecu(seconds: float) -> dict[str, Any]:
     return {"loop": run.summary["loop"], "latency_ms": run.summary.get("latency_ms")}
 
 
-def accuracy(scenarios: list[str]) -> list[dict[str, Any]]:
-    """Per plateau median error over the virtual bus and offline, same scenario and seed."""
-    from estimator_svc.bus_run import run_on_virtual_bus
-    from estimator_svc.core.estimator import EstimatorKind
-    from estimator_svc.simulate import declared_noise, estimate, metrics_of
-    from sim_ecu.ecu import cached_truth
-    from sim_ecu.scenarios import NoiseModel, default_sensors, get_scenario
-
-    rows = []
-    for name in scenarios:
-        sc = get_scenario(name)
-        truth = cached_truth(sc)
-        for model in (NoiseModel.NONE, NoiseModel.REALISTIC):
-            spec = default_sensors(model, seed=1)
-            noise = declared_noise(sc, spec)
-            est_over = {
-                "speed_sigma_mps": noise.speed_sigma_mps,
-                "wheel_sigma_radps": noise.wheel_sigma_radps,
-            }
-            bus = run_on_virtual_bus(sc, spec, truth=truth, overrides={"estimator": est_over})
-            # Offline from the first measurement too, as the service starts (not from the
-            # paper scenario's offset initial state, which the service cannot know).
-            sc_meas = replace(sc, observer_start=None)
-            _, off = estimate(sc_meas, truth, spec, EstimatorKind.IMPLICIT_STA, 1000.0)
-            mb, mo = bus.metrics(), metrics_of(sc, truth, off)
-            for pb, po in zip(mb.plateaus, mo.plateaus, strict=True):
-                rows.append(
-                    {
-                        "scenario": name,
-                        "noise": model.value,
-                        "plateau": pb.label,
-                        "xi": pb.xi,
-                        "bus_median_err": pb.median_err,
-                        "offline_median_err": po.median_err,
-                        "bus_valid": pb.valid_fraction,
-                        "offline_valid": po.valid_fraction,
-                        "bus_settling_s": pb.settling_s,
-                        "offline_settling_s": po.settling_s,
-                    }
-                )
-    return rows
-
-
 def in_uml(seconds: float) -> dict[str, Any]:
     """Service and sim-ecu at 1 ms on real vcan inside user-mode-linux (for reference)."""
     from tests.hil.uml import GUEST_RESULTS_DIR, run_in_uml
@@ -270,7 +224,7 @@ def main() -> int:
     ap.add_argument("--seconds", type=float, default=60.0)
     ap.add_argument("--soak-minutes", type=float, default=10.0)
     ap.add_argument("--uml", action="store_true")
-    ap.add_argument("--quick", action="store_true", help="10 s runs, 1 min soak, one scenario")
+    ap.add_argument("--quick", action="store_true", help="10 s runs, 1 min soak")
     ap.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "service.json")
     ap.add_argument("--worker", type=Path, help=argparse.SUPPRESS)
     ap.add_argument("--fifo", action="store_true", help=argparse.SUPPRESS)
@@ -323,19 +277,6 @@ def main() -> int:
         f"{out['soak']['seconds'] / 60:.1f} min; CPU {100 * out['soak']['cpu_fraction']:.1f}%"
     )
     _save(args.out, out)
-    scen = ["paper"] if args.quick else ["paper", "hard-braking", "mu-jump", "ice"]
-    out["accuracy"] = accuracy(scen)
-    print(
-        f"{'scenario':13s} {'noise':9s} {'plateau':7s} {'xi':>4s} {'bus':>7s} {'offline':>7s}"
-        f" {'valid bus/off':>13s}"
-    )
-    for r in out["accuracy"]:
-        pct = lambda x: "-" if x is None else f"{100 * x:6.2f}%"  # noqa: E731
-        print(
-            f"{r['scenario']:13s} {r['noise']:9s} {r['plateau']:7s} {r['xi']:4.1f} "
-            f"{pct(r['bus_median_err'])} {pct(r['offline_median_err'])} "
-            f"{r['bus_valid']:6.2f}/{r['offline_valid']:.2f}"
-        )
     if args.uml:
         out["uml"] = in_uml(3.0)
         u = out["uml"]

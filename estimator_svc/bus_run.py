@@ -186,3 +186,37 @@ def run_on_virtual_bus(
         sys.setswitchinterval(old_switch)
     fields = dict(svc.mapping.estimate.fields) if svc.mapping.estimate else {}
     return BusRun(records, frames, fields, ecu, svc.summary(), len(frames), duration)
+
+
+def run_on_scheduled_bus(
+    scenario: Scenario,
+    sensors: SensorSpec,
+    overrides: dict[str, Any] | None = None,
+    truth: Truth | None = None,
+) -> BusRun:
+    """The service alone on the ECU's frames released on time (`ScheduledBus`, no threads).
+
+    The same frames as `run_on_virtual_bus`, without the interpreter shared with an ECU
+    thread: what the service computes when every frame arrives in its period.
+    """
+    from sim_ecu.scheduled_bus import ScheduledBus, frame_table
+
+    cfg = cfg_mod.load(overrides=overrides or {})
+    truth = truth if truth is not None else cached_truth(scenario)
+    svc = Service(cfg)
+    ecu = SimulatedEcu(EcuConfig(scenario, sensors), truth)
+    bus = ScheduledBus(frame_table(ecu, svc.mapping.can_filters()), keep_sent=True)
+    svc.bus = bus
+    bus.start()
+    ecu.t0_wall_ns = int(round(bus.t0_wall * 1e9))
+    summary = svc.run(ecu.duration_s)
+    est = svc.mapping.estimate
+    frames = []
+    if est is not None:
+        for msg in bus.sent_frames:
+            if msg.arbitration_id == est.frame_id:
+                decoded = est.db.decode(msg.data, decode_choices=False)
+                frames.append((msg.timestamp, {k: float(v) for k, v in decoded.items()}))
+    fields = dict(est.fields) if est else {}
+    bus.shutdown()
+    return BusRun([], frames, fields, ecu, summary, len(frames), ecu.duration_s)

@@ -49,6 +49,8 @@ MAX_FRAMES_PER_PERIOD = 2000
 """Frames drained per period at most, so a flood cannot starve the loop."""
 
 LATENCY_WINDOW = 1 << 16
+LOG_INTERVAL_NS = 1_000_000_000
+"""State changes are logged at most once a second."""
 
 
 class ServiceState(enum.IntEnum):
@@ -177,6 +179,8 @@ class Service:
         self._lag_ns = 0
         """Largest wake-up lateness since the last status frame [ns]."""
         self._status_mark = (0, 0)
+        self._last_log_ns = -LOG_INTERVAL_NS
+        self._changes = 0
         """Overruns and bad frames at the last status frame (degraded if they moved since)."""
         self._latency = np.full(LATENCY_WINDOW, 0.0)  # resident from the start
         self._latency_n = 0
@@ -255,7 +259,12 @@ class Service:
             pub["valid"] = 0
             pub["observable"] = 0
             pub["surface"] = int(SurfaceClass.UNKNOWN)
-        self.state = self._state(inputs_valid)
+        state = self._state(inputs_valid)
+        if state is not self.state:
+            self._changes += 1
+        self.state = state
+        if self._changes and now_ns - self._last_log_ns >= LOG_INTERVAL_NS:
+            self._log_state(now_ns)
         k = self.keeper.index
         publish = self.enc_estimate is not None and k % self.cfg.loop.publish_divisor == 0
         if publish:
@@ -284,6 +293,20 @@ class Service:
         )
         self.on_tick(rec)
         return rec
+
+    def _log_state(self, now_ns: int) -> None:
+        """Log the state after it changed, at most once a second, so a flapping input cannot
+        flood the journal (the changes in between are counted)."""
+        state = self.state
+        why = ""
+        if state is ServiceState.INPUTS_INVALID:
+            bad = [n for n in ("vehicle_speed", "wheel_speed", "brake") if not self.parser.valid(n)]
+            why = f": {', '.join(bad)} not valid"
+        more = f" ({self._changes} changes since the last line)" if self._changes > 1 else ""
+        level = logging.WARNING if state is ServiceState.INPUTS_INVALID else logging.INFO
+        log.log(level, "state %s%s%s", state.name.lower(), why, more)
+        self._last_log_ns = now_ns
+        self._changes = 0
 
     def _state(self, inputs_valid: bool) -> ServiceState:
         if self.est_state is None:

@@ -104,7 +104,9 @@ class ScheduledBus(can.BusABC):
         How much faster the ECU's clock runs than the receiver's [-].
     """
 
-    def __init__(self, table: FrameTable, skew: float = 0.0, **kwargs: Any) -> None:
+    def __init__(
+        self, table: FrameTable, skew: float = 0.0, keep_sent: bool = False, **kwargs: Any
+    ) -> None:
         self.table = table
         self._t = (table.t_s * (1.0 - skew)).tolist()
         self._ids = table.ids.tolist()
@@ -115,6 +117,9 @@ class ScheduledBus(can.BusABC):
         self._t0_ns = 0
         self._t0_wall = 0.0
         self.sent = 0
+        self.keep_sent = keep_sent
+        self.sent_frames: list[can.Message] = []
+        """What the receiver sent, stamped on the wall clock (with ``keep_sent``)."""
         self.channel_info = "scheduled ECU frames"
         super().__init__(channel="scheduled", **kwargs)
         self.start()
@@ -147,5 +152,13 @@ class ScheduledBus(can.BusABC):
             self._rep += 1
         return msg, True
 
+    @property
+    def t0_wall(self) -> float:
+        """Wall-clock time of the schedule's start [s]."""
+        return self._t0_wall
+
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         self.sent += 1
+        if self.keep_sent:
+            msg.timestamp = time.time()
+            self.sent_frames.append(msg)

@@ -179,3 +179,21 @@ def test_status_reports_degraded_after_a_rejected_frame_and_the_loop_lag(
     assert fields["bad_frames"] == 1
     _drive(svc, bus, ecu, 151, 152)  # a new status window: healthy again
     assert svc.state is ServiceState.RUNNING and svc.status_fields()["loop_lag_max"] == 0.0
+
+
+def test_state_changes_are_logged_at_most_once_a_second(
+    ecu: SimulatedEcu, caplog: pytest.LogCaptureFixture
+) -> None:
+    svc, bus = _service()
+    with caplog.at_level("INFO", logger="estimator_svc"):
+        _drive(svc, bus, ecu, 0, 100)
+        for k in range(100, 300):  # inputs stop: invalid after the 10 ms timeout
+            svc.keeper.index = k
+            svc.tick(k * MS, 1, k * 1e-3)
+        _drive(svc, bus, ecu, 300, 2500)
+    lines = [r.getMessage() for r in caplog.records]
+    assert lines[0] == "state running"
+    # The outage begins 0.11 s after the first line: held back until 1 s has passed, by
+    # which time the inputs are back, so one line reports the current state and the count.
+    assert len(lines) == 2 and lines[1].startswith("state running (")
+    assert all(r.levelname in ("INFO", "WARNING") for r in caplog.records)
