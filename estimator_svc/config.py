@@ -20,6 +20,7 @@ from typing import Any
 
 from .core.estimator import EstimatorKind
 from .core.params import QuarterVehicleParams, paper_parameters
+from .zenoh_out import ZenohConfig
 
 BUILTIN_PREFIX = "builtin:"
 CORNERS = ("FL", "FR", "RL", "RR")
@@ -129,6 +130,7 @@ class ServiceConfig:
     loop: LoopConfig
     estimator: EstimatorSection
     vehicle: QuarterVehicleParams
+    zenoh: ZenohConfig
     source: str = "<defaults>"
     raw: dict[str, Any] = field(default_factory=dict, repr=False, compare=False)
     """The merged TOML tables, for logging the effective configuration."""
@@ -301,6 +303,33 @@ def _cpus(t: _Table) -> tuple[int, ...]:
     return tuple(cpus)
 
 
+def _strings(t: _Table, name: str) -> tuple[str, ...]:
+    value = t.raw(name)
+    if not isinstance(value, list) or not all(isinstance(v, str) and v for v in value):
+        raise ConfigError(t.key(name), f"must be a list of strings, got {value!r}")
+    return tuple(value)
+
+
+def _zenoh(t: _Table) -> ZenohConfig:
+    mode = t.string("mode", choices=("peer", "client", "router"))
+    zc = ZenohConfig(
+        enabled=t.boolean("enabled"),
+        mode=mode,
+        listen=_strings(t, "listen"),
+        connect=_strings(t, "connect"),
+        multicast_scouting=t.boolean("multicast_scouting"),
+        prefix=t.string("prefix"),
+        vehicle_id=t.string("vehicle_id"),
+        extra=dict(t.table("config").data),
+    )
+    t.done()
+    for name in ("prefix", "vehicle_id"):
+        value = getattr(zc, name)
+        if not value or any(c in value for c in "/*$?#"):
+            raise ConfigError(t.key(name), f"must be one key chunk (no / * $ ? #), got {value!r}")
+    return zc
+
+
 def _vehicle(t: _Table) -> QuarterVehicleParams:
     base = paper_parameters()
     changes = {}
@@ -379,6 +408,7 @@ def from_tables(tables: dict[str, Any], base_dir: Path, source: str = "<tables>"
     )
     es.done()
     vehicle = _vehicle(top.table("vehicle"))
+    zenoh = _zenoh(top.table("zenoh"))
     top.done()
     return ServiceConfig(
         bus=bus,
@@ -391,6 +421,7 @@ def from_tables(tables: dict[str, Any], base_dir: Path, source: str = "<tables>"
         loop=loop,
         estimator=estimator,
         vehicle=vehicle,
+        zenoh=zenoh,
         source=source,
         raw=tables,
     )

@@ -42,6 +42,7 @@ from .core.design import NoiseSpec, default_noise_spec
 from .core.recovery import SurfaceClass, classify_surface
 from .offline import estimator_config
 from .ratekeeper import Ratekeeper, set_realtime, set_timer_slack_ns
+from .zenoh_out import ZenohOutput
 
 log = logging.getLogger("estimator_svc")
 
@@ -105,6 +106,7 @@ def open_bus(cfg: ServiceConfig, mapping: Mapping) -> can.BusABC:
 
 
 def declared_noise(cfg: ServiceConfig) -> NoiseSpec:
+    """The sensor noise the configuration declares, with the default model uncertainty."""
     base = default_noise_spec()
     return NoiseSpec(
         cfg.estimator.speed_sigma_mps,
@@ -122,8 +124,8 @@ class Service:
     cfg : ServiceConfig
         Validated configuration.
     bus : can.BusABC, optional
-        An open bus to use (the caller keeps ownership); opened from the
-        configuration by `run` otherwise.
+        An open bus to use (the caller keeps ownership, also of one assigned to ``bus``
+        later); opened from the configuration by `open` or `run` otherwise.
     mapping : Mapping, optional
         Resolved mapping (resolved from the configuration if omitted).
     estimator : Estimator, optional
@@ -179,14 +181,18 @@ class Service:
         self._lag_ns = 0
         """Largest wake-up lateness since the last status frame [ns]."""
         self._status_mark = (0, 0)
+        """Overruns and bad frames at the last status frame (degraded if they moved since)."""
         self._last_log_ns = -LOG_INTERVAL_NS
         self._changes = 0
-        """Overruns and bad frames at the last status frame (degraded if they moved since)."""
+        """State changes since the last log line."""
         self._latency = np.full(LATENCY_WINDOW, 0.0)  # resident from the start
         self._latency_n = 0
         self._pending_sources: list[float] = []
         self.on_tick: Callable[[TickRecord], None] | None = None
         self.stop_event = threading.Event()
+        self.zenoh: ZenohOutput | None = None
+        if cfg.zenoh.enabled:
+            self.zenoh = ZenohOutput(cfg.zenoh, cfg.estimator.corner, cfg.raw)
 
     # -- one period -------------------------------------------------------------------------
 
@@ -271,8 +277,14 @@ class Service:
             if self._send(self.enc_estimate.frame(pub)):  # type: ignore[union-attr]
                 self._record_latency()
             self._pending_sources.clear()
-        if self.enc_status is not None and self.status_every and k % self.status_every == 0:
-            self._send(self.enc_status.frame(self.status_fields()))
+            if self.zenoh is not None:
+                self.zenoh.publish_estimate(now_ns, pub)
+        if self.status_every and k % self.status_every == 0:
+            status = self.status_fields()
+            if self.enc_status is not None:
+                self._send(self.enc_status.frame(status))
+            if self.zenoh is not None:
+                self.zenoh.publish_status(now_ns, self.health(status))
         if self.on_tick is None:
             return None
         rec = TickRecord(
@@ -357,10 +369,24 @@ class Service:
     # -- the loop ---------------------------------------------------------------------------
 
     def open(self) -> None:
-        """Open the configured bus (the service then owns it and shuts it down at the end)."""
+        """Open the configured bus (the service then owns it and shuts it down at the end)
+        and the Zenoh session if configured."""
         if self.bus is None:
             self.bus = open_bus(self.cfg, self.mapping)
             self._owns_bus = True
+        if self.zenoh is not None and self.zenoh._session is None:
+            self.zenoh.open()
+
+    def health(self, status: dict[str, float]) -> dict[str, Any]:
+        """The status published over Zenoh: the status frame's fields and the counters."""
+        return {
+            **status,
+            "state": ServiceState(int(status["state"])).name.lower(),
+            "rx": self.parser.stats.as_dict(),
+            "tx": {"sent": self.sent, "errors": self.tx_errors},
+            "restarts": self.restarts,
+            "zenoh_dropped": self.zenoh.dropped if self.zenoh is not None else 0,
+        }
 
     def run(self, duration_s: float | None = None) -> dict[str, Any]:
         """Run until `stop` (or SIGTERM/SIGINT when installed) or for ``duration_s``."""
@@ -384,11 +410,16 @@ class Service:
                     break
         finally:
             self.state = ServiceState.STOPPING
+            status = self.status_fields()
             if self.enc_status is not None and self.bus is not None:
-                self._send(self.enc_status.frame(self.status_fields()))
+                self._send(self.enc_status.frame(status))
+            if self.zenoh is not None and self.zenoh._session is not None:
+                self.zenoh.publish_status(time.monotonic_ns(), self.health(status))
             if self._owns_bus and self.bus is not None:
                 self.bus.shutdown()
                 self.bus = None
+            if self.zenoh is not None:
+                self.zenoh.close()
         return self.summary()
 
     def stop(self) -> None:
@@ -428,5 +459,6 @@ class Service:
 
 
 def apply_realtime(priority: int, cpus: tuple[int, ...]) -> None:
+    """Ask for SCHED_FIFO and CPU affinity; log (and carry on without) what is refused."""
     for problem in set_realtime(priority, cpus):
         log.warning("%s; running without it", problem)

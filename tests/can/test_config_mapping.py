@@ -131,6 +131,9 @@ def test_a_foreign_dbc_is_mapped_by_configuration_alone(tmp_path: Path) -> None:
         ('[dbc]\nfiles = ["missing.dbc"]', "dbc.files", "not found"),
         ("[vehicle]\nmass_kg = -3.0", "vehicle.mass_kg", "must be in"),
         ("[loop]\ncpu_affinity = [-1]", "loop.cpu_affinity", "CPU numbers"),
+        ('[zenoh]\nprefix = "a/b"', "zenoh.prefix", "one key chunk"),
+        ('[zenoh]\nmode = "mesh"', "zenoh.mode", "must be one of"),
+        ('[zenoh]\nlisten = "tcp/127.0.0.1:7447"', "zenoh.listen", "list of strings"),
     ],
 )
 def test_broken_configs_name_the_key(tmp_path: Path, patch: str, key: str, reason: str) -> None:

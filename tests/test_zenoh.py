@@ -1,0 +1,82 @@
+"""Estimates over Zenoh, received by a separate subscriber process on loopback."""
+
+from __future__ import annotations
+
+import json
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from estimator_svc import config as cfg_mod
+from estimator_svc.service import Service
+from estimator_svc.zenoh_out import ESTIMATE_SCHEMA, SCHEMA_VERSION, STATUS_SCHEMA
+from sim_ecu.ecu import EcuConfig, SimulatedEcu
+from sim_ecu.scenarios import default_sensors, get_scenario
+
+from .conftest import truth_of
+from .test_service import MS, ScriptedBus
+
+SUBSCRIBER = Path(__file__).with_name("zenoh_subscriber.py")
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def test_a_subscriber_process_gets_every_estimate_status_config_and_liveliness() -> None:
+    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    cfg = cfg_mod.load(
+        overrides={
+            "zenoh": {"enabled": True, "listen": [endpoint], "vehicle_id": "test-car"},
+        }
+    )
+    bus = ScriptedBus()
+    svc = Service(cfg, bus=bus)
+    svc.open()
+    assert svc.zenoh is not None
+    sub = subprocess.Popen(
+        [sys.executable, str(SUBSCRIBER), endpoint, "vehicle/test-car", "4.0"],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        assert sub.stdout is not None and sub.stdout.readline().strip() == "ready"
+        pub = svc.zenoh._pubs[svc.zenoh.key_estimate]
+        t_end = time.monotonic() + 10
+        while not pub.matching_status.matching and time.monotonic() < t_end:
+            time.sleep(0.05)  # declarations reach the peer asynchronously
+        assert pub.matching_status.matching
+        ecu = SimulatedEcu(
+            EcuConfig(get_scenario("paper"), default_sensors()), truth_of("paper", 1e3)
+        )
+        n = 1000
+        for k in range(n):
+            for name in ("VehicleSpeed", "WheelSpeedsFront", "BrakeTorqueFront"):
+                bus.rx.append(ecu.frame(name, k * 1e-3))
+            svc.keeper.index = k
+            svc.tick(k * MS, 1, k * 1e-3)
+            if k % 50 == 0:
+                time.sleep(0.005)  # a loop's pace, roughly: the session thread sends
+        out, _ = sub.communicate(timeout=60)
+    finally:
+        if sub.poll() is None:
+            sub.kill()
+        svc.zenoh.close()
+    res = json.loads(out.strip().splitlines()[-1])
+    est_key = "vehicle/test-car/friction/FL"
+    # Every estimate reaches the subscriber in order: loopback, one publisher, no congestion.
+    assert res["counts"][est_key] == n
+    assert res["t_mono"][est_key] == sorted(res["t_mono"][est_key])
+    first = res["first"][est_key]
+    assert first["schema"] == ESTIMATE_SCHEMA and first["version"] == SCHEMA_VERSION
+    assert first["t_wall_ns"] > 1.6e18 and "xi" in first and "valid" in first
+    assert res["counts"]["vehicle/test-car/status"] == n // 100
+    assert res["first"]["vehicle/test-car/status"]["schema"] == STATUS_SCHEMA
+    assert res["answers"]["config"]["zenoh"]["vehicle_id"] == "test-car"
+    assert abs(res["answers"]["friction/FL"]["xi"] - 4.0) < 0.05  # the latest: snow, converged
+    assert res["answers"]["status"]["state"] in ("running", "degraded")
+    assert res["alive"] == ["vehicle/test-car/alive"]
