@@ -92,6 +92,11 @@ def _add_service_parsers(sub: argparse._SubParsersAction) -> None:  # type: igno
     run.add_argument("--duration", type=_positive_float, help="stop after this many seconds")
     run.add_argument("--stats-out", type=Path, help="write the final counters as JSON here")
     run.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
+    rec = sub.add_parser(
+        "mcap-recover", help="rebuild a valid, indexed MCAP from a truncated one (after a crash)"
+    )
+    rec.add_argument("file", type=Path, help="the truncated MCAP")
+    rec.add_argument("--out", type=Path, help="where to write (default: FILE.recovered.mcap)")
     chk = sub.add_parser("check-config", help="validate a configuration file and its mapping")
     chk.add_argument("config", type=Path, help="TOML configuration file")
     demo = sub.add_parser(
@@ -182,6 +187,21 @@ def _run_service(args: argparse.Namespace) -> int:
     return 0
 
 
+def _run_mcap_recover(args: argparse.Namespace) -> int:
+    from .mcap_log import recover
+
+    if not args.file.is_file():
+        print(f"estimator-svc: no such file: {args.file}", file=sys.stderr)
+        return 2
+    out = args.out or args.file.with_suffix(".recovered.mcap")
+    counts = recover(args.file, out)
+    print(
+        f"wrote {out}: {counts['messages']} messages on {counts['channels']} channels, "
+        f"{counts['metadata']} metadata records"
+    )
+    return 0
+
+
 def _run_demo(args: argparse.Namespace) -> int:
     from .demo import run_demo
 
@@ -264,6 +284,7 @@ def main(argv: list[str] | None = None) -> int:
         "run": _run_service,
         "check-config": _run_check_config,
         "demo": _run_demo,
+        "mcap-recover": _run_mcap_recover,
     }
     return commands[args.command](args)
 

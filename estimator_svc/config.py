@@ -20,6 +20,7 @@ from typing import Any
 
 from .core.estimator import EstimatorKind
 from .core.params import QuarterVehicleParams, paper_parameters
+from .mcap_log import LogConfig
 from .zenoh_out import ZenohConfig
 
 BUILTIN_PREFIX = "builtin:"
@@ -131,6 +132,7 @@ class ServiceConfig:
     estimator: EstimatorSection
     vehicle: QuarterVehicleParams
     zenoh: ZenohConfig
+    log: LogConfig
     source: str = "<defaults>"
     raw: dict[str, Any] = field(default_factory=dict, repr=False, compare=False)
     """The merged TOML tables, for logging the effective configuration."""
@@ -409,6 +411,17 @@ def from_tables(tables: dict[str, Any], base_dir: Path, source: str = "<tables>"
     es.done()
     vehicle = _vehicle(top.table("vehicle"))
     zenoh = _zenoh(top.table("zenoh"))
+    lg = top.table("log")
+    log_cfg = LogConfig(
+        enabled=lg.boolean("enabled"),
+        directory=Path(lg.string("directory")).expanduser(),
+        prefix=lg.string("prefix"),
+        chunk_kib=lg.integer("chunk_kib", lo=1, hi=65536),
+        flush_s=lg.number("flush_s", lo=0.01, hi=3600.0),
+        rotate_mib=lg.number("rotate_mib", lo=0.01, hi=1e6),
+        rotate_s=lg.number("rotate_s", lo=1.0, hi=1e7),
+    )
+    lg.done()
     top.done()
     return ServiceConfig(
         bus=bus,
@@ -422,6 +435,7 @@ def from_tables(tables: dict[str, Any], base_dir: Path, source: str = "<tables>"
         estimator=estimator,
         vehicle=vehicle,
         zenoh=zenoh,
+        log=log_cfg,
         source=source,
         raw=tables,
     )

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import enum
 import gc
+import json
 import logging
 import math
 import signal
@@ -32,6 +33,7 @@ from typing import Any
 import can
 import numpy as np
 
+from . import mcap_log as mlog
 from .can.mapping import Mapping, resolve
 from .can.rx import InputParser
 from .can.tx import FrameEncoder
@@ -103,6 +105,34 @@ def open_bus(cfg: ServiceConfig, mapping: Mapping) -> can.BusABC:
     if cfg.bus.bitrate > 0:
         kwargs["bitrate"] = cfg.bus.bitrate
     return can.Bus(**kwargs)
+
+
+def _frame_values(msg: can.Message) -> tuple[Any, ...]:
+    """A frame as the MCAP log's CAN channels take it."""
+    return (
+        int(msg.timestamp * 1e9),
+        msg.arbitration_id,
+        bool(msg.is_extended_id),
+        bool(msg.is_fd),
+        bool(msg.is_error_frame),
+        bytes(msg.data),
+    )
+
+
+def run_metadata(cfg: ServiceConfig) -> dict[str, dict[str, str]]:
+    """MCAP metadata of a run: configuration, DBC hashes, software version."""
+    import importlib.metadata
+    import platform
+
+    try:
+        version = importlib.metadata.version("friction-estimator")
+    except importlib.metadata.PackageNotFoundError:
+        version = "unknown"
+    return {
+        "config": {"source": cfg.source, "toml_tables": json.dumps(cfg.raw, default=str)},
+        "dbc": {str(p): mlog.file_sha256(p) for p in cfg.dbc_files},
+        "software": {"friction-estimator": version, "python": platform.python_version()},
+    }
 
 
 def declared_noise(cfg: ServiceConfig) -> NoiseSpec:
@@ -193,6 +223,11 @@ class Service:
         self.zenoh: ZenohOutput | None = None
         if cfg.zenoh.enabled:
             self.zenoh = ZenohOutput(cfg.zenoh, cfg.estimator.corner, cfg.raw)
+        self.mcap: mlog.McapLogger | None = None
+        self._log_handler: logging.Handler | None = None
+        if cfg.log.enabled:
+            offset = time.time_ns() - time.monotonic_ns()
+            self.mcap = mlog.McapLogger(cfg.log, run_metadata(cfg), offset)
 
     # -- one period -------------------------------------------------------------------------
 
@@ -200,12 +235,15 @@ class Service:
         bus = self.bus
         assert bus is not None
         feed = self.parser.feed
+        mcap = self.mcap
         wheel_seq = self.parser.seq("wheel_speed")
         for _ in range(MAX_FRAMES_PER_PERIOD):
             msg = bus.recv(timeout=0.0)
             if msg is None:
                 break
             feed(msg, now_ns)
+            if mcap is not None:
+                mcap.record(mlog.RX, now_ns, _frame_values(msg))
             seq = self.parser.seq("wheel_speed")
             if seq != wheel_seq:
                 wheel_seq = seq
@@ -285,6 +323,8 @@ class Service:
                 self._send(self.enc_status.frame(status))
             if self.zenoh is not None:
                 self.zenoh.publish_status(now_ns, self.health(status))
+        if self.mcap is not None:
+            self._log_period(now_ns, inputs_valid, out)
         if self.on_tick is None:
             return None
         rec = TickRecord(
@@ -305,6 +345,50 @@ class Service:
         )
         self.on_tick(rec)
         return rec
+
+    def _log_period(
+        self, now_ns: int, inputs_valid: bool, out: est_mod.EstimatorOutput | None
+    ) -> None:
+        """This period's inputs, estimate and observer internals, to the MCAP log."""
+        assert self.mcap is not None
+        p, pub = self.parser, self.published
+        rec = self.mcap.record
+        rec(
+            mlog.INPUTS,
+            now_ns,
+            (
+                p.value("vehicle_speed"),
+                p.value("wheel_speed"),
+                p.value("brake"),
+                inputs_valid,
+                p.seq("wheel_speed") == self._last_wheel_seq,
+            ),
+        )
+        rec(
+            mlog.ESTIMATE,
+            now_ns,
+            (
+                pub["xi"],
+                pub["mu"],
+                pub["confidence"],
+                pub["xi_band"],
+                bool(pub["observable"]),
+                bool(pub["valid"]),
+                int(pub["surface"]),
+                self.state.name.lower(),
+            ),
+        )
+        if out is not None:
+            rec(
+                mlog.OBSERVER,
+                now_ns,
+                (
+                    tuple(out.x.tolist()),
+                    float(out.e_sliding),
+                    float(out.nu),
+                    float(out.estimate.f3),
+                ),
+            )
 
     def _log_state(self, now_ns: int) -> None:
         """Log the state after it changed, at most once a second, so a flapping input cannot
@@ -340,6 +424,9 @@ class Service:
             self.tx_errors += 1
             return False
         self.sent += 1
+        if self.mcap is not None:
+            msg.timestamp = time.time()
+            self.mcap.record(mlog.TX, time.monotonic_ns(), _frame_values(msg))
         return True
 
     def _record_latency(self) -> None:
@@ -376,6 +463,10 @@ class Service:
             self._owns_bus = True
         if self.zenoh is not None and self.zenoh._session is None:
             self.zenoh.open()
+        if self.mcap is not None and self._log_handler is None:
+            self.mcap.start()
+            self._log_handler = mlog.McapLogHandler(self.mcap)
+            log.addHandler(self._log_handler)
 
     def health(self, status: dict[str, float]) -> dict[str, Any]:
         """The status published over Zenoh: the status frame's fields and the counters."""
@@ -406,21 +497,36 @@ class Service:
                 tick = keeper.wait()
                 self._lag_ns = max(self._lag_ns, tick.lateness_ns)
                 self.tick(tick.now_ns, tick.periods, tick.index * period)
+                if self.mcap is not None:
+                    self.mcap.record(
+                        mlog.LOOP,
+                        tick.now_ns,
+                        (tick.lateness_ns * 1e-3, tick.periods, keeper.overruns),
+                    )
                 if end_index is not None and tick.index >= end_index:
                     break
         finally:
-            self.state = ServiceState.STOPPING
-            status = self.status_fields()
-            if self.enc_status is not None and self.bus is not None:
-                self._send(self.enc_status.frame(status))
-            if self.zenoh is not None and self.zenoh._session is not None:
-                self.zenoh.publish_status(time.monotonic_ns(), self.health(status))
-            if self._owns_bus and self.bus is not None:
-                self.bus.shutdown()
-                self.bus = None
-            if self.zenoh is not None:
-                self.zenoh.close()
+            self.close()
         return self.summary()
+
+    def close(self) -> None:
+        """Send the last status (state stopping), close the outputs and the owned bus."""
+        self.state = ServiceState.STOPPING
+        status = self.status_fields()
+        if self.enc_status is not None and self.bus is not None:
+            self._send(self.enc_status.frame(status))
+        if self.zenoh is not None and self.zenoh._session is not None:
+            self.zenoh.publish_status(time.monotonic_ns(), self.health(status))
+        if self._owns_bus and self.bus is not None:
+            self.bus.shutdown()
+            self.bus = None
+        if self.zenoh is not None:
+            self.zenoh.close()
+        if self.mcap is not None:
+            if self._log_handler is not None:
+                log.removeHandler(self._log_handler)
+                self._log_handler = None
+            self.mcap.finish()
 
     def stop(self) -> None:
         """Ask the loop to stop (thread- and signal-safe)."""

@@ -1,0 +1,387 @@
+"""Everything the service sees and does, logged to MCAP for Foxglove and for playback.
+
+Channels (JSON, each with a JSON Schema so Foxglove plots fields by path):
+
+* ``/can/rx``, ``/can/tx``: raw frames, mirroring ROS ``can_msgs/msg/Frame``
+  (timestamp, id, is_extended, is_fd, is_error, dlc, data as base64);
+* ``/inputs``: the decoded observer inputs and their validity;
+* ``/estimate``: what the estimate frame carries;
+* ``/observer``: state estimate, sliding error, injection, f3_hat;
+* ``/loop``: wake-up lateness, periods stepped, overruns;
+* ``/log``: the service's own log lines (``foxglove.Log``).
+
+Metadata: the effective configuration, the SHA-256 of each DBC file, the
+software version.
+
+The loop never waits on the disk: it appends plain tuples to a bounded
+deque (a full deque drops the record and counts it); a writer thread turns
+them into JSON and MCAP records every `WRITE_INTERVAL_S`, closes a chunk at
+least every ``flush_s`` (so a crash loses at most that much) and rotates
+the file by size and by age. ``finish`` on shutdown writes the index.
+`recover` rebuilds an indexed file from a truncated one.
+"""
+
+from __future__ import annotations
+
+import base64
+import collections
+import hashlib
+import json
+import logging
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, BinaryIO
+
+from mcap.writer import CompressionType, Writer
+
+WRITE_INTERVAL_S = 0.1
+QUEUE_LIMIT = 200_000
+"""Records buffered at most (a few seconds at 1 kHz) before the loop drops them."""
+
+_TIME = {
+    "type": "object",
+    "properties": {"sec": {"type": "integer"}, "nsec": {"type": "integer"}},
+}
+
+
+def _schema(title: str, props: dict[str, Any]) -> dict[str, Any]:
+    return {"type": "object", "title": title, "properties": props}
+
+
+def _num(*names: str) -> dict[str, Any]:
+    return {n: {"type": ["number", "null"]} for n in names}
+
+
+def _bool(*names: str) -> dict[str, Any]:
+    return {n: {"type": "boolean"} for n in names}
+
+
+FRAME_SCHEMA = _schema(
+    "friction_estimator.CanFrame",
+    {
+        "timestamp": _TIME,
+        "id": {"type": "integer"},
+        "is_extended": {"type": "boolean"},
+        "is_fd": {"type": "boolean"},
+        "is_error": {"type": "boolean"},
+        "dlc": {"type": "integer"},
+        "data": {"type": "string", "contentEncoding": "base64"},
+    },
+)
+TOPICS: dict[str, dict[str, Any]] = {
+    "/can/rx": FRAME_SCHEMA,
+    "/can/tx": FRAME_SCHEMA,
+    "/inputs": _schema(
+        "friction_estimator.Inputs",
+        {**_num("v_mps", "wr_radps", "tb_nm"), **_bool("valid", "fresh_wheel")},
+    ),
+    "/estimate": _schema(
+        "friction_estimator.Estimate",
+        {
+            **_num("xi", "mu", "confidence", "xi_band"),
+            **_bool("observable", "valid"),
+            "surface": {"type": "integer"},
+            "state": {"type": "string"},
+        },
+    ),
+    "/observer": _schema(
+        "friction_estimator.Observer",
+        {
+            "x": {"type": "array", "items": {"type": "number"}},
+            **_num("e_sliding", "nu", "f3_hat"),
+        },
+    ),
+    "/loop": _schema(
+        "friction_estimator.Loop",
+        {**_num("lateness_us"), "periods": {"type": "integer"}, "overruns": {"type": "integer"}},
+    ),
+    "/log": _schema(
+        "foxglove.Log",
+        {
+            "timestamp": _TIME,
+            "level": {"type": "integer"},
+            "message": {"type": "string"},
+            "name": {"type": "string"},
+            "file": {"type": "string"},
+            "line": {"type": "integer"},
+        },
+    ),
+}
+TOPIC_IDS = {name: i for i, name in enumerate(TOPICS)}
+RX, TX, INPUTS, ESTIMATE, OBSERVER, LOOP, LOG = range(len(TOPICS))
+_FOXGLOVE_LEVEL = {logging.DEBUG: 1, logging.INFO: 2, logging.WARNING: 3, logging.ERROR: 4}
+
+
+def _time(t_ns: int) -> dict[str, int]:
+    return {"sec": t_ns // 1_000_000_000, "nsec": t_ns % 1_000_000_000}
+
+
+def _frame(values: tuple[Any, ...]) -> dict[str, Any]:
+    ts_ns, can_id, ext, fd, err, data = values
+    return {
+        "timestamp": _time(ts_ns),
+        "id": can_id,
+        "is_extended": ext,
+        "is_fd": fd,
+        "is_error": err,
+        "dlc": len(data),
+        "data": base64.b64encode(data).decode(),
+    }
+
+
+def _clean(x: float) -> float | None:
+    return None if x != x else x  # NaN is not JSON
+
+
+def _encode(topic: int, values: tuple[Any, ...]) -> dict[str, Any]:
+    if topic in (RX, TX):
+        return _frame(values)
+    if topic == INPUTS:
+        v, w, tb, valid, fresh = values
+        return {
+            "v_mps": _clean(v),
+            "wr_radps": _clean(w),
+            "tb_nm": _clean(tb),
+            "valid": valid,
+            "fresh_wheel": fresh,
+        }
+    if topic == ESTIMATE:
+        xi, mu, conf, band, obs, valid, surface, state = values
+        return {
+            "xi": _clean(xi),
+            "mu": _clean(mu),
+            "confidence": _clean(conf),
+            "xi_band": _clean(band),
+            "observable": obs,
+            "valid": valid,
+            "surface": surface,
+            "state": state,
+        }
+    if topic == OBSERVER:
+        x, e, nu, f3 = values
+        return {
+            "x": [float(c) for c in x],
+            "e_sliding": _clean(e),
+            "nu": _clean(nu),
+            "f3_hat": _clean(f3),
+        }
+    if topic == LOOP:
+        late, periods, overruns = values
+        return {"lateness_us": late, "periods": periods, "overruns": overruns}
+    t_ns, level, message, name, file, line = values
+    return {
+        "timestamp": _time(t_ns),
+        "level": _FOXGLOVE_LEVEL.get(level, 5 if level >= logging.CRITICAL else 2),
+        "message": message,
+        "name": name,
+        "file": file,
+        "line": line,
+    }
+
+
+def file_sha256(path: Path) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+@dataclass(frozen=True)
+class LogConfig:
+    """The ``[log]`` table."""
+
+    enabled: bool
+    directory: Path
+    prefix: str
+    chunk_kib: int
+    flush_s: float
+    rotate_mib: float
+    rotate_s: float
+
+
+class McapLogger:
+    """Bounded, non-blocking MCAP recorder with a writer thread.
+
+    Parameters
+    ----------
+    cfg : LogConfig
+        Where and how to write.
+    metadata : dict of str to dict of str
+        MCAP metadata records written at the start of every file.
+    clock_offset_ns : int
+        Wall clock minus monotonic clock at start-up: records are stamped on the
+        monotonic clock and logged at that time plus the offset (a wall-clock jump
+        during the run moves nothing).
+    """
+
+    def __init__(
+        self, cfg: LogConfig, metadata: dict[str, dict[str, str]], clock_offset_ns: int
+    ) -> None:
+        self.cfg = cfg
+        self.metadata = metadata
+        self.offset_ns = clock_offset_ns
+        self._queue: collections.deque[tuple[int, int, tuple[Any, ...]]] = collections.deque()
+        self.dropped = 0
+        self.written = 0
+        self.write_errors = 0
+        self.files: list[Path] = []
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._stream: BinaryIO | None = None
+        self._writer: Writer | None = None
+        self._opened_at = 0.0
+        self._flushed_at = 0.0
+        self._channel_ids: list[int] = []
+
+    # -- loop side ---------------------------------------------------------------------------
+
+    def record(self, topic: int, t_mono_ns: int, values: tuple[Any, ...]) -> None:
+        """Queue one record (never blocks; drops and counts when the queue is full)."""
+        if len(self._queue) >= QUEUE_LIMIT:
+            self.dropped += 1
+            return
+        self._queue.append((topic, t_mono_ns, values))
+
+    # -- writer side -------------------------------------------------------------------------
+
+    def start(self) -> None:
+        self.cfg.directory.mkdir(parents=True, exist_ok=True)
+        self._open_file()
+        self._thread = threading.Thread(target=self._run, name="mcap-writer", daemon=True)
+        self._thread.start()
+
+    def _open_file(self) -> None:
+        stamp = time.strftime("%Y%m%dT%H%M%S", time.gmtime())
+        path = self.cfg.directory / f"{self.cfg.prefix}-{stamp}-{len(self.files):03d}.mcap"
+        self._stream = path.open("wb")
+        w = Writer(
+            self._stream, chunk_size=self.cfg.chunk_kib * 1024, compression=CompressionType.ZSTD
+        )
+        w.start(profile="", library="estimator-svc")
+        self._channel_ids = []
+        for name, schema in TOPICS.items():
+            sid = w.register_schema(schema["title"], "jsonschema", json.dumps(schema).encode())
+            self._channel_ids.append(w.register_channel(name, "json", sid))
+        for name, data in self.metadata.items():
+            w.add_metadata(name, data)
+        self._writer = w
+        self.files.append(path)
+        self._opened_at = self._flushed_at = time.monotonic()
+
+    def _close_file(self) -> None:
+        if self._writer is not None:
+            self._writer.finish()
+            self._writer = None
+        if self._stream is not None:
+            self._stream.close()
+            self._stream = None
+
+    def _write_batch(self) -> None:
+        w = self._writer
+        ids = self._channel_ids
+        q = self._queue
+        while q:
+            topic, t_ns, values = q.popleft()
+            if w is None:
+                self.dropped += 1
+                continue
+            log_ns = t_ns + self.offset_ns
+            data = json.dumps(_encode(topic, values)).encode()
+            w.add_message(ids[topic], log_time=log_ns, data=data, publish_time=log_ns)
+            self.written += 1
+
+    def _run(self) -> None:
+        while not self._stop.wait(WRITE_INTERVAL_S):
+            self._cycle()
+        self._cycle()
+        self._close_file()
+
+    def _cycle(self) -> None:
+        try:
+            self._write_batch()
+            now = time.monotonic()
+            if self._writer is not None and now - self._flushed_at >= self.cfg.flush_s:
+                self._writer.flush()  # closes the chunk: a crash loses at most flush_s
+                self._flushed_at = now
+            size = self._stream.tell() if self._stream is not None else 0
+            if size >= self.cfg.rotate_mib * 2**20 or now - self._opened_at >= self.cfg.rotate_s:
+                self._close_file()
+                self._open_file()
+        except OSError:
+            self.write_errors += 1
+
+    def finish(self) -> None:
+        """Write what is queued, the index and the summary; stop the thread."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=10.0)
+
+
+class McapLogHandler(logging.Handler):
+    """Puts the service's log lines on the ``/log`` channel."""
+
+    def __init__(self, logger: McapLogger) -> None:
+        super().__init__()
+        self.mcap = logger
+
+    def emit(self, record: logging.LogRecord) -> None:
+        t_mono = time.monotonic_ns()
+        self.mcap.record(
+            LOG,
+            t_mono,
+            (
+                t_mono + self.mcap.offset_ns,
+                record.levelno,
+                record.getMessage(),
+                record.name,
+                record.pathname,
+                record.lineno,
+            ),
+        )
+
+
+def recover(src: Path, dst: Path) -> dict[str, int]:
+    """Rebuild a valid, indexed MCAP from a truncated one (what was fully written survives).
+
+    Returns counts of the messages, channels and metadata records copied.
+    """
+    from mcap.records import Channel, Message, Metadata, Schema
+    from mcap.stream_reader import StreamReader
+
+    schemas: dict[int, Schema] = {}
+    channels: dict[int, Channel] = {}
+    out_channel: dict[int, int] = {}
+    counts = {"messages": 0, "channels": 0, "metadata": 0}
+    with src.open("rb") as f_in, dst.open("wb") as f_out:
+        w = Writer(f_out, compression=CompressionType.ZSTD)
+        w.start(profile="", library="estimator-svc mcap-recover")
+        out_schema: dict[int, int] = {}
+        try:
+            for rec in StreamReader(f_in, skip_magic=False).records:
+                if isinstance(rec, Schema):
+                    schemas[rec.id] = rec
+                    out_schema[rec.id] = w.register_schema(rec.name, rec.encoding, rec.data)
+                elif isinstance(rec, Channel) and rec.id not in out_channel:
+                    channels[rec.id] = rec
+                    out_channel[rec.id] = w.register_channel(
+                        rec.topic,
+                        rec.message_encoding,
+                        out_schema.get(rec.schema_id, 0),
+                        rec.metadata,
+                    )
+                    counts["channels"] += 1
+                elif isinstance(rec, Message) and rec.channel_id in out_channel:
+                    w.add_message(
+                        out_channel[rec.channel_id],
+                        rec.log_time,
+                        rec.data,
+                        rec.publish_time,
+                        rec.sequence,
+                    )
+                    counts["messages"] += 1
+                elif isinstance(rec, Metadata):
+                    w.add_metadata(rec.name, rec.metadata)
+                    counts["metadata"] += 1
+        except Exception:  # the truncated tail: everything before it is kept
+            pass
+        w.finish()
+    return counts

@@ -1,0 +1,115 @@
+"""The MCAP log: channels with schemas, metadata, bounded queue, crash recovery."""
+
+from __future__ import annotations
+
+import json
+import logging
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from mcap.reader import make_reader
+
+from estimator_svc import config as cfg_mod
+from estimator_svc import mcap_log as mlog
+from estimator_svc.mcap_log import TOPICS, recover
+from estimator_svc.service import Service
+from sim_ecu.ecu import EcuConfig, SimulatedEcu
+from sim_ecu.scenarios import default_sensors, get_scenario
+
+from .conftest import truth_of
+from .test_service import ScriptedBus
+
+
+def _log_cfg(tmp_path: Path, **kw: object) -> dict[str, object]:
+    return {"log": {"enabled": True, "directory": str(tmp_path), **kw}}
+
+
+def test_a_run_logs_every_channel_with_schema_and_metadata(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    caplog.set_level(logging.INFO, logger="estimator_svc")  # as `run --log-level INFO`
+    svc = Service(cfg_mod.load(overrides=_log_cfg(tmp_path)), bus=(bus := ScriptedBus()))
+    svc.open()
+    ecu = SimulatedEcu(EcuConfig(get_scenario("paper"), default_sensors()), truth_of("paper", 1e3))
+    n = 500
+    for k in range(n):
+        for name in ("VehicleSpeed", "WheelSpeedsFront", "BrakeTorqueFront"):
+            bus.rx.append(ecu.frame(name, k * 1e-3))
+        svc.keeper.index = k
+        svc.tick(time.monotonic_ns(), 1, k * 1e-3)
+    svc.close()
+    assert svc.mcap is not None and svc.mcap.dropped == 0
+    (path,) = svc.mcap.files
+    with path.open("rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        assert summary is not None
+        topics = {c.topic: c for c in summary.channels.values()}
+        assert set(topics) == set(TOPICS)
+        for c in topics.values():
+            schema = summary.schemas[c.schema_id]
+            assert schema.encoding == "jsonschema" and json.loads(schema.data)["properties"]
+        counts = {
+            topics_by_id: n_msgs
+            for topics_by_id, n_msgs in summary.statistics.channel_message_counts.items()
+        }
+        by_topic = {summary.channels[cid].topic: cnt for cid, cnt in counts.items()}
+        meta = {m.name: m.metadata for m in reader.iter_metadata()}
+        first_rx = next(reader.iter_messages(topics=["/can/rx"]))
+    assert by_topic["/can/rx"] == 3 * n
+    assert by_topic["/inputs"] == n and by_topic["/estimate"] == n
+    assert by_topic["/can/tx"] == n + n // 100 + 1  # estimates, status every 100 ms, last status
+    assert by_topic["/observer"] == n - 1  # the first period starts the observer
+    assert by_topic["/log"] >= 1  # "state running"
+    frame = json.loads(first_rx[2].data)
+    assert frame["id"] == 0x100 and frame["dlc"] == 8 and len(frame["data"]) == 12
+    assert "toml_tables" in meta["config"] and meta["software"]["python"]
+    assert all(len(h) == 64 for h in meta["dbc"].values())
+
+
+def test_a_full_queue_drops_and_counts_instead_of_waiting(tmp_path: Path, monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    monkeypatch.setattr(mlog, "QUEUE_LIMIT", 10)
+    cfg = cfg_mod.load(overrides=_log_cfg(tmp_path)).log
+    logger = mlog.McapLogger(cfg, {}, 0)  # never started: nothing drains the queue
+    for k in range(25):
+        logger.record(mlog.LOOP, k, (1.0, 1, 0))
+    assert logger.dropped == 15 and len(logger._queue) == 10
+
+
+RUNNER = """
+import sys, time
+from estimator_svc import config as cfg_mod
+from estimator_svc.service import Service
+cfg = cfg_mod.load(overrides={"bus": {"interface": "virtual", "channel": "kill"},
+                              "log": {"enabled": True, "directory": sys.argv[1], "flush_s": 0.5}})
+svc = Service(cfg)
+svc.open()
+print("running", flush=True)
+svc.run()
+"""
+
+
+def test_kill_9_loses_at_most_the_last_flush_and_recovers(tmp_path: Path) -> None:
+    proc = subprocess.Popen(
+        [sys.executable, "-c", RUNNER, str(tmp_path)], stdout=subprocess.PIPE, text=True
+    )
+    assert proc.stdout is not None and proc.stdout.readline().strip() == "running"
+    time.sleep(2.5)
+    killed_ns = time.time_ns()
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(10)
+    (path,) = list(tmp_path.glob("*.mcap"))
+    out = tmp_path / "recovered.mcap"
+    counts = recover(path, out)
+    assert counts["channels"] == len(TOPICS) and counts["messages"] > 1000
+    with out.open("rb") as f:
+        reader = make_reader(f)
+        last = max(m.log_time for _, _, m in reader.iter_messages(topics=["/loop"]))
+    lost_s = (killed_ns - last) * 1e-9
+    # flush_s = 0.5: a chunk closes at least every 0.5 s, plus the writer's 0.1 s cycle and
+    # the scheduling of a loaded machine (0.4 s of slack).
+    assert 0.0 <= lost_s < 1.0, lost_s
