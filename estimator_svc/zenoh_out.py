@@ -11,15 +11,19 @@ Key space, under ``<prefix>/<vehicle_id>``:
 Payloads carry their schema name and version and two times: ``t_mono_ns`` (the
 period's monotonic time, the clock the loop runs on) and ``t_wall_ns``.
 
-Publishing never waits: the publishers use congestion control DROP (a slow
-subscriber loses samples, the loop keeps its period) and a put that raises is
-counted and dropped. Queries are answered from a thread of our own (Zenoh's
-callbacks only hand the query over), from the latest payloads, which the loop
-replaces by reference.
+Publishing never waits. The loop only appends the fields to a bounded queue
+(a full queue drops and counts); a publisher thread turns them into JSON and
+puts them every `PUBLISH_INTERVAL_S` (a put with a subscriber connected costs
+~20 us here, more than the loop should spend). The publishers use congestion
+control DROP, so a slow subscriber loses samples instead of holding the
+thread back, and a put that raises is counted. Queries are answered from
+another thread of our own (Zenoh's callbacks only hand the query over), from
+the latest payloads.
 """
 
 from __future__ import annotations
 
+import collections
 import json
 import logging
 import queue
@@ -34,6 +38,10 @@ ESTIMATE_SCHEMA = "friction_estimator.Estimate"
 STATUS_SCHEMA = "friction_estimator.Status"
 SCHEMA_VERSION = 1
 QUERY_QUEUE = 64
+PUBLISH_INTERVAL_S = 0.005
+"""The publisher thread's cycle: samples reach subscribers within about this long."""
+PUBLISH_QUEUE = 5000
+"""Samples waiting for the publisher thread at most (5 s at 1 kHz)."""
 
 
 @dataclass(frozen=True)
@@ -101,8 +109,10 @@ class ZenohOutput:
         self._token: Any = None
         self._queryable: Any = None
         self._queries: queue.Queue[Any] = queue.Queue(QUERY_QUEUE)
+        self._outbox: collections.deque[tuple[str, str, int, dict[str, Any]]] = collections.deque()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
+        self._publisher: threading.Thread | None = None
 
     def open(self) -> None:
         """Open the session and declare everything (raises if Zenoh refuses the config)."""
@@ -119,6 +129,24 @@ class ZenohOutput:
         self._queryable = self._session.declare_queryable(f"{base}/**", self._on_query)
         self._thread = threading.Thread(target=self._answer, name="zenoh-queries", daemon=True)
         self._thread.start()
+        self._publisher = threading.Thread(target=self._publish, name="zenoh-pub", daemon=True)
+        self._publisher.start()
+
+    def _publish(self) -> None:
+        while not self._stop.wait(PUBLISH_INTERVAL_S):
+            self._flush()
+        self._flush()
+
+    def _flush(self) -> None:
+        box = self._outbox
+        while box:
+            key, schema, t_mono_ns, fields = box.popleft()
+            payload = _payload(schema, t_mono_ns, fields)
+            if key == self.key_estimate:
+                self.latest_estimate = payload
+            else:
+                self.latest_status = payload
+            self._put(key, payload)
 
     def _on_query(self, query: Any) -> None:
         # Zenoh's thread: hand over, never block.
@@ -155,23 +183,26 @@ class ZenohOutput:
         except Exception:  # counted: publishing never stops the loop
             self.dropped += 1
 
+    def _offer(self, key: str, schema: str, t_mono_ns: int, fields: dict[str, Any]) -> None:
+        if len(self._outbox) >= PUBLISH_QUEUE:
+            self.dropped += 1
+            return
+        self._outbox.append((key, schema, t_mono_ns, dict(fields)))
+
     def publish_estimate(self, t_mono_ns: int, fields: dict[str, Any]) -> None:
-        """Publish one estimate (field names of ``outputs.estimate``)."""
-        payload = _payload(ESTIMATE_SCHEMA, t_mono_ns, fields)
-        self.latest_estimate = payload
-        self._put(self.key_estimate, payload)
+        """Queue one estimate for publishing (field names of ``outputs.estimate``)."""
+        self._offer(self.key_estimate, ESTIMATE_SCHEMA, t_mono_ns, fields)
 
     def publish_status(self, t_mono_ns: int, fields: dict[str, Any]) -> None:
-        """Publish the service's health."""
-        payload = _payload(STATUS_SCHEMA, t_mono_ns, fields)
-        self.latest_status = payload
-        self._put(self.key_status, payload)
+        """Queue the service's health for publishing."""
+        self._offer(self.key_status, STATUS_SCHEMA, t_mono_ns, fields)
 
     def close(self) -> None:
         """Undeclare everything and close the session."""
         self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout=1.0)
+        for thread in (self._publisher, self._thread):
+            if thread is not None:
+                thread.join(timeout=2.0)
         if self._session is not None:
             self._session.close()
             self._session = None
