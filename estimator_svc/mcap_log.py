@@ -7,7 +7,9 @@ Channels (JSON, each with a JSON Schema so Foxglove plots fields by path):
 * ``/inputs``: the decoded observer inputs and their validity;
 * ``/estimate``: what the estimate frame carries;
 * ``/observer``: state estimate, sliding error, injection, f3_hat;
-* ``/loop``: wake-up lateness, periods stepped, overruns;
+* ``/loop``: the period's index, wake-up lateness, periods stepped, overruns
+  (written after the period's other records: playback replays the frames logged
+  before it in that period);
 * ``/log``: the service's own log lines (``foxglove.Log``).
 
 Metadata: the effective configuration, the SHA-256 of each DBC file, the
@@ -95,7 +97,12 @@ TOPICS: dict[str, dict[str, Any]] = {
     ),
     "/loop": _schema(
         "friction_estimator.Loop",
-        {**_num("lateness_us"), "periods": {"type": "integer"}, "overruns": {"type": "integer"}},
+        {
+            "index": {"type": "integer"},
+            **_num("lateness_us"),
+            "periods": {"type": "integer"},
+            "overruns": {"type": "integer"},
+        },
     ),
     "/log": _schema(
         "foxglove.Log",
@@ -168,8 +175,8 @@ def _encode(topic: int, values: tuple[Any, ...]) -> dict[str, Any]:
             "f3_hat": _clean(f3),
         }
     if topic == LOOP:
-        late, periods, overruns = values
-        return {"lateness_us": late, "periods": periods, "overruns": overruns}
+        index, late, periods, overruns = values
+        return {"index": index, "lateness_us": late, "periods": periods, "overruns": overruns}
     t_ns, level, message, name, file, line = values
     return {
         "timestamp": _time(t_ns),

@@ -501,7 +501,7 @@ class Service:
                     self.mcap.record(
                         mlog.LOOP,
                         tick.now_ns,
-                        (tick.lateness_ns * 1e-3, tick.periods, keeper.overruns),
+                        (tick.index, tick.lateness_ns * 1e-3, tick.periods, keeper.overruns),
                     )
                 if end_index is not None and tick.index >= end_index:
                     break

@@ -15,8 +15,9 @@ Publishing never waits. The loop only appends the fields to a bounded queue
 (a full queue drops and counts); a publisher thread turns them into JSON and
 puts them every `PUBLISH_INTERVAL_S` (a put with a subscriber connected costs
 ~20 us here, more than the loop should spend). The publishers use congestion
-control DROP, so a slow subscriber loses samples instead of holding the
-thread back, and a put that raises is counted. Queries are answered from
+control BLOCK: a slow subscriber holds back the publisher thread, never the
+loop, and nothing is lost until the outbox overflows (counted, as is a put
+that raises). Queries are answered from
 another thread of our own (Zenoh's callbacks only hand the query over), from
 the latest payloads.
 """
@@ -119,10 +120,12 @@ class ZenohOutput:
         import zenoh
 
         self._session = zenoh.open(zenoh_config(self.zc))
-        drop = zenoh.CongestionControl.DROP
+        # BLOCK: only the publisher thread waits for a slow subscriber; the loop never does
+        # (the outbox is bounded and drops, counted, if the thread falls behind).
+        block = zenoh.CongestionControl.BLOCK
         for key in (self.key_estimate, self.key_status):
             self._pubs[key] = self._session.declare_publisher(
-                key, congestion_control=drop, express=True
+                key, congestion_control=block, express=True
             )
         self._token = self._session.liveliness().declare_token(self.key_alive)
         base = f"{self.zc.prefix}/{self.zc.vehicle_id}"

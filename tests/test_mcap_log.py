@@ -76,7 +76,7 @@ def test_a_full_queue_drops_and_counts_instead_of_waiting(tmp_path: Path, monkey
     cfg = cfg_mod.load(overrides=_log_cfg(tmp_path)).log
     logger = mlog.McapLogger(cfg, {}, 0)  # never started: nothing drains the queue
     for k in range(25):
-        logger.record(mlog.LOOP, k, (1.0, 1, 0))
+        logger.record(mlog.LOOP, k, (k, 1.0, 1, 0))
     assert logger.dropped == 15 and len(logger._queue) == 10
 
 

@@ -1,0 +1,148 @@
+"""Re-run the service's pipeline over recorded logs, as fast as possible.
+
+The same code as the live service runs: `Service.tick` with its decoding,
+validation and observer steps, fed by a bus that hands out the recorded frames
+period by period.
+
+* An MCAP written by the service replays exactly: each ``/loop`` record closes
+  a period, and the ``/can/rx`` records logged before it are the frames that
+  period drained, at the same monotonic time. The estimates come out bit for
+  bit as logged (`compare_with_log` checks it).
+* Any log python-can reads (candump ``.log``, ``.asc``, ``.blf``, ``.trc``, ...)
+  is cut into periods of the configured length on the frames' own timestamps.
+"""
+
+from __future__ import annotations
+
+import base64
+import collections
+import json
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import can
+
+from .config import ServiceConfig
+from .service import Service, TickRecord
+
+
+@dataclass
+class Period:
+    """One period of a recording: its time, index, periods stepped and the frames drained."""
+
+    now_ns: int
+    index: int
+    periods: int
+    frames: list[can.Message]
+
+
+class _PlaybackBus(can.BusABC):
+    """Hands out the frames of the current period; what the service sends is kept."""
+
+    def __init__(self) -> None:
+        self.pending: collections.deque[can.Message] = collections.deque()
+        self.sent: list[can.Message] = []
+        super().__init__(channel="playback")
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        return (self.pending.popleft() if self.pending else None), True
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        self.sent.append(msg)
+
+
+def _frame(d: dict[str, Any]) -> can.Message:
+    ts = d["timestamp"]
+    return can.Message(
+        timestamp=ts["sec"] + ts["nsec"] * 1e-9,
+        arbitration_id=d["id"],
+        is_extended_id=d["is_extended"],
+        is_fd=d["is_fd"],
+        is_error_frame=d["is_error"],
+        data=base64.b64decode(d["data"]),
+    )
+
+
+def periods_from_mcap(path: Path) -> Iterator[Period]:
+    """The periods of a service MCAP, in the order they ran."""
+    from mcap.reader import make_reader
+
+    with path.open("rb") as f:
+        reader = make_reader(f)
+        frames: list[can.Message] = []
+        for _, channel, msg in reader.iter_messages(
+            topics=["/can/rx", "/loop"], log_time_order=False
+        ):
+            d = json.loads(msg.data)
+            if channel.topic == "/can/rx":
+                frames.append(_frame(d))
+            else:
+                yield Period(msg.log_time, int(d["index"]), int(d["periods"]), frames)
+                frames = []
+
+
+def periods_from_can_log(path: Path, period_s: float) -> Iterator[Period]:
+    """Periods of ``period_s`` on the timestamps of any log python-can reads."""
+    reader = can.LogReader(str(path))
+    period_ns = int(round(period_s * 1e9))
+    t0: int | None = None
+    index = 0
+    frames: list[can.Message] = []
+    for msg in reader:
+        t = int(round(msg.timestamp * 1e9))
+        if t0 is None:
+            t0 = t
+        while t > t0 + index * period_ns:
+            yield Period(t0 + index * period_ns, index, 1, frames)
+            frames = []
+            index += 1
+        frames.append(msg)
+    if t0 is not None:
+        yield Period(t0 + index * period_ns, index, 1, frames)
+
+
+def periods_of(path: Path, period_s: float) -> Iterator[Period]:
+    """The periods of a recording, by its kind."""
+    if path.suffix == ".mcap":
+        return periods_from_mcap(path)
+    return periods_from_can_log(path, period_s)
+
+
+def replay(cfg: ServiceConfig, periods: Iterator[Period]) -> list[TickRecord]:
+    """Run the service's period over recorded periods; the per-period records."""
+    bus = _PlaybackBus()
+    svc = Service(cfg, bus=bus)
+    records: list[TickRecord] = []
+    svc.on_tick = records.append
+    for p in periods:
+        bus.pending.extend(p.frames)
+        svc.keeper.index = p.index
+        svc.tick(p.now_ns, p.periods, p.index * cfg.loop.period_s)
+    return records
+
+
+def logged_estimates(path: Path) -> list[dict[str, Any]]:
+    """The ``/estimate`` records of a service MCAP, in order."""
+    from mcap.reader import make_reader
+
+    with path.open("rb") as f:
+        return [
+            json.loads(m.data)
+            for _, _, m in make_reader(f).iter_messages(topics=["/estimate"], log_time_order=False)
+        ]
+
+
+def compare_with_log(path: Path, records: list[TickRecord]) -> int:
+    """Periods whose replayed estimate differs from the logged one (0: bit for bit)."""
+    logged = logged_estimates(path)
+    if len(logged) != len(records):
+        return abs(len(logged) - len(records)) + min(len(logged), len(records))
+    differ = 0
+    for d, r in zip(logged, records, strict=True):
+        xi = d["xi"] if d["xi"] is not None else float("nan")
+        same_xi = (xi == r.xi) or (xi != xi and r.xi != r.xi)
+        if not (same_xi and d["valid"] == r.valid and d["observable"] == r.observable):
+            differ += 1
+    return differ

@@ -1,0 +1,50 @@
+"""Playback: the service's own MCAP replays bit for bit; a candump log plays back."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import can
+
+from estimator_svc import config as cfg_mod
+from estimator_svc.playback import compare_with_log, periods_of, replay
+from estimator_svc.service import Service
+from sim_ecu.ecu import EcuConfig, SimulatedEcu
+from sim_ecu.scenarios import NoiseModel, default_sensors, get_scenario
+from sim_ecu.scheduled_bus import ScheduledBus, frame_table
+
+from .conftest import truth_of
+
+
+def test_the_service_mcap_replays_bit_for_bit(tmp_path: Path) -> None:
+    cfg = cfg_mod.load(overrides={"log": {"enabled": True, "directory": str(tmp_path)}})
+    svc = Service(cfg)
+    sc = get_scenario("paper")
+    ecu = SimulatedEcu(EcuConfig(sc, default_sensors(NoiseModel.REALISTIC)), truth_of("paper", 1e3))
+    # In real time, with the wake-up jitter, missed periods and catch-up steps of a real run.
+    svc.bus = ScheduledBus(frame_table(ecu, svc.mapping.can_filters()), skew=1e-3)
+    svc.run(2.0)
+    assert svc.mcap is not None and svc.mcap.dropped == 0
+    (path,) = svc.mcap.files
+    records = replay(cfg, periods_of(path, cfg.loop.period_s))
+    assert len(records) > 1800
+    assert compare_with_log(path, records) == 0
+    assert abs(records[-1].xi - 4.0) < 0.05
+
+
+def test_a_candump_log_plays_back(tmp_path: Path) -> None:
+    sc = get_scenario("paper")
+    ecu = SimulatedEcu(EcuConfig(sc, default_sensors(), duration_s=1.5), truth_of("paper", 1e3))
+    log = tmp_path / "drive.log"
+    with can.CanutilsLogWriter(str(log), channel="can0") as w:
+        for t, _, name in ecu.schedule():
+            msg = ecu.frame(name, t)
+            msg.timestamp = 1_700_000_000.0 + t
+            w.on_message_received(msg)
+    cfg = cfg_mod.load()
+    records = replay(cfg, periods_of(log, cfg.loop.period_s))
+    assert abs(len(records) - 1501) <= 1
+    valid = [r for r in records if r.valid]
+    assert valid and all(math.isfinite(r.xi) for r in valid)
+    assert abs(records[-1].xi - 4.0) < 0.05
