@@ -92,6 +92,12 @@ def _add_service_parsers(sub: argparse._SubParsersAction) -> None:  # type: igno
     run.add_argument("--duration", type=_positive_float, help="stop after this many seconds")
     run.add_argument("--stats-out", type=Path, help="write the final counters as JSON here")
     run.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
+    pb = sub.add_parser(
+        "playback", help="re-run the estimator over recorded logs (service MCAPs or CAN logs)"
+    )
+    pb.add_argument("inputs", type=Path, nargs="+", help=".mcap from the service, or .log/.asc/...")
+    pb.add_argument("--config", type=Path, required=True, help="TOML configuration (DBC, mapping)")
+    pb.add_argument("--out", type=Path, required=True, help="output directory")
     rec = sub.add_parser(
         "mcap-recover", help="rebuild a valid, indexed MCAP from a truncated one (after a crash)"
     )
@@ -184,6 +190,49 @@ def _run_service(args: argparse.Namespace) -> int:
     if args.stats_out is not None:
         args.stats_out.parent.mkdir(parents=True, exist_ok=True)
         args.stats_out.write_text(json.dumps(summary_, indent=2) + "\n")
+    return 0
+
+
+def _run_playback(args: argparse.Namespace) -> int:
+    from .config import ConfigError
+    from .playback import periods_of, replay, summarise, write_estimates_csv
+    from .progress import Progress
+
+    try:
+        cfg, _ = _load_checked(args.config)
+    except ConfigError as exc:
+        print(f"estimator-svc: config error: {exc}", file=sys.stderr)
+        return 2
+    missing = [str(p) for p in args.inputs if not p.is_file()]
+    if missing:
+        print(f"estimator-svc: no such input: {', '.join(missing)}", file=sys.stderr)
+        return 2
+    overall = []
+    bar = Progress(len(args.inputs), True, "inputs")
+    try:
+        for path in args.inputs:
+            records = replay(cfg, periods_of(path, cfg.loop.period_s))
+            out = args.out / path.stem
+            out.mkdir(parents=True, exist_ok=True)
+            write_estimates_csv(out / "estimates.csv", records)
+            summary_ = summarise(path, cfg, records)
+            (out / "summary.json").write_text(json.dumps(summary_, indent=2) + "\n")
+            overall.append(summary_)
+            bar.advance(1)
+    finally:
+        bar.close()
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "summary.json").write_text(json.dumps({"inputs": overall}, indent=2) + "\n")
+    for s_ in overall:
+        print(
+            f"{s_['input']}: {s_['duration_s']:.1f} s, valid {100 * s_['valid_fraction']:.1f}%, "
+            f"surfaces {', '.join(s_['per_surface']) or '-'}"
+            + (
+                f", replay differs in {s_['replay_differs_from_log']} periods"
+                if "replay_differs_from_log" in s_
+                else ""
+            )
+        )
     return 0
 
 
@@ -285,6 +334,7 @@ def main(argv: list[str] | None = None) -> int:
         "check-config": _run_check_config,
         "demo": _run_demo,
         "mcap-recover": _run_mcap_recover,
+        "playback": _run_playback,
     }
     return commands[args.command](args)
 

@@ -146,3 +146,99 @@ def compare_with_log(path: Path, records: list[TickRecord]) -> int:
         if not (same_xi and d["valid"] == r.valid and d["observable"] == r.observable):
             differ += 1
     return differ
+
+
+def summarise(path: Path, cfg: ServiceConfig, records: list[TickRecord]) -> dict[str, Any]:
+    """Duration, validity, and xi/mu statistics per surface class of one played-back input."""
+    import numpy as np
+
+    from .core.recovery import SurfaceClass
+
+    n = len(records)
+    valid = np.array([r.valid for r in records], dtype=bool)
+    observable = np.array([r.observable for r in records], dtype=bool)
+    xi = np.array([r.xi for r in records])
+    mu = np.array([r.mu for r in records])
+    surface = np.array([int(r.surface) for r in records])
+    per_class = {}
+    for cls in SurfaceClass:
+        sel = valid & (surface == int(cls))
+        if not sel.any():
+            continue
+        per_class[cls.name.lower()] = {
+            "periods": int(sel.sum()),
+            "xi": {
+                q: float(np.percentile(xi[sel], p))
+                for q, p in (("p5", 5), ("median", 50), ("p95", 95))
+            },
+            "mu": {
+                q: float(np.percentile(mu[sel], p))
+                for q, p in (("p5", 5), ("median", 50), ("p95", 95))
+            },
+        }
+    # Validity gaps: runs of invalid periods after the first valid one.
+    gaps = []
+    run = 0
+    seen_valid = False
+    for v in valid:
+        if v:
+            if seen_valid and run:
+                gaps.append(run)
+            run = 0
+            seen_valid = True
+        else:
+            run += 1
+    period = cfg.loop.period_s
+    out: dict[str, Any] = {
+        "input": str(path),
+        "periods": n,
+        "duration_s": n * period,
+        "observable_fraction": float(observable.mean()) if n else 0.0,
+        "valid_fraction": float(valid.mean()) if n else 0.0,
+        "validity_gaps": {"count": len(gaps), "longest_s": max(gaps, default=0) * period},
+        "per_surface": per_class,
+    }
+    if path.suffix == ".mcap":
+        out["replay_differs_from_log"] = compare_with_log(path, records)
+    return out
+
+
+def write_estimates_csv(path: Path, records: list[TickRecord]) -> None:
+    """One row per period."""
+    import csv
+
+    with path.open("w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(
+            [
+                "t_s",
+                "v_mps",
+                "wr_radps",
+                "tb_nm",
+                "xi",
+                "xi_lo",
+                "xi_hi",
+                "mu",
+                "valid",
+                "observable",
+                "surface",
+                "state",
+            ]
+        )
+        for r in records:
+            w.writerow(
+                [
+                    f"{r.t_s:.6f}",
+                    f"{r.v_mps:.9g}",
+                    f"{r.wr_radps:.9g}",
+                    f"{r.tb_nm:.9g}",
+                    f"{r.xi:.9g}",
+                    f"{r.xi_lo:.9g}",
+                    f"{r.xi_hi:.9g}",
+                    f"{r.mu:.9g}",
+                    int(r.valid),
+                    int(r.observable),
+                    r.surface.name.lower(),
+                    r.state.name.lower(),
+                ]
+            )

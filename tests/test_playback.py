@@ -48,3 +48,42 @@ def test_a_candump_log_plays_back(tmp_path: Path) -> None:
     valid = [r for r in records if r.valid]
     assert valid and all(math.isfinite(r.xi) for r in valid)
     assert abs(records[-1].xi - 4.0) < 0.05
+
+
+def test_playback_cli_writes_estimates_and_summary(tmp_path: Path) -> None:
+    import json
+    import subprocess
+    import sys
+
+    sc = get_scenario("paper")
+    ecu = SimulatedEcu(EcuConfig(sc, default_sensors(), duration_s=1.0), truth_of("paper", 1e3))
+    log = tmp_path / "drive.log"
+    with can.CanutilsLogWriter(str(log), channel="can0") as w:
+        for t, _, name in ecu.schedule():
+            msg = ecu.frame(name, t)
+            msg.timestamp = 1_700_000_000.0 + t
+            w.on_message_received(msg)
+    cfg_path = tmp_path / "svc.toml"
+    cfg_path.write_text('[bus]\ninterface = "virtual"\n')
+    res = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "estimator_svc.cli",
+            "playback",
+            str(log),
+            "--config",
+            str(cfg_path),
+            "--out",
+            str(tmp_path / "out"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert res.returncode == 0, res.stderr
+    summary = json.loads((tmp_path / "out" / "drive" / "summary.json").read_text())
+    assert summary["periods"] >= 1000 and summary["valid_fraction"] > 0.5
+    assert summary["per_surface"]["snow"]["xi"]["median"] > 3.8
+    rows = (tmp_path / "out" / "drive" / "estimates.csv").read_text().splitlines()
+    assert rows[0].startswith("t_s,") and len(rows) == summary["periods"] + 1
