@@ -143,6 +143,8 @@ def service_config(workdir: Path, **bus: object) -> Path:
     lines += ["[loop]", f"period_ms = {PERIOD_MS}"]
     for name in ("vehicle_speed", "wheel_speed", "brake"):
         lines += [f"[inputs.{name}]", f"timeout_ms = {TIMEOUT_MS}"]
+    # Every HIL run logs to MCAP (in the test's folder), as the service does in the field.
+    lines += ["[log]", "enabled = true", f'directory = "{workdir / "mcap"}"']
     path = workdir / "service.toml"
     path.write_text("\n".join(lines) + "\n")
     return path

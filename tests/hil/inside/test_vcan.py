@@ -15,7 +15,9 @@ from pathlib import Path
 import can
 import numpy as np
 
+from estimator_svc import config as cfg_mod
 from estimator_svc.can.e2e import crc8_j1850
+from estimator_svc.playback import compare_with_log, periods_of, replay
 
 from .conftest import (
     CHANNEL,
@@ -94,6 +96,15 @@ def test_estimates_at_rate_protected_converging_and_clean_shutdown(
     status = d.of("FrictionEstimatorStatus")
     assert len(status) >= 25 and all(_checksum_ok(m) for m, _ in status)
     assert status[-1][1]["EstimatorState"] == 4  # "stopping", sent on the way out
+    # Deterministic replay: the run's own MCAP, played back, gives the same estimates bit for
+    # bit (the same frames in the same periods through the same code).
+    (log,) = list((workdir / "mcap").glob("*.mcap"))
+    cfg = cfg_mod.load(workdir / "service.toml")
+    records = replay(cfg, periods_of(log, cfg.loop.period_s))
+    assert len(records) == stats["loop"]["wakeups"]
+    assert compare_with_log(log, records) == 0
+    # The log holds every frame the service received.
+    assert sum(len(p.frames) for p in periods_of(log, cfg.loop.period_s)) == stats["rx"]["frames"]
 
 
 def test_validity_clears_after_the_ecu_stops_and_returns_when_it_resumes(
