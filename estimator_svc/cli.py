@@ -98,6 +98,7 @@ def _add_service_parsers(sub: argparse._SubParsersAction) -> None:  # type: igno
     pb.add_argument("inputs", type=Path, nargs="+", help=".mcap from the service, or .log/.asc/...")
     pb.add_argument("--config", type=Path, required=True, help="TOML configuration (DBC, mapping)")
     pb.add_argument("--out", type=Path, required=True, help="output directory")
+    pb.add_argument("--jobs", type=int, default=0, help="parallel processes (default: cores)")
     rec = sub.add_parser(
         "mcap-recover", help="rebuild a valid, indexed MCAP from a truncated one (after a crash)"
     )
@@ -194,12 +195,14 @@ def _run_service(args: argparse.Namespace) -> int:
 
 
 def _run_playback(args: argparse.Namespace) -> int:
+    import os
+
     from .config import ConfigError
-    from .playback import periods_of, replay, summarise, write_estimates_csv
+    from .playback import merge_summaries, play_many
     from .progress import Progress
 
     try:
-        cfg, _ = _load_checked(args.config)
+        _load_checked(args.config)
     except ConfigError as exc:
         print(f"estimator-svc: config error: {exc}", file=sys.stderr)
         return 2
@@ -207,32 +210,26 @@ def _run_playback(args: argparse.Namespace) -> int:
     if missing:
         print(f"estimator-svc: no such input: {', '.join(missing)}", file=sys.stderr)
         return 2
-    overall = []
+    jobs = args.jobs or min(len(args.inputs), os.cpu_count() or 1)
     bar = Progress(len(args.inputs), True, "inputs")
     try:
-        for path in args.inputs:
-            records = replay(cfg, periods_of(path, cfg.loop.period_s))
-            out = args.out / path.stem
-            out.mkdir(parents=True, exist_ok=True)
-            write_estimates_csv(out / "estimates.csv", records)
-            summary_ = summarise(path, cfg, records)
-            (out / "summary.json").write_text(json.dumps(summary_, indent=2) + "\n")
-            overall.append(summary_)
-            bar.advance(1)
+        summaries = play_many(args.inputs, args.config, args.out, jobs, progress=bar.advance)
     finally:
         bar.close()
+    merged = merge_summaries(summaries)
     args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "summary.json").write_text(json.dumps({"inputs": overall}, indent=2) + "\n")
-    for s_ in overall:
+    (args.out / "summary.json").write_text(json.dumps(merged, indent=2) + "\n")
+    print(f"{'input':40s} {'duration':>9s} {'valid':>6s}  surfaces (median xi)")
+    for row in merged["per_input"]:
+        surf = ", ".join(f"{k} {v:.2f}" for k, v in row["surfaces"].items()) or "-"
         print(
-            f"{s_['input']}: {s_['duration_s']:.1f} s, valid {100 * s_['valid_fraction']:.1f}%, "
-            f"surfaces {', '.join(s_['per_surface']) or '-'}"
-            + (
-                f", replay differs in {s_['replay_differs_from_log']} periods"
-                if "replay_differs_from_log" in s_
-                else ""
-            )
+            f"{row['input'][-40:]:40s} {row['duration_s']:8.1f}s "
+            f"{100 * row['valid_fraction']:5.1f}%  {surf}"
         )
+    print(
+        f"{merged['inputs']} inputs, {merged['duration_s']:.1f} s, valid "
+        f"{100 * merged['valid_fraction']:.1f}%, {merged['validity_gaps']} validity gaps"
+    )
     return 0
 
 

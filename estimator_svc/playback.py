@@ -242,3 +242,133 @@ def write_estimates_csv(path: Path, records: list[TickRecord]) -> None:
                     r.state.name.lower(),
                 ]
             )
+
+
+def plot_report(path: Path, records: list[TickRecord]) -> None:
+    """Inputs, slip, xi_hat and mu_hat with validity shading, surface class."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    t = np.array([r.t_s for r in records])
+    valid = np.array([r.valid for r in records])
+    fig, axes = plt.subplots(4, 1, figsize=(10, 9), sharex=True, constrained_layout=True)
+    ax = axes[0]
+    ax.plot(t, [r.v_mps for r in records], label="v [m/s]")
+    ax.plot(t, [0.3 * r.wr_radps for r in records], label="r wr [m/s]", lw=0.8)
+    ax2 = ax.twinx()
+    ax2.plot(t, [r.tb_nm for r in records], color="tab:red", lw=0.8, label="brake [N m]")
+    ax.set_ylabel("speed [m/s]")
+    ax2.set_ylabel("brake torque [N m]")
+    ax.legend(loc="upper right")
+    axes[1].plot(t, [r.v_mps - 0.3 * r.wr_radps for r in records], lw=0.8)
+    axes[1].set_ylabel("slip v - r wr [m/s]")
+    for ax, name in ((axes[2], "xi"), (axes[3], "mu")):
+        ax.plot(t, [getattr(r, name) for r in records], lw=0.9)
+        ax.fill_between(
+            t,
+            0,
+            1,
+            where=valid,
+            transform=ax.get_xaxis_transform(),
+            color="tab:green",
+            alpha=0.12,
+            lw=0,
+            label="valid",
+        )
+        ax.set_ylabel(f"{name}_hat")
+    axes[2].legend(loc="upper right")
+    axes[3].set_xlabel("time [s]")
+    classes = sorted({r.surface.name.lower() for r in records if r.valid})
+    fig.suptitle(f"{path.name}: surfaces seen {', '.join(classes) or 'none'}")
+    fig.savefig(path.with_suffix(".png") if path.suffix != ".png" else path, dpi=100)
+    plt.close(fig)
+
+
+def play_one(path: Path, cfg: ServiceConfig, out: Path) -> dict[str, Any]:
+    """Play one input back and write its estimates.csv, summary.json and report.png to out."""
+    records = replay(cfg, periods_of(path, cfg.loop.period_s))
+    out.mkdir(parents=True, exist_ok=True)
+    write_estimates_csv(out / "estimates.csv", records)
+    summary = summarise(path, cfg, records)
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    plot_report(out / "report.png", records)
+    return summary
+
+
+def _play_in_worker(args: tuple[Path, Path | None, dict[str, Any], Path]) -> dict[str, Any]:
+    from . import config as cfg_mod
+
+    path, cfg_path, overrides, out = args
+    return play_one(path, cfg_mod.load(cfg_path, overrides), out)
+
+
+def output_dirs(paths: list[Path], out_dir: Path) -> list[Path]:
+    """One folder per input, named by its stem (numbered where stems repeat)."""
+    seen: dict[str, int] = {}
+    dirs = []
+    for p in paths:
+        n = seen.get(p.stem, 0)
+        seen[p.stem] = n + 1
+        dirs.append(out_dir / (p.stem if n == 0 else f"{p.stem}-{n}"))
+    return dirs
+
+
+def play_many(
+    paths: list[Path],
+    cfg_path: Path | None,
+    out_dir: Path,
+    jobs: int,
+    overrides: dict[str, Any] | None = None,
+    progress: Any = None,
+) -> list[dict[str, Any]]:
+    """Play inputs back in parallel on local processes (each builds its own service)."""
+    from concurrent.futures import ProcessPoolExecutor
+
+    work = [
+        (p, cfg_path, overrides or {}, d)
+        for p, d in zip(paths, output_dirs(paths, out_dir), strict=True)
+    ]
+    if jobs <= 1 or len(paths) == 1:
+        results = []
+        for w in work:
+            results.append(_play_in_worker(w))
+            if progress is not None:
+                progress(1)
+        return results
+    with ProcessPoolExecutor(max_workers=jobs) as pool:
+        results = []
+        for r in pool.map(_play_in_worker, work):
+            results.append(r)
+            if progress is not None:
+                progress(1)
+    return results
+
+
+def merge_summaries(summaries: list[dict[str, Any]]) -> dict[str, Any]:
+    """Totals over many inputs, and a row per input."""
+    total_s = sum(s["duration_s"] for s in summaries)
+
+    def weighted(key: str) -> float:
+        if total_s <= 0:
+            return 0.0
+        return sum(s[key] * s["duration_s"] for s in summaries) / total_s
+
+    return {
+        "inputs": len(summaries),
+        "duration_s": total_s,
+        "valid_fraction": weighted("valid_fraction"),
+        "observable_fraction": weighted("observable_fraction"),
+        "validity_gaps": sum(s["validity_gaps"]["count"] for s in summaries),
+        "per_input": [
+            {
+                "input": s["input"],
+                "duration_s": s["duration_s"],
+                "valid_fraction": s["valid_fraction"],
+                "surfaces": {k: v["xi"]["median"] for k, v in s["per_surface"].items()},
+            }
+            for s in summaries
+        ],
+    }

@@ -50,19 +50,20 @@ def test_a_candump_log_plays_back(tmp_path: Path) -> None:
     assert abs(records[-1].xi - 4.0) < 0.05
 
 
-def test_playback_cli_writes_estimates_and_summary(tmp_path: Path) -> None:
+def test_playback_cli_plays_many_inputs_in_parallel(tmp_path: Path) -> None:
     import json
     import subprocess
     import sys
 
     sc = get_scenario("paper")
     ecu = SimulatedEcu(EcuConfig(sc, default_sensors(), duration_s=1.0), truth_of("paper", 1e3))
-    log = tmp_path / "drive.log"
-    with can.CanutilsLogWriter(str(log), channel="can0") as w:
-        for t, _, name in ecu.schedule():
-            msg = ecu.frame(name, t)
-            msg.timestamp = 1_700_000_000.0 + t
-            w.on_message_received(msg)
+    logs = [tmp_path / "drive.log", tmp_path / "drive2.log"]
+    for log in logs:
+        with can.CanutilsLogWriter(str(log), channel="can0") as w:
+            for t, _, name in ecu.schedule():
+                msg = ecu.frame(name, t)
+                msg.timestamp = 1_700_000_000.0 + t
+                w.on_message_received(msg)
     cfg_path = tmp_path / "svc.toml"
     cfg_path.write_text('[bus]\ninterface = "virtual"\n')
     res = subprocess.run(
@@ -71,11 +72,13 @@ def test_playback_cli_writes_estimates_and_summary(tmp_path: Path) -> None:
             "-m",
             "estimator_svc.cli",
             "playback",
-            str(log),
+            *map(str, logs),
             "--config",
             str(cfg_path),
             "--out",
             str(tmp_path / "out"),
+            "--jobs",
+            "2",
         ],
         capture_output=True,
         text=True,
@@ -87,3 +90,8 @@ def test_playback_cli_writes_estimates_and_summary(tmp_path: Path) -> None:
     assert summary["per_surface"]["snow"]["xi"]["median"] > 3.8
     rows = (tmp_path / "out" / "drive" / "estimates.csv").read_text().splitlines()
     assert rows[0].startswith("t_s,") and len(rows) == summary["periods"] + 1
+    assert (tmp_path / "out" / "drive2" / "report.png").stat().st_size > 10_000
+    merged = json.loads((tmp_path / "out" / "summary.json").read_text())
+    # The two inputs are the same drive: the merged totals are twice one.
+    assert merged["inputs"] == 2 and merged["duration_s"] == 2 * summary["duration_s"]
+    assert merged["valid_fraction"] == summary["valid_fraction"]
