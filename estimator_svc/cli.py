@@ -99,6 +99,9 @@ def _add_service_parsers(sub: argparse._SubParsersAction) -> None:  # type: igno
     pb.add_argument("--config", type=Path, required=True, help="TOML configuration (DBC, mapping)")
     pb.add_argument("--out", type=Path, required=True, help="output directory")
     pb.add_argument("--jobs", type=int, default=0, help="parallel processes (default: cores)")
+    pb.add_argument(
+        "--scheduler", help="Dask scheduler address (tcp://HOST:PORT): run on that cluster"
+    )
     rec = sub.add_parser(
         "mcap-recover", help="rebuild a valid, indexed MCAP from a truncated one (after a crash)"
     )
@@ -213,7 +216,14 @@ def _run_playback(args: argparse.Namespace) -> int:
     jobs = args.jobs or min(len(args.inputs), os.cpu_count() or 1)
     bar = Progress(len(args.inputs), True, "inputs")
     try:
-        summaries = play_many(args.inputs, args.config, args.out, jobs, progress=bar.advance)
+        summaries = play_many(
+            args.inputs,
+            args.config.resolve(),
+            args.out.resolve(),
+            jobs,
+            progress=bar.advance,
+            scheduler=args.scheduler,
+        )
     finally:
         bar.close()
     merged = merge_summaries(summaries)

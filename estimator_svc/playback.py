@@ -323,28 +323,42 @@ def play_many(
     jobs: int,
     overrides: dict[str, Any] | None = None,
     progress: Any = None,
+    scheduler: str | None = None,
 ) -> list[dict[str, Any]]:
-    """Play inputs back in parallel on local processes (each builds its own service)."""
+    """Play inputs back in parallel: on local processes, or on the Dask cluster whose
+    scheduler address is given (its workers must see the inputs and the output folder)."""
     from concurrent.futures import ProcessPoolExecutor
 
     work = [
         (p, cfg_path, overrides or {}, d)
         for p, d in zip(paths, output_dirs(paths, out_dir), strict=True)
     ]
+    if scheduler is not None:
+        from distributed import Client, as_completed
+
+        with Client(scheduler) as client:
+            futures = client.map(_play_in_worker, work, pure=False)
+            index = {f.key: i for i, f in enumerate(futures)}
+            results: list[dict[str, Any] | None] = [None] * len(futures)
+            for fut in as_completed(futures):
+                results[index[fut.key]] = fut.result()
+                if progress is not None:
+                    progress(1)
+        return [r for r in results if r is not None]
     if jobs <= 1 or len(paths) == 1:
-        results = []
+        serial = []
         for w in work:
-            results.append(_play_in_worker(w))
+            serial.append(_play_in_worker(w))
             if progress is not None:
                 progress(1)
-        return results
+        return serial
     with ProcessPoolExecutor(max_workers=jobs) as pool:
-        results = []
+        pooled = []
         for r in pool.map(_play_in_worker, work):
-            results.append(r)
+            pooled.append(r)
             if progress is not None:
                 progress(1)
-    return results
+    return pooled
 
 
 def merge_summaries(summaries: list[dict[str, Any]]) -> dict[str, Any]:

@@ -95,3 +95,54 @@ def test_playback_cli_plays_many_inputs_in_parallel(tmp_path: Path) -> None:
     # The two inputs are the same drive: the merged totals are twice one.
     assert merged["inputs"] == 2 and merged["duration_s"] == 2 * summary["duration_s"]
     assert merged["valid_fraction"] == summary["valid_fraction"]
+
+
+def test_playback_on_a_dask_cluster(tmp_path: Path) -> None:
+    import json
+    import subprocess
+    import sys
+
+    from distributed import LocalCluster
+
+    sc = get_scenario("paper")
+    ecu = SimulatedEcu(EcuConfig(sc, default_sensors(), duration_s=0.6), truth_of("paper", 1e3))
+    logs = [tmp_path / f"car{i}.log" for i in range(3)]
+    for log in logs:
+        with can.CanutilsLogWriter(str(log), channel="can0") as w:
+            for t, _, name in ecu.schedule():
+                msg = ecu.frame(name, t)
+                msg.timestamp = 1_700_000_000.0 + t
+                w.on_message_received(msg)
+    cfg_path = tmp_path / "svc.toml"
+    cfg_path.write_text('[bus]\ninterface = "virtual"\n')
+    with LocalCluster(
+        n_workers=2,
+        threads_per_worker=1,
+        processes=True,
+        host="127.0.0.1",
+        dashboard_address=None,
+    ) as cluster:
+        res = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "estimator_svc.cli",
+                "playback",
+                *map(str, logs),
+                "--config",
+                str(cfg_path),
+                "--out",
+                str(tmp_path / "out"),
+                "--scheduler",
+                cluster.scheduler_address,
+            ],
+            capture_output=True,
+            text=True,
+            timeout=300,
+        )
+    assert res.returncode == 0, res.stderr
+    merged = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert merged["inputs"] == 3
+    assert [r["input"] for r in merged["per_input"]] == [str(p) for p in logs]  # input order
+    for i in range(3):
+        assert (tmp_path / "out" / f"car{i}" / "estimates.csv").exists()
