@@ -116,10 +116,13 @@ def replay(cfg: ServiceConfig, periods: Iterator[Period]) -> list[TickRecord]:
     svc = Service(cfg, bus=bus)
     records: list[TickRecord] = []
     svc.on_tick = records.append
-    for p in periods:
-        bus.pending.extend(p.frames)
-        svc.keeper.index = p.index
-        svc.tick(p.now_ns, p.periods, p.index * cfg.loop.period_s)
+    try:
+        for p in periods:
+            bus.pending.extend(p.frames)
+            svc.keeper.index = p.index
+            svc.tick(p.now_ns, p.periods, p.index * cfg.loop.period_s)
+    finally:
+        bus.shutdown()
     return records
 
 
