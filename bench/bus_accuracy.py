@@ -20,7 +20,6 @@ know the paper scenario's offset start) and declare the same sensor noise.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from dataclasses import replace
 from pathlib import Path
@@ -29,6 +28,7 @@ from typing import Any
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from bench._report import finish  # noqa: E402
 from estimator_svc.bus_run import run_on_scheduled_bus, run_on_virtual_bus  # noqa: E402
 from estimator_svc.core.estimator import EstimatorKind  # noqa: E402
 from estimator_svc.simulate import declared_noise, estimate, metrics_of  # noqa: E402
@@ -99,10 +99,7 @@ def main() -> int:
                     f"{pct(r['offline_median_err']):>8s}  {r['virtual_valid']:.2f}/"
                     f"{r['scheduled_valid']:.2f}/{r['offline_valid']:.2f}"
                 )
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(rows, indent=2) + "\n")
-    print(f"wrote {args.out}")
-    return 0
+    return finish(rows, args.out)
 
 
 if __name__ == "__main__":

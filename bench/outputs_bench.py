@@ -30,6 +30,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from bench._report import finish  # noqa: E402
 from estimator_svc import config as cfg_mod  # noqa: E402
 from estimator_svc.service import Service  # noqa: E402
 from sim_ecu.ecu import EcuConfig, SimulatedEcu, cached_truth  # noqa: E402
@@ -210,18 +211,13 @@ def main() -> int:
         f"{zr['status_received']} status, dropped {zr['zenoh_dropped']}"
     )
     out = {"per_period": pp, "zenoh_real_time": zr}
-    out["targets"] = {
+    targets = {
         "mcap_cost_le_50us": pp["cost_us"]["mcap"] <= TARGET_MCAP_US,
         "zenoh_cost_le_20us": pp["cost_us"]["zenoh"] <= TARGET_ZENOH_US,
         # One estimate per period; the subscriber must have every one.
         "zenoh_zero_loss": zr["estimates_received"] >= zr["estimate_periods"],
     }
-    for k, v in out["targets"].items():
-        print(f"  {'met ' if v else 'MISS'} {k}")
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(out, indent=2) + "\n")
-    print(f"wrote {args.out}")
-    return 0
+    return finish(out, args.out, targets)
 
 
 if __name__ == "__main__":

@@ -15,7 +15,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import tempfile
@@ -29,9 +28,10 @@ sys.path.insert(0, str(ROOT))
 import can  # noqa: E402
 import cantools  # noqa: E402
 
+from bench._report import finish  # noqa: E402
 from estimator_svc import config as cfg_mod  # noqa: E402
 from estimator_svc.playback import periods_of, play_many, replay  # noqa: E402
-from sim_ecu.ecu import EcuConfig, SimulatedEcu, cached_truth  # noqa: E402
+from sim_ecu.ecu import PLANT_MESSAGES, EcuConfig, SimulatedEcu, cached_truth  # noqa: E402
 from sim_ecu.scenarios import NoiseModel, default_sensors, get_scenario  # noqa: E402
 from sim_ecu.scheduled_bus import frame_table  # noqa: E402
 
@@ -44,17 +44,7 @@ TARGET_SPEEDUP = 1.7
 def write_log(path: Path, seconds: float) -> int:
     """A candump log of the ECU's 1 kHz frames, the scenario repeated to fill ``seconds``."""
     sc = get_scenario("paper")
-    cycles = {
-        name: (1e-3 if name in MESSAGES else 1e3)
-        for name in (
-            "VehicleSpeed",
-            "WheelSpeedsFront",
-            "WheelSpeedsRear",
-            "BrakeTorqueFront",
-            "BrakeTorqueRear",
-            "BrakePressure",
-        )
-    }
+    cycles = {name: (1e-3 if name in MESSAGES else 1e3) for name in PLANT_MESSAGES}
     ecu = SimulatedEcu(
         EcuConfig(sc, default_sensors(NoiseModel.REALISTIC), cycle_s=cycles), cached_truth(sc)
     )
@@ -151,18 +141,13 @@ def main() -> int:
             f"{args.fleet} logs of {args.fleet_seconds:g} s: serial {t_serial:.1f} s, "
             f"{jobs} processes {t_par:.1f} s, speed-up {t_serial / t_par:.2f}x"
         )
-    out["targets"] = {
+    targets = {
         "playback_ge_100x_realtime": out["single"]["playback_x_realtime"] >= TARGET_REALTIME,
         "playback_within_2x_read_decode": out["single"]["playback_over_read_decode"]
         <= TARGET_VS_DECODE,
         "fleet_speedup_ge_1p7": out["fleet"]["speedup"] >= TARGET_SPEEDUP,
     }
-    for k, v in out["targets"].items():
-        print(f"  {'met ' if v else 'MISS'} {k}")
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(out, indent=2) + "\n")
-    print(f"wrote {args.out}")
-    return 0
+    return finish(out, args.out, targets)
 
 
 if __name__ == "__main__":

@@ -301,13 +301,9 @@ def main() -> int:
         if rss.size > 2
         else False,
     }
-    out["targets"] = checks
-    for k, v in checks.items():
-        print(f"  {'met ' if v else 'MISS'} {k}")
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(out, indent=2) + "\n")
-    print(f"wrote {args.out}")
-    return 0
+    from bench._report import finish
+
+    return finish(out, args.out, checks)
 
 
 if __name__ == "__main__":

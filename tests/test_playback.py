@@ -17,6 +17,15 @@ from sim_ecu.scheduled_bus import ScheduledBus, frame_table
 from .conftest import truth_of
 
 
+def write_candump(path: Path, ecu: SimulatedEcu) -> None:
+    """The ECU's frames of one run as a candump log, stamped from 2023-11-14 on."""
+    with can.CanutilsLogWriter(str(path), channel="can0") as w:
+        for t, _, name in ecu.schedule():
+            msg = ecu.frame(name, t)
+            msg.timestamp = 1_700_000_000.0 + t
+            w.on_message_received(msg)
+
+
 def test_the_service_mcap_replays_bit_for_bit(tmp_path: Path) -> None:
     cfg = cfg_mod.load(overrides={"log": {"enabled": True, "directory": str(tmp_path)}})
     svc = Service(cfg)
@@ -37,11 +46,7 @@ def test_a_candump_log_plays_back(tmp_path: Path) -> None:
     sc = get_scenario("paper")
     ecu = SimulatedEcu(EcuConfig(sc, default_sensors(), duration_s=1.5), truth_of("paper", 1e3))
     log = tmp_path / "drive.log"
-    with can.CanutilsLogWriter(str(log), channel="can0") as w:
-        for t, _, name in ecu.schedule():
-            msg = ecu.frame(name, t)
-            msg.timestamp = 1_700_000_000.0 + t
-            w.on_message_received(msg)
+    write_candump(log, ecu)
     cfg = cfg_mod.load()
     records = replay(cfg, periods_of(log, cfg.loop.period_s))
     assert abs(len(records) - 1501) <= 1
@@ -59,11 +64,7 @@ def test_playback_cli_plays_many_inputs_in_parallel(tmp_path: Path) -> None:
     ecu = SimulatedEcu(EcuConfig(sc, default_sensors(), duration_s=1.0), truth_of("paper", 1e3))
     logs = [tmp_path / "drive.log", tmp_path / "drive2.log"]
     for log in logs:
-        with can.CanutilsLogWriter(str(log), channel="can0") as w:
-            for t, _, name in ecu.schedule():
-                msg = ecu.frame(name, t)
-                msg.timestamp = 1_700_000_000.0 + t
-                w.on_message_received(msg)
+        write_candump(log, ecu)
     cfg_path = tmp_path / "svc.toml"
     cfg_path.write_text('[bus]\ninterface = "virtual"\n')
     res = subprocess.run(
@@ -108,11 +109,7 @@ def test_playback_on_a_dask_cluster(tmp_path: Path) -> None:
     ecu = SimulatedEcu(EcuConfig(sc, default_sensors(), duration_s=0.6), truth_of("paper", 1e3))
     logs = [tmp_path / f"car{i}.log" for i in range(3)]
     for log in logs:
-        with can.CanutilsLogWriter(str(log), channel="can0") as w:
-            for t, _, name in ecu.schedule():
-                msg = ecu.frame(name, t)
-                msg.timestamp = 1_700_000_000.0 + t
-                w.on_message_received(msg)
+        write_candump(log, ecu)
     cfg_path = tmp_path / "svc.toml"
     cfg_path.write_text('[bus]\ninterface = "virtual"\n')
     with LocalCluster(
