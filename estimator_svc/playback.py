@@ -114,6 +114,7 @@ def replay(cfg: ServiceConfig, periods: Iterator[Period]) -> list[TickRecord]:
     """Run the service's period over recorded periods; the per-period records."""
     bus = _PlaybackBus()
     svc = Service(cfg, bus=bus)
+    svc.transmit = False  # estimates only: no frames to build
     records: list[TickRecord] = []
     svc.on_tick = records.append
     try:

@@ -220,6 +220,9 @@ class Service:
         self._pending_sources: list[float] = []
         self.on_tick: Callable[[TickRecord], None] | None = None
         self.stop_event = threading.Event()
+        self.transmit = not cfg.bus.listen_only
+        """Whether CAN frames are built and sent (off in listen-only mode and in playback, which
+        only needs the estimates)."""
         self.zenoh: ZenohOutput | None = None
         if cfg.zenoh.enabled:
             self.zenoh = ZenohOutput(cfg.zenoh, cfg.estimator.corner, cfg.raw)
@@ -310,16 +313,16 @@ class Service:
         if self._changes and now_ns - self._last_log_ns >= LOG_INTERVAL_NS:
             self._log_state(now_ns)
         k = self.keeper.index
-        publish = self.enc_estimate is not None and k % self.cfg.loop.publish_divisor == 0
-        if publish:
-            if self._send(self.enc_estimate.frame(pub)):  # type: ignore[union-attr]
+        if k % self.cfg.loop.publish_divisor == 0:
+            enc = self.enc_estimate if self.transmit else None
+            if enc is not None and self._send(enc.frame(pub)):
                 self._record_latency()
             self._pending_sources.clear()
             if self.zenoh is not None:
                 self.zenoh.publish_estimate(now_ns, pub)
         if self.status_every and k % self.status_every == 0:
             status = self.status_fields()
-            if self.enc_status is not None:
+            if self.transmit and self.enc_status is not None:
                 self._send(self.enc_status.frame(status))
             if self.zenoh is not None:
                 self.zenoh.publish_status(now_ns, self.health(status))
