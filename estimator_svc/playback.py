@@ -110,8 +110,14 @@ def periods_of(path: Path, period_s: float) -> Iterator[Period]:
     return periods_from_can_log(path, period_s)
 
 
-def replay(cfg: ServiceConfig, periods: Iterator[Period]) -> list[TickRecord]:
-    """Run the service's period over recorded periods; the per-period records."""
+def replay(
+    cfg: ServiceConfig, periods: Iterator[Period], times_ns: list[int] | None = None
+) -> list[TickRecord]:
+    """Run the service's period over recorded periods; the per-period records.
+
+    ``times_ns``, if given, receives each period's time (wall clock for a CAN log, the
+    logged time for a service MCAP).
+    """
     bus = _PlaybackBus()
     svc = Service(cfg, bus=bus)
     svc.transmit = False  # estimates only: no frames to build
@@ -119,6 +125,8 @@ def replay(cfg: ServiceConfig, periods: Iterator[Period]) -> list[TickRecord]:
     svc.on_tick = records.append
     try:
         for p in periods:
+            if times_ns is not None:
+                times_ns.append(p.now_ns)
             bus.pending.extend(p.frames)
             svc.keeper.index = p.index
             svc.tick(p.now_ns, p.periods, p.index * cfg.loop.period_s)
@@ -291,12 +299,90 @@ def plot_report(path: Path, records: list[TickRecord]) -> None:
     plt.close(fig)
 
 
+def truth_of(path: Path) -> Path | None:
+    """The ground truth recorded with an input, by name: ``drive.log`` -> ``drive.truth.mcap``
+    or ``drive.truth.csv`` beside it (what ``sim-ecu run --truth`` writes)."""
+    for suffix in (".truth.mcap", ".truth.csv"):
+        cand = path.with_name(path.stem + suffix)
+        if cand.is_file():
+            return cand
+    return None
+
+
+def load_truth(path: Path) -> tuple[Any, Any, Any, str]:
+    """Scenario time [s], wall time [s] and xi of a recorded truth, and its scenario's name."""
+    import numpy as np
+
+    if path.suffix == ".csv":
+        import csv
+
+        with path.open() as f:
+            rows = list(csv.DictReader(f))
+        t = np.array([float(r["t_s"]) for r in rows])
+        wall = np.array([float(r["t_wall_s"]) for r in rows])
+        xi = np.array([float(r["xi"]) for r in rows])
+        scenario = ""
+    else:
+        from mcap.reader import make_reader
+
+        from sim_ecu.truth_log import TRUTH_TOPIC
+
+        with path.open("rb") as f:
+            reader = make_reader(f)
+            meta = {m.name: m.metadata for m in reader.iter_metadata()}
+            data = [json.loads(m.data) for _, _, m in reader.iter_messages(topics=[TRUTH_TOPIC])]
+        t = np.array([d["t_s"] for d in data])
+        wall = np.array([d["t_wall_s"] for d in data])
+        xi = np.array([d["xi"] for d in data])
+        scenario = meta.get("sim_ecu", {}).get("scenario", "")
+    return t, wall, xi, scenario
+
+
+def truth_metrics(
+    truth_path: Path, records: list[TickRecord], times_ns: list[int], scenario: str = ""
+) -> dict[str, Any]:
+    """The core benchmark's accuracy metrics of a playback against its recorded truth."""
+    import numpy as np
+
+    from sim_ecu.scenarios import get_scenario
+
+    from . import metrics as met
+    from .simulate import segments
+
+    t, wall, xi_true, name = load_truth(truth_path)
+    name = name or scenario
+    rec_t = np.array(times_ns, dtype=float) * 1e-9
+    k = np.clip(np.searchsorted(rec_t, wall, side="right") - 1, 0, len(rec_t) - 1)
+    before = rec_t[k] > wall
+
+    def col(attr: str) -> Any:
+        return np.array([getattr(r, attr) for r in records])[k]
+
+    xi_hat = np.where(before, np.nan, col("xi"))
+    valid = col("valid").astype(bool) & ~before
+    observable = col("observable").astype(bool) & ~before
+    if name:
+        end = float(t[-1])
+        segs = [(a, min(b, end), lab) for a, b, lab in segments(get_scenario(name)) if a < end]
+    else:
+        segs = [(float(t[0]), float(t[-1]), "all")]
+    m = met.run_metrics(
+        t, xi_true, np.nan_to_num(xi_hat), col("xi_lo"), col("xi_hi"), observable, valid, segs, 0
+    )
+    return {"truth": str(truth_path), "scenario": name, **m.as_dict()}
+
+
 def play_one(path: Path, cfg: ServiceConfig, out: Path) -> dict[str, Any]:
-    """Play one input back and write its estimates.csv, summary.json and report.png to out."""
-    records = replay(cfg, periods_of(path, cfg.loop.period_s))
+    """Play one input back and write its estimates.csv, summary.json and report.png to out;
+    with a recorded truth beside the input (`truth_of`), its accuracy metrics too."""
+    times_ns: list[int] = []
+    records = replay(cfg, periods_of(path, cfg.loop.period_s), times_ns)
     out.mkdir(parents=True, exist_ok=True)
     write_estimates_csv(out / "estimates.csv", records)
     summary = summarise(path, cfg, records)
+    truth = truth_of(path)
+    if truth is not None and records:
+        summary["accuracy"] = truth_metrics(truth, records, times_ns)
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     plot_report(out / "report.png", records)
     return summary

@@ -155,7 +155,7 @@ def metrics_of(scenario: Scenario, truth: Truth, run: EstimatorRun) -> met.RunMe
 
 def comparison(main: met.RunMetrics, base: met.RunMetrics) -> list[dict[str, object]]:
     """Per-plateau chattering and delay of the estimator as ratios to the baseline."""
-    rows = []
+    rows: list[dict[str, object]] = []
     for a, b in zip(main.plateaus, base.plateaus, strict=True):
 
         def ratio(x: float | None, y: float | None) -> float | None:

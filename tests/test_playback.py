@@ -143,3 +143,21 @@ def test_playback_on_a_dask_cluster(tmp_path: Path) -> None:
     assert [r["input"] for r in merged["per_input"]] == [str(p) for p in logs]  # input order
     for i in range(3):
         assert (tmp_path / "out" / f"car{i}" / "estimates.csv").exists()
+
+
+def test_playback_scores_against_a_recorded_truth(tmp_path: Path) -> None:
+    from estimator_svc.playback import play_one
+    from sim_ecu.truth_log import write_truth
+
+    sc = get_scenario("paper")
+    ecu = SimulatedEcu(EcuConfig(sc, default_sensors(), duration_s=2.0), truth_of("paper", 1e3))
+    ecu.t0_wall_ns = 1_700_000_000 * 10**9  # the log's frames are stamped from this instant
+    log = tmp_path / "drive.log"
+    write_candump(log, ecu)
+    write_truth(tmp_path / "drive.truth.mcap", ecu)
+    summary = play_one(log, cfg_mod.load(), tmp_path / "out")
+    acc = summary["accuracy"]
+    assert acc["scenario"] == "paper"
+    (snow,) = acc["plateaus"]
+    # The same samples as offline: snow converges to a median error far below 1%.
+    assert snow["label"] == "snow" and snow["median_err"] < 0.01 and snow["valid_fraction"] > 0.5
