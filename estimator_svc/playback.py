@@ -372,13 +372,68 @@ def truth_metrics(
     return {"truth": str(truth_path), "scenario": name, **m.as_dict()}
 
 
+RESULT_TOPIC = "/playback/estimate"
+RESULT_SCHEMA = {
+    "type": "object",
+    "title": "friction_estimator.PlaybackEstimate",
+    "properties": {
+        **{
+            name: {"type": ["number", "null"]}
+            for name in ("t_s", "v_mps", "wr_radps", "tb_nm", "xi", "xi_lo", "xi_hi", "mu")
+        },
+        **{name: {"type": "boolean"} for name in ("inputs_valid", "valid", "observable")},
+        "surface": {"type": "string"},
+        "state": {"type": "string"},
+    },
+}
+
+
+def write_results_mcap(
+    path: Path, source: Path, records: list[TickRecord], times_ns: list[int]
+) -> None:
+    """The played-back estimates as an MCAP (one message per period at its recorded time)."""
+    from mcap.writer import CompressionType, Writer
+
+    def num(x: float) -> float | None:
+        return None if x != x else x
+
+    with path.open("wb") as f:
+        w = Writer(f, compression=CompressionType.ZSTD)
+        w.start(profile="", library="estimator-svc playback")
+        sid = w.register_schema(
+            str(RESULT_SCHEMA["title"]), "jsonschema", json.dumps(RESULT_SCHEMA).encode()
+        )
+        cid = w.register_channel(RESULT_TOPIC, "json", sid)
+        w.add_metadata("playback", {"source": str(source), "periods": str(len(records))})
+        for r, t_ns in zip(records, times_ns, strict=True):
+            body = {
+                "t_s": r.t_s,
+                "v_mps": num(r.v_mps),
+                "wr_radps": num(r.wr_radps),
+                "tb_nm": num(r.tb_nm),
+                "xi": num(r.xi),
+                "xi_lo": num(r.xi_lo),
+                "xi_hi": num(r.xi_hi),
+                "mu": num(r.mu),
+                "inputs_valid": r.inputs_valid,
+                "valid": r.valid,
+                "observable": r.observable,
+                "surface": r.surface.name.lower(),
+                "state": r.state.name.lower(),
+            }
+            w.add_message(cid, log_time=t_ns, data=json.dumps(body).encode(), publish_time=t_ns)
+        w.finish()
+
+
 def play_one(path: Path, cfg: ServiceConfig, out: Path) -> dict[str, Any]:
-    """Play one input back and write its estimates.csv, summary.json and report.png to out;
+    """Play one input back and write its estimates.csv, results.mcap, summary.json and
+    report.png to out;
     with a recorded truth beside the input (`truth_of`), its accuracy metrics too."""
     times_ns: list[int] = []
     records = replay(cfg, periods_of(path, cfg.loop.period_s), times_ns)
     out.mkdir(parents=True, exist_ok=True)
     write_estimates_csv(out / "estimates.csv", records)
+    write_results_mcap(out / "results.mcap", path, records, times_ns)
     summary = summarise(path, cfg, records)
     truth = truth_of(path)
     if truth is not None and records:

@@ -161,3 +161,9 @@ def test_playback_scores_against_a_recorded_truth(tmp_path: Path) -> None:
     (snow,) = acc["plateaus"]
     # The same samples as offline: snow converges to a median error far below 1%.
     assert snow["label"] == "snow" and snow["median_err"] < 0.01 and snow["valid_fraction"] > 0.5
+    from mcap.reader import make_reader
+
+    with (tmp_path / "out" / "results.mcap").open("rb") as f:
+        msgs = list(make_reader(f).iter_messages())
+    assert len(msgs) == summary["periods"]
+    assert msgs[0][2].log_time == 1_700_000_000 * 10**9  # at the recording's own times
