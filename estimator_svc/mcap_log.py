@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import base64
 import collections
+import contextlib
 import hashlib
 import json
 import logging
@@ -39,6 +40,8 @@ from typing import Any, BinaryIO
 from mcap.writer import CompressionType, Writer
 
 WRITE_INTERVAL_S = 0.1
+RETRY_S = 1.0
+"""After a write error, how often a new file is tried [s]."""
 QUEUE_LIMIT = 200_000
 """Records buffered at most (a few seconds at 1 kHz) before the loop drops them."""
 
@@ -238,6 +241,9 @@ class McapLogger:
         self._opened_at = 0.0
         self._flushed_at = 0.0
         self._channel_ids: list[int] = []
+        self._failed_at = -RETRY_S
+        self.opener: Any = lambda path: path.open("wb")
+        """How a file is opened (a test swaps in a file that fills up)."""
 
     # -- loop side ---------------------------------------------------------------------------
 
@@ -251,6 +257,8 @@ class McapLogger:
     # -- writer side -------------------------------------------------------------------------
 
     def start(self) -> None:
+        """Open the first file (errors here are the caller's: a log that cannot start at all
+        is a configuration problem) and start the writer thread."""
         self.cfg.directory.mkdir(parents=True, exist_ok=True)
         self._open_file()
         self._thread = threading.Thread(target=self._run, name="mcap-writer", daemon=True)
@@ -259,7 +267,7 @@ class McapLogger:
     def _open_file(self) -> None:
         stamp = time.strftime("%Y%m%dT%H%M%S", time.gmtime())
         path = self.cfg.directory / f"{self.cfg.prefix}-{stamp}-{len(self.files):03d}.mcap"
-        self._stream = path.open("wb")
+        self._stream = self.opener(path)
         w = Writer(
             self._stream, chunk_size=self.cfg.chunk_kib * 1024, compression=CompressionType.ZSTD
         )
@@ -275,12 +283,14 @@ class McapLogger:
         self._opened_at = self._flushed_at = time.monotonic()
 
     def _close_file(self) -> None:
-        if self._writer is not None:
-            self._writer.finish()
+        try:
+            if self._writer is not None:
+                self._writer.finish()
+        except OSError:
+            self.write_errors += 1
+        finally:
             self._writer = None
-        if self._stream is not None:
-            self._stream.close()
-            self._stream = None
+            self._abandon_file()
 
     def _write_batch(self) -> None:
         w = self._writer
@@ -303,9 +313,21 @@ class McapLogger:
         self._close_file()
 
     def _cycle(self) -> None:
+        now = time.monotonic()
+        if self._writer is None:
+            # After a write error (a full disk, a vanished folder): retry every RETRY_S, and
+            # drop (and count) what comes meanwhile.
+            self._write_batch()
+            if now - self._failed_at < RETRY_S:
+                return
+            try:
+                self._open_file()
+            except OSError:
+                self._failed_at = now
+                self.write_errors += 1
+                return
         try:
             self._write_batch()
-            now = time.monotonic()
             if self._writer is not None and now - self._flushed_at >= self.cfg.flush_s:
                 self._writer.flush()  # closes the chunk: a crash loses at most flush_s
                 self._flushed_at = now
@@ -314,7 +336,18 @@ class McapLogger:
                 self._close_file()
                 self._open_file()
         except OSError:
+            # The file's state is unknown after a failed write: abandon it (mcap-recover
+            # restores what reached the disk) and start a new one when writing works again.
             self.write_errors += 1
+            self._failed_at = now
+            self._abandon_file()
+
+    def _abandon_file(self) -> None:
+        self._writer = None
+        if self._stream is not None:
+            with contextlib.suppress(OSError):
+                self._stream.close()
+            self._stream = None
 
     def finish(self) -> None:
         """Write what is queued, the index and the summary; stop the thread."""

@@ -480,6 +480,8 @@ class Service:
             "tx": {"sent": self.sent, "errors": self.tx_errors},
             "restarts": self.restarts,
             "zenoh_dropped": self.zenoh.dropped if self.zenoh is not None else 0,
+            "log_dropped": self.mcap.dropped if self.mcap is not None else 0,
+            "log_write_errors": self.mcap.write_errors if self.mcap is not None else 0,
         }
 
     def run(self, duration_s: float | None = None) -> dict[str, Any]:
@@ -555,6 +557,14 @@ class Service:
             "tx": {"sent": self.sent, "errors": self.tx_errors},
             "estimates": self.estimates,
             "restarts": self.restarts,
+            "log": None
+            if self.mcap is None
+            else {
+                "written": self.mcap.written,
+                "dropped": self.mcap.dropped,
+                "write_errors": self.mcap.write_errors,
+                "files": [str(f) for f in self.mcap.files],
+            },
             "published": {k: float(v) for k, v in self.published.items()},
         }
         if lat.size:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import errno
+import io
 import json
 import logging
 import signal
@@ -113,3 +115,49 @@ def test_kill_9_loses_at_most_the_last_flush_and_recovers(tmp_path: Path) -> Non
     # flush_s = 0.5: a chunk closes at least every 0.5 s, plus the writer's 0.1 s cycle and
     # the scheduling of a loaded machine (0.4 s of slack).
     assert 0.0 <= lost_s < 1.0, lost_s
+
+
+class _FillingFile(io.BytesIO):
+    """A file on a disk that is full while ``full`` is set."""
+
+    full = False
+
+    def write(self, data: bytes) -> int:  # type: ignore[override]
+        if _FillingFile.full:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return super().write(data)
+
+
+def test_a_full_disk_drops_log_data_and_logging_resumes_when_space_returns(
+    tmp_path: Path, monkeypatch
+) -> None:  # type: ignore[no-untyped-def]
+    monkeypatch.setattr(mlog, "WRITE_INTERVAL_S", 0.01)
+    monkeypatch.setattr(mlog, "RETRY_S", 0.05)
+    cfg = cfg_mod.load(overrides=_log_cfg(tmp_path, flush_s=0.02)).log
+    logger = mlog.McapLogger(cfg, {}, 0)
+    files: list[_FillingFile] = []
+    logger.opener = lambda path: files.append(_FillingFile()) or files[-1]
+    logger.start()
+    try:
+        for k in range(200):
+            logger.record(mlog.LOOP, k, (k, 1.0, 1, 0))
+        time.sleep(0.2)
+        assert logger.written == 200 and logger.write_errors == 0
+        _FillingFile.full = True
+        t0 = time.perf_counter()
+        for k in range(2000):
+            logger.record(mlog.LOOP, k, (k, 1.0, 1, 0))
+            time.sleep(0.0001)
+        # Recording never waited on the disk: 2000 records in about the sleeps' time.
+        assert time.perf_counter() - t0 < 2.0
+        assert logger.write_errors >= 1 and logger.dropped > 0
+        _FillingFile.full = False
+        written = logger.written
+        time.sleep(0.2)
+        for k in range(100):
+            logger.record(mlog.LOOP, k, (k, 1.0, 1, 0))
+        time.sleep(0.2)
+        assert logger.written >= written + 100 and len(files) >= 2  # a new file, written again
+    finally:
+        _FillingFile.full = False
+        logger.finish()
