@@ -111,12 +111,15 @@ def periods_of(path: Path, period_s: float) -> Iterator[Period]:
 
 
 def replay(
-    cfg: ServiceConfig, periods: Iterator[Period], times_ns: list[int] | None = None
+    cfg: ServiceConfig,
+    periods: Iterator[Period],
+    times_ns: list[int] | None = None,
+    progress: Any = None,
 ) -> list[TickRecord]:
     """Run the service's period over recorded periods; the per-period records.
 
     ``times_ns``, if given, receives each period's time (wall clock for a CAN log, the
-    logged time for a service MCAP).
+    logged time for a service MCAP); ``progress`` is called with 1000 every 1000 periods.
     """
     bus = _PlaybackBus()
     svc = Service(cfg, bus=bus)
@@ -130,6 +133,8 @@ def replay(
             bus.pending.extend(p.frames)
             svc.keeper.index = p.index
             svc.tick(p.now_ns, p.periods, p.index * cfg.loop.period_s)
+            if progress is not None and len(records) % 1000 == 0:
+                progress(1000)
     finally:
         bus.shutdown()
     return records
@@ -425,12 +430,30 @@ def write_results_mcap(
         w.finish()
 
 
-def play_one(path: Path, cfg: ServiceConfig, out: Path) -> dict[str, Any]:
+def play_one(
+    path: Path, cfg: ServiceConfig, out: Path, bar_position: int | None = None
+) -> dict[str, Any]:
     """Play one input back and write its estimates.csv, results.mcap, summary.json and
     report.png to out;
     with a recorded truth beside the input (`truth_of`), its accuracy metrics too."""
+    import sys
+
+    from tqdm import tqdm
+
     times_ns: list[int] = []
-    records = replay(cfg, periods_of(path, cfg.loop.period_s), times_ns)
+    bar = tqdm(
+        desc=path.name,
+        unit=" periods",
+        unit_scale=True,
+        position=bar_position,
+        leave=False,
+        disable=bar_position is None or not sys.stderr.isatty(),
+        mininterval=0.5,
+    )
+    try:
+        records = replay(cfg, periods_of(path, cfg.loop.period_s), times_ns, bar.update)
+    finally:
+        bar.close()
     out.mkdir(parents=True, exist_ok=True)
     write_estimates_csv(out / "estimates.csv", records)
     write_results_mcap(out / "results.mcap", path, records, times_ns)
@@ -443,11 +466,13 @@ def play_one(path: Path, cfg: ServiceConfig, out: Path) -> dict[str, Any]:
     return summary
 
 
-def _play_in_worker(args: tuple[Path, Path | None, dict[str, Any], Path]) -> dict[str, Any]:
+def _play_in_worker(
+    args: tuple[Path, Path | None, dict[str, Any], Path, int | None],
+) -> dict[str, Any]:
     from . import config as cfg_mod
 
-    path, cfg_path, overrides, out = args
-    return play_one(path, cfg_mod.load(cfg_path, overrides), out)
+    path, cfg_path, overrides, out, bar_position = args
+    return play_one(path, cfg_mod.load(cfg_path, overrides), out, bar_position)
 
 
 def output_dirs(paths: list[Path], out_dir: Path) -> list[Path]:
@@ -474,9 +499,11 @@ def play_many(
     scheduler address is given (its workers must see the inputs and the output folder)."""
     from concurrent.futures import ProcessPoolExecutor
 
+    # A bar per file under the overall one (line 0), one line per parallel slot.
+    slots = max(1, jobs)
     work = [
-        (p, cfg_path, overrides or {}, d)
-        for p, d in zip(paths, output_dirs(paths, out_dir), strict=True)
+        (p, cfg_path, overrides or {}, d, None if scheduler else 1 + i % slots)
+        for i, (p, d) in enumerate(zip(paths, output_dirs(paths, out_dir), strict=True))
     ]
     if scheduler is not None:
         from distributed import Client, as_completed
