@@ -40,6 +40,8 @@ from typing import Any, BinaryIO
 from mcap.writer import CompressionType, Writer
 
 WRITE_INTERVAL_S = 0.1
+WRITE_SLICE = 64
+"""Records written between yields of the interpreter to the loop."""
 RETRY_S = 1.0
 """After a write error, how often a new file is tried [s]."""
 QUEUE_LIMIT = 200_000
@@ -296,7 +298,11 @@ class McapLogger:
         w = self._writer
         ids = self._channel_ids
         q = self._queue
+        n = 0
         while q:
+            n += 1
+            if n % WRITE_SLICE == 0:
+                time.sleep(0)  # let the loop in between slices
             topic, t_ns, values = q.popleft()
             if w is None:
                 self.dropped += 1

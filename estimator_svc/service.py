@@ -24,6 +24,7 @@ import json
 import logging
 import math
 import signal
+import sys
 import threading
 import time
 from collections.abc import Callable
@@ -52,6 +53,8 @@ MAX_FRAMES_PER_PERIOD = 2000
 """Frames drained per period at most, so a flood cannot starve the loop."""
 
 LATENCY_WINDOW = 1 << 16
+GIL_SWITCH_INTERVAL_S = 1e-4
+"""Interpreter switch interval while output threads run beside the loop [s]."""
 LOG_INTERVAL_NS = 1_000_000_000
 """State changes are logged at most once a second."""
 
@@ -226,6 +229,7 @@ class Service:
         self.zenoh: ZenohOutput | None = None
         if cfg.zenoh.enabled:
             self.zenoh = ZenohOutput(cfg.zenoh, cfg.estimator.corner, cfg.raw)
+        self._switch_set = False
         self.mcap: mlog.McapLogger | None = None
         self._log_handler: logging.Handler | None = None
         if cfg.log.enabled:
@@ -466,6 +470,12 @@ class Service:
             self._owns_bus = True
         if self.zenoh is not None and self.zenoh._session is None:
             self.zenoh.open()
+        if (self.mcap is not None or self.zenoh is not None) and not self._switch_set:
+            # The writer and publisher threads run pure Python: with the default 5 ms switch
+            # interval, a thread holding the interpreter would keep the loop from waking for
+            # up to 5 ms. Hand the interpreter over every 0.1 ms instead.
+            sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
+            self._switch_set = True
         if self.mcap is not None and self._log_handler is None:
             self.mcap.start()
             self._log_handler = mlog.McapLogHandler(self.mcap)
