@@ -11,6 +11,9 @@
    the service, so its share of the interpreter is in the figure.
 2. Zenoh at 1 kHz for ``--zenoh-seconds``: the service on the scheduled ECU
    frames in real time, a subscriber in a separate process counting what arrives.
+3. In real time for ``--rt-seconds`` each, in separate processes pinned to core 0: the
+   service plain, with the MCAP log, and with the log and Zenoh; CPU, wake-up lateness,
+   missed periods (what the writer and publisher threads cost the loop).
 """
 
 from __future__ import annotations
@@ -190,10 +193,55 @@ def zenoh_real_time(seconds: float) -> dict[str, Any]:
     }
 
 
+RT_WORKER = """
+import json, resource, sys, tempfile, time
+from pathlib import Path
+from estimator_svc import config as cfg_mod
+from estimator_svc.ratekeeper import set_realtime
+from estimator_svc.service import Service
+from sim_ecu.scheduled_bus import FrameTable, ScheduledBus
+set_realtime(0, (0,))
+mode, table, seconds = sys.argv[1], Path(sys.argv[2]), float(sys.argv[3])
+over = {}
+if mode in ("log", "both"):
+    over["log"] = {"enabled": True, "directory": tempfile.mkdtemp()}
+if mode == "both":
+    over["zenoh"] = {"enabled": True, "listen": ["tcp/127.0.0.1:0"], "vehicle_id": "rt"}
+svc = Service(cfg_mod.load(overrides=over))
+svc.bus = ScheduledBus(FrameTable.load(table), skew=1e-3)
+svc.open()
+r0 = resource.getrusage(resource.RUSAGE_SELF)
+t0 = time.monotonic()
+s = svc.run(seconds)
+wall = time.monotonic() - t0
+r1 = resource.getrusage(resource.RUSAGE_SELF)
+cpu = (r1.ru_utime - r0.ru_utime + r1.ru_stime - r0.ru_stime) / wall
+print(json.dumps({"cpu_fraction": cpu, "loop": s["loop"], "log": s["log"]}))
+"""
+
+
+def real_time(seconds: float, table: Path) -> dict[str, Any]:
+    """The service plain, with the log, with both, each in its own process."""
+    import subprocess
+
+    out = {}
+    for mode in ("plain", "log", "both"):
+        res = subprocess.run(
+            [sys.executable, "-c", RT_WORKER, mode, str(table), str(seconds)],
+            capture_output=True,
+            text=True,
+            check=True,
+            cwd=ROOT,
+        )
+        out[mode] = json.loads(res.stdout.strip().splitlines()[-1])
+    return out
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--periods", type=int, default=20000)
     ap.add_argument("--zenoh-seconds", type=float, default=60.0)
+    ap.add_argument("--rt-seconds", type=float, default=30.0)
     ap.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "outputs.json")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
@@ -210,7 +258,20 @@ def main() -> int:
         f"{zr['estimates_received']} estimates received by the subscriber process, "
         f"{zr['status_received']} status, dropped {zr['zenoh_dropped']}"
     )
-    out = {"per_period": pp, "zenoh_real_time": zr}
+    from bench.service_bench import make_table
+
+    table = args.out.parent / "frames.npz"
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    make_table(table)
+    rt = real_time(args.rt_seconds, table)
+    print(f"real time, {args.rt_seconds:g} s each:")
+    for mode, r in rt.items():
+        lp = r["loop"]
+        print(
+            f"  {mode:6s} CPU {100 * r['cpu_fraction']:5.1f}%  lateness p99 "
+            f"{lp['lateness_p99_us']:6.0f} us  missed {lp['overruns']:5.0f}"
+        )
+    out = {"per_period": pp, "zenoh_real_time": zr, "real_time": rt}
     targets = {
         "mcap_cost_le_50us": pp["cost_us"]["mcap"] <= TARGET_MCAP_US,
         "zenoh_cost_le_20us": pp["cost_us"]["zenoh"] <= TARGET_ZENOH_US,
