@@ -53,6 +53,12 @@ CLOCK_SKEW = 1e-3
 second, so the latency covers every phase instead of one fixed offset."""
 
 
+def _cpu_s() -> float:
+    """CPU time of this process so far, user and system [s]."""
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
+
+
 def _rss_mb() -> float:
     with open("/proc/self/status") as f:
         for line in f:
@@ -105,13 +111,12 @@ def worker(table_path: Path, seconds: float, fifo: bool, cpu: int | None) -> dic
     sampler = threading.Thread(target=sample, daemon=True)
     rss.append((0.0, _rss_mb()))
     sampler.start()
-    r0 = resource.getrusage(resource.RUSAGE_SELF)
+    c0 = _cpu_s()
     bus.start()
     summary = svc.run(seconds)
     wall = time.monotonic() - t0
     done.set()
-    r1 = resource.getrusage(resource.RUSAGE_SELF)
-    cpu_s = (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)
+    cpu_s = _cpu_s() - c0
     return {
         "seconds": wall,
         "fifo": fifo,
@@ -135,15 +140,14 @@ def bare_worker(seconds: float, fifo: bool, cpu: int | None) -> dict[str, Any]:
     problems = set_realtime(50 if fifo else 0, (cpu,) if cpu is not None else ())
     set_timer_slack_ns(1)
     rk = Ratekeeper(1e-3)
-    r0 = resource.getrusage(resource.RUSAGE_SELF)
+    c0 = _cpu_s()
     t0 = time.monotonic()
     rk.start()
     n = int(round(seconds * 1000))
     while rk.index < n:
         rk.wait()
     wall = time.monotonic() - t0
-    r1 = resource.getrusage(resource.RUSAGE_SELF)
-    cpu_s = (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)
+    cpu_s = _cpu_s() - c0
     return {
         "seconds": wall,
         "fifo": fifo,

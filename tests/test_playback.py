@@ -26,6 +26,41 @@ def write_candump(path: Path, ecu: SimulatedEcu) -> None:
             w.on_message_received(msg)
 
 
+def _playback_cli(tmp_path: Path, names: list[str], seconds: float, *extra: str) -> Path:
+    """Write one ECU drive as candump logs under ``names`` and play them back with the CLI;
+    the output folder."""
+    import subprocess
+    import sys
+
+    sc = get_scenario("paper")
+    ecu = SimulatedEcu(EcuConfig(sc, default_sensors(), duration_s=seconds), truth_of("paper", 1e3))
+    logs = [tmp_path / name for name in names]
+    for log in logs:
+        write_candump(log, ecu)
+    cfg_path = tmp_path / "svc.toml"
+    cfg_path.write_text('[bus]\ninterface = "virtual"\n')
+    out = tmp_path / "out"
+    res = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "estimator_svc.cli",
+            "playback",
+            *map(str, logs),
+            "--config",
+            str(cfg_path),
+            "--out",
+            str(out),
+            *extra,
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert res.returncode == 0, res.stderr
+    return out
+
+
 def test_the_service_mcap_replays_bit_for_bit(tmp_path: Path) -> None:
     cfg = cfg_mod.load(overrides={"log": {"enabled": True, "directory": str(tmp_path)}})
     svc = Service(cfg)
@@ -57,35 +92,8 @@ def test_a_candump_log_plays_back(tmp_path: Path) -> None:
 
 def test_playback_cli_plays_many_inputs_in_parallel(tmp_path: Path) -> None:
     import json
-    import subprocess
-    import sys
 
-    sc = get_scenario("paper")
-    ecu = SimulatedEcu(EcuConfig(sc, default_sensors(), duration_s=1.0), truth_of("paper", 1e3))
-    logs = [tmp_path / "drive.log", tmp_path / "drive2.log"]
-    for log in logs:
-        write_candump(log, ecu)
-    cfg_path = tmp_path / "svc.toml"
-    cfg_path.write_text('[bus]\ninterface = "virtual"\n')
-    res = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "estimator_svc.cli",
-            "playback",
-            *map(str, logs),
-            "--config",
-            str(cfg_path),
-            "--out",
-            str(tmp_path / "out"),
-            "--jobs",
-            "2",
-        ],
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
-    assert res.returncode == 0, res.stderr
+    _playback_cli(tmp_path, ["drive.log", "drive2.log"], 1.0, "--jobs", "2")
     summary = json.loads((tmp_path / "out" / "drive" / "summary.json").read_text())
     assert summary["periods"] >= 1000 and summary["valid_fraction"] > 0.5
     assert summary["per_surface"]["snow"]["xi"]["median"] > 3.8
@@ -100,18 +108,10 @@ def test_playback_cli_plays_many_inputs_in_parallel(tmp_path: Path) -> None:
 
 def test_playback_on_a_dask_cluster(tmp_path: Path) -> None:
     import json
-    import subprocess
-    import sys
 
     from distributed import LocalCluster
 
-    sc = get_scenario("paper")
-    ecu = SimulatedEcu(EcuConfig(sc, default_sensors(), duration_s=0.6), truth_of("paper", 1e3))
-    logs = [tmp_path / f"car{i}.log" for i in range(3)]
-    for log in logs:
-        write_candump(log, ecu)
-    cfg_path = tmp_path / "svc.toml"
-    cfg_path.write_text('[bus]\ninterface = "virtual"\n')
+    names = [f"car{i}.log" for i in range(3)]
     with LocalCluster(
         n_workers=2,
         threads_per_worker=1,
@@ -119,25 +119,8 @@ def test_playback_on_a_dask_cluster(tmp_path: Path) -> None:
         host="127.0.0.1",
         dashboard_address=None,
     ) as cluster:
-        res = subprocess.run(
-            [
-                sys.executable,
-                "-m",
-                "estimator_svc.cli",
-                "playback",
-                *map(str, logs),
-                "--config",
-                str(cfg_path),
-                "--out",
-                str(tmp_path / "out"),
-                "--scheduler",
-                cluster.scheduler_address,
-            ],
-            capture_output=True,
-            text=True,
-            timeout=300,
-        )
-    assert res.returncode == 0, res.stderr
+        _playback_cli(tmp_path, names, 0.6, "--scheduler", cluster.scheduler_address)
+    logs = [tmp_path / n for n in names]
     merged = json.loads((tmp_path / "out" / "summary.json").read_text())
     assert merged["inputs"] == 3
     assert [r["input"] for r in merged["per_input"]] == [str(p) for p in logs]  # input order
