@@ -58,42 +58,25 @@ def test_integral_kf_recovers_a_constant_xi_and_follows_a_step() -> None:
     assert out[1999].xi_lo <= 1.0 <= out[1999].xi_hi
 
 
+def _consistent(
+    st: rec.RecoveryState, vr: float, steps: int, cfg: rec.RecoveryConfig, ctx: rec.RecoveryContext
+) -> tuple[rec.RecoveryState, rec.Estimate]:
+    """``steps`` steps of injection consistent with xi = 2.5 at slip vr and z = 9e-4."""
+    nu = E1 * 2.5 * vr * 9e-4 / stribeck(vr, paper_parameters())
+    for _ in range(steps):
+        st, e = rec.step(st, nu, vr, 9e-4, 0.0, 0.0, 80.0, True, True, cfg, ctx)
+    return st, e
+
+
 def test_xi_is_held_and_flagged_when_not_observable() -> None:
     cfg = rec.default_recovery_config()
     ctx = _ctx()
     st = rec.initial_recovery_state(cfg, 0.0, ctx)
-    p = paper_parameters()
-    for _ in range(800):
-        st, e = rec.step(
-            st,
-            E1 * 2.5 * 0.5 * 9e-4 / stribeck(0.5, p),
-            0.5,
-            9e-4,
-            0.0,
-            0.0,
-            80.0,
-            True,
-            True,
-            cfg,
-            ctx,
-        )
+    st, e = _consistent(st, 0.5, 800, cfg, ctx)
     learnt = e.xi
     # The slip drops below the observability threshold (consistent data, 200 steps = ten
     # smoothing times) ...
-    for _ in range(200):
-        st, e = rec.step(
-            st,
-            E1 * 2.5 * 0.001 * 9e-4 / stribeck(0.001, p),
-            0.001,
-            9e-4,
-            0.0,
-            0.0,
-            80.0,
-            True,
-            True,
-            cfg,
-            ctx,
-        )
+    st, e = _consistent(st, 0.001, 200, cfg, ctx)
     held = e.xi
     assert held == pytest.approx(learnt, rel=1e-3)
     for _ in range(1500):
