@@ -315,7 +315,6 @@ class SimulatedEcu:
         self,
         bus: can.BusABC,
         stop: threading.Event | None = None,
-        on_start: Callable[[SimulatedEcu], None] | None = None,
     ) -> EcuStats:
         """Send the frames in real time until the run ends or ``stop`` is set."""
         set_timer_slack_ns(1)
@@ -327,8 +326,6 @@ class SimulatedEcu:
         i = 0
         self.t0_wall_ns = time.time_ns()
         self.t0_mono_ns = t0 = time.monotonic_ns()
-        if on_start is not None:
-            on_start(self)
         while (i < len(nominal) or queue) and not stop.is_set():
             t_next = nominal[i][0] if i < len(nominal) else math.inf
             if queue and queue[0][0] < t_next:

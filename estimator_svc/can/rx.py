@@ -223,8 +223,3 @@ class InputParser:
     def source_timestamp(self, name: str) -> float:
         """python-can timestamp of the frame that carried the last good sample [s]."""
         return self._inputs[name].source_ts
-
-    def age_ns(self, name: str, now_ns: int) -> int | None:
-        """Time since the input's message was last accepted [ns]."""
-        last = self._inputs[name].message.last_ns
-        return None if last is None else now_ns - last

@@ -26,7 +26,8 @@ CHANNEL = os.environ.get("HIL_CHANNEL", "vcan0")
 PERIOD_MS = float(os.environ.get("HIL_PERIOD_MS", "1"))
 """Loop period and input cycle time of the suite. 1 ms (the DBC's) on a real kernel; the
 UML runner sets 10 ms, because every guest system call there is a ptrace round trip of
-~80 us (measured: recv ~320 us, send ~480 us), which a 1 kHz loop cannot afford."""
+43-80 us (bench/uml_syscalls.py: a receive 152-320 us, a send 270-480 us), which a 1 kHz
+loop cannot afford."""
 TIMEOUT_MS = 10.0 * PERIOD_MS
 
 
