@@ -5,15 +5,18 @@
 
 1. Per-period cost: the service's period run back to back (the simulated ECU's
    three 1 ms frames queued before each, no sleeping) with nothing, the MCAP log,
-   Zenoh (a subscriber process connected) and both; the median time per period
-   and its difference to the plain one, from interleaved blocks so that drifts of
-   the shared machine fall on all four alike. The MCAP writer thread runs as in
-   the service, so its share of the interpreter is in the figure.
+   Zenoh (a subscriber process connected) and both, the outputs in the worker
+   process (the default) and in threads of the service (``-thread``); the median
+   time per period and its difference to the plain one, from interleaved blocks so
+   that drifts of the shared machine fall on all alike. Writer and publisher
+   threads run as in the service, so their share of the interpreter is in the
+   ``-thread`` figures; the worker's own CPU time is reported beside.
 2. Zenoh at 1 kHz for ``--zenoh-seconds``: the service on the scheduled ECU
    frames in real time, a subscriber in a separate process counting what arrives.
-3. In real time for ``--rt-seconds`` each, in separate processes pinned to core 0: the
-   service plain, with the MCAP log, and with the log and Zenoh; CPU, wake-up lateness,
-   missed periods (what the writer and publisher threads cost the loop).
+3. In real time for ``--rt-seconds`` each, in separate processes with the loop pinned to
+   core 0: the service plain, with the MCAP log, with the log and Zenoh, the outputs in
+   the worker process and in threads; CPU of the service and of its worker, wake-up
+   lateness, missed periods (what the outputs cost the loop).
 """
 
 from __future__ import annotations
@@ -36,6 +39,7 @@ sys.path.insert(0, str(ROOT))
 from bench._report import finish  # noqa: E402
 from estimator_svc import config as cfg_mod  # noqa: E402
 from estimator_svc.service import Service  # noqa: E402
+from estimator_svc.zenoh_out import ZenohOutput  # noqa: E402
 from sim_ecu.ecu import EcuConfig, SimulatedEcu, cached_truth  # noqa: E402
 from sim_ecu.scenarios import NoiseModel, default_sensors, get_scenario  # noqa: E402
 
@@ -73,6 +77,20 @@ class _Queued:
         self.bus = Bus()
 
 
+def wait_matching(svc: Service, timeout_s: float = 10.0) -> None:
+    """Until the estimate publisher sees a subscriber (in the worker or in this process)."""
+    t_end = time.monotonic() + timeout_s
+    while time.monotonic() < t_end:
+        if svc.worker is not None:
+            svc.worker.poll()
+            if svc.worker.report.get("zenoh", {}).get("matching"):
+                return
+        elif isinstance(svc.zenoh, ZenohOutput) and svc.zenoh.matching:
+            return
+        time.sleep(0.05)
+    raise RuntimeError("no subscriber matched")
+
+
 def per_period(periods: int, log_dir: Path) -> dict[str, Any]:
     sc = get_scenario("paper")
     ecu = SimulatedEcu(EcuConfig(sc, default_sensors(NoiseModel.REALISTIC)), cached_truth(sc))
@@ -81,19 +99,20 @@ def per_period(periods: int, log_dir: Path) -> dict[str, Any]:
         [ecu.frame(n, k * 1e-3) for n in ("VehicleSpeed", "WheelSpeedsFront", "BrakeTorqueFront")]
         for k in range(n_frames)
     ]
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
-    variants = {
+
+    def zenoh(vid: str) -> dict[str, Any]:
+        ep = f"tcp/127.0.0.1:{_free_port()}"
+        return {"enabled": True, "listen": [ep], "vehicle_id": vid}
+
+    log = {"enabled": True, "directory": str(log_dir)}
+    thread = {"output_worker": "thread"}
+    variants: dict[str, dict[str, Any]] = {
         "plain": {},
-        "mcap": {"log": {"enabled": True, "directory": str(log_dir)}},
-        "zenoh": {"zenoh": {"enabled": True, "listen": [endpoint], "vehicle_id": "bench"}},
-        "both": {
-            "log": {"enabled": True, "directory": str(log_dir)},
-            "zenoh": {
-                "enabled": True,
-                "listen": [f"tcp/127.0.0.1:{_free_port()}"],
-                "vehicle_id": "bench2",
-            },
-        },
+        "mcap": {"log": log},
+        "mcap-thread": {"log": log, "loop": thread},
+        "zenoh": {"zenoh": zenoh("bench1")},
+        "zenoh-thread": {"zenoh": zenoh("bench2"), "loop": thread},
+        "both": {"log": log, "zenoh": zenoh("bench3")},
     }
     services = {}
     for name, over in variants.items():
@@ -102,9 +121,9 @@ def per_period(periods: int, log_dir: Path) -> dict[str, Any]:
         svc.open()
         services[name] = (svc, q.bus)
     subs = []
-    for name in ("zenoh", "both"):
-        svc = services[name][0]
-        assert svc.zenoh is not None
+    for svc, _ in services.values():
+        if svc.zenoh is None:
+            continue
         ep = svc.cfg.zenoh.listen[0]
         base = f"{svc.cfg.zenoh.prefix}/{svc.cfg.zenoh.vehicle_id}"
         p = subprocess.Popen(
@@ -113,10 +132,7 @@ def per_period(periods: int, log_dir: Path) -> dict[str, Any]:
             text=True,
         )
         assert p.stdout is not None and p.stdout.readline().strip() == "ready"
-        pub = svc.zenoh._pubs[svc.zenoh.key_estimate]
-        t_end = time.monotonic() + 10
-        while not pub.matching_status.matching and time.monotonic() < t_end:
-            time.sleep(0.05)
+        wait_matching(svc)
         subs.append(p)
     times: dict[str, list[float]] = {name: [] for name in variants}
     k = {name: 0 for name in variants}
@@ -147,6 +163,55 @@ def per_period(periods: int, log_dir: Path) -> dict[str, Any]:
     }
 
 
+def handover(log_dir: Path, n: int = 20000) -> dict[str, float]:
+    """What the loop itself spends on the outputs a period [us]: the three received frames,
+    the inputs, estimate, observer and loop records, one estimate for Zenoh and, with the
+    worker, the one write into its pipe. Timed alone, without the worker's CPU competing."""
+    import timeit
+
+    from estimator_svc import mcap_log as mlog
+    from estimator_svc.core import estimator as est_mod
+    from estimator_svc.service import _frame_values
+
+    sc = get_scenario("paper")
+    ecu = SimulatedEcu(EcuConfig(sc, default_sensors(NoiseModel.REALISTIC)), cached_truth(sc))
+    frames = [ecu.frame(n, 0.0) for n in ("VehicleSpeed", "WheelSpeedsFront", "BrakeTorqueFront")]
+    out = {}
+    for where in ("process", "thread"):
+        over = {
+            "log": {"enabled": True, "directory": str(log_dir)},
+            "zenoh": {"enabled": True, "listen": [f"tcp/127.0.0.1:{_free_port()}"]},
+            "loop": {"output_worker": where},
+        }
+        q = _Queued()
+        svc = Service(cfg_mod.load(overrides=over), bus=q.bus)  # type: ignore[arg-type]
+        svc.open()
+        for k in range(50):
+            q.bus.q.extend(frames)  # type: ignore[attr-defined]
+            svc.tick(time.monotonic_ns(), 1, k * 1e-3)
+        assert svc.est_state is not None and svc.mcap is not None and svc.zenoh is not None
+        _, step_out = est_mod.step(svc.est_state, svc._measurement(True), svc.est)
+        mcap, zen, worker = svc.mcap, svc.zenoh, svc.worker
+
+        def period(svc: Service = svc, step_out: Any = step_out) -> None:
+            mcap, zen, worker = svc.mcap, svc.zenoh, svc.worker
+            assert mcap is not None and zen is not None
+            for msg in frames:
+                mcap.record(mlog.RX, 0, _frame_values(msg))
+            svc._log_period(0, True, step_out)
+            mcap.record(mlog.LOOP, 0, (1, 10.0, 1, 0))
+            zen.publish_estimate(0, svc.published)
+            if worker is not None:
+                worker.flush()
+
+        out[where] = min(timeit.repeat(period, number=n // 5, repeat=5)) / (n // 5) * 1e6
+        if worker is None:  # nothing drains the thread mode's queue fast enough here
+            mcap._queue.clear()  # type: ignore[union-attr]
+            zen._outbox.clear()  # type: ignore[union-attr]
+        svc.close()
+    return out
+
+
 def zenoh_real_time(seconds: float) -> dict[str, Any]:
     from sim_ecu.ecu import PLANT_MESSAGES
     from sim_ecu.scheduled_bus import ScheduledBus, frame_table
@@ -172,9 +237,7 @@ def zenoh_real_time(seconds: float) -> dict[str, Any]:
         text=True,
     )
     assert sub.stdout is not None and sub.stdout.readline().strip() == "ready"
-    pub = svc.zenoh._pubs[svc.zenoh.key_estimate]
-    while not pub.matching_status.matching:
-        time.sleep(0.05)
+    wait_matching(svc)
     summary = svc.run(seconds)
     published = svc.zenoh.published
     out, _ = sub.communicate(timeout=120)
@@ -197,26 +260,31 @@ RT_WORKER = """
 import json, resource, sys, tempfile, time
 from pathlib import Path
 from estimator_svc import config as cfg_mod
-from estimator_svc.ratekeeper import set_realtime
-from estimator_svc.service import Service
+from estimator_svc.service import Service, apply_realtime
 from sim_ecu.scheduled_bus import FrameTable, ScheduledBus
-set_realtime(0, (0,))
 mode, table, seconds = sys.argv[1], Path(sys.argv[2]), float(sys.argv[3])
-over = {}
-if mode in ("log", "both"):
+# The loop on core 0, as `loop.cpu_affinity = [0]` does; a worker process moves off it.
+over = {"loop": {"cpu_affinity": [0], "output_worker": "thread" if "thread" in mode else "process"}}
+if mode != "plain":
     over["log"] = {"enabled": True, "directory": tempfile.mkdtemp()}
-if mode == "both":
+if mode.startswith("both"):
     over["zenoh"] = {"enabled": True, "listen": ["tcp/127.0.0.1:0"], "vehicle_id": "rt"}
-svc = Service(cfg_mod.load(overrides=over))
+cfg = cfg_mod.load(overrides=over)
+apply_realtime(0, cfg.loop.cpu_affinity)
+svc = Service(cfg)
 svc.bus = ScheduledBus(FrameTable.load(table), skew=1e-3)
 svc.open()
-r0 = resource.getrusage(resource.RUSAGE_SELF)
+def cpu_s(who):
+    r = resource.getrusage(who)
+    return r.ru_utime + r.ru_stime
+r0 = cpu_s(resource.RUSAGE_SELF)
 t0 = time.monotonic()
-s = svc.run(seconds)
+s = svc.run(seconds)  # ends with the worker finished and waited for
 wall = time.monotonic() - t0
-r1 = resource.getrusage(resource.RUSAGE_SELF)
-cpu = (r1.ru_utime - r0.ru_utime + r1.ru_stime - r0.ru_stime) / wall
-print(json.dumps({"cpu_fraction": cpu, "loop": s["loop"], "log": s["log"]}))
+cpu = (cpu_s(resource.RUSAGE_SELF) - r0) / wall
+worker_cpu = cpu_s(resource.RUSAGE_CHILDREN) / wall
+print(json.dumps({"cpu_fraction": cpu, "worker_cpu_fraction": worker_cpu, "loop": s["loop"],
+                  "log": s["log"]}))
 """
 
 
@@ -225,7 +293,7 @@ def real_time(seconds: float, table: Path) -> dict[str, Any]:
     import subprocess
 
     out = {}
-    for mode in ("plain", "log", "both"):
+    for mode in ("plain", "log", "log-thread", "both", "both-thread"):
         res = subprocess.run(
             [sys.executable, "-c", RT_WORKER, mode, str(table), str(seconds)],
             capture_output=True,
@@ -249,9 +317,15 @@ def main() -> int:
     print(f"per period, {pp['periods']} periods each, interleaved blocks of {BLOCK}:")
     for name in pp["median_us"]:
         print(
-            f"  {name:6s} median {pp['median_us'][name]:6.1f} us  p99 {pp['p99_us'][name]:6.1f} us"
+            f"  {name:12s} median {pp['median_us'][name]:6.1f} us  p99 {pp['p99_us'][name]:6.1f} us"
             f"  cost {pp['cost_us'][name]:+6.1f} us"
         )
+    with tempfile.TemporaryDirectory() as tmp:
+        ho = handover(Path(tmp))
+    print(
+        "hand-over per period (log + Zenoh, the loop's own time, best of 5): "
+        f"worker process {ho['process']:.1f} us, threads {ho['thread']:.1f} us"
+    )
     zr = zenoh_real_time(args.zenoh_seconds)
     print(
         f"zenoh {zr['seconds']:g} s at 1 kHz: {zr['zenoh_puts']} puts, "
@@ -268,13 +342,23 @@ def main() -> int:
     for mode, r in rt.items():
         lp = r["loop"]
         print(
-            f"  {mode:6s} CPU {100 * r['cpu_fraction']:5.1f}%  lateness p99 "
-            f"{lp['lateness_p99_us']:6.0f} us  missed {lp['overruns']:5.0f}"
+            f"  {mode:11s} CPU {100 * r['cpu_fraction']:5.1f}% (+ worker "
+            f"{100 * r['worker_cpu_fraction']:4.1f}%)  lateness p50 "
+            f"{lp['lateness_p50_us']:5.0f} us p99 {lp['lateness_p99_us']:6.0f} us  "
+            f"missed {lp['overruns']:5.0f}  busy {1e3 * lp['busy_fraction']:5.1f} us/period "
+            f"({1e3 * (lp['busy_fraction'] - rt['plain']['loop']['busy_fraction']):+5.1f})"
         )
-    out = {"per_period": pp, "zenoh_real_time": zr, "real_time": rt}
+    out = {"per_period": pp, "handover_us": ho, "zenoh_real_time": zr, "real_time": rt}
+
+    def busy(mode: str) -> float:
+        return float(rt[mode]["loop"]["busy_fraction"])
+
     targets = {
         "mcap_cost_le_50us": pp["cost_us"]["mcap"] <= TARGET_MCAP_US,
         "zenoh_cost_le_20us": pp["cost_us"]["zenoh"] <= TARGET_ZENOH_US,
+        # In real time at 1 kHz: the loop's mean busy time per period, against the plain loop.
+        "real_time_log_cost_le_50us": 1e3 * (busy("log") - busy("plain")) <= TARGET_MCAP_US,
+        "real_time_zenoh_cost_le_20us": 1e3 * (busy("both") - busy("log")) <= TARGET_ZENOH_US,
         # One estimate per period; the subscriber must have every one.
         "zenoh_zero_loss": zr["estimates_received"] >= zr["estimate_periods"],
     }

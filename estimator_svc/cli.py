@@ -153,6 +153,7 @@ def _run_service(args: argparse.Namespace) -> int:
     import can
 
     from .config import ConfigError
+    from .output_worker import WorkerError
     from .service import Service, apply_realtime
 
     logging.basicConfig(level=args.log_level, format="%(levelname)s %(name)s: %(message)s")
@@ -167,6 +168,10 @@ def _run_service(args: argparse.Namespace) -> int:
     apply_realtime(cfg.loop.realtime_priority, cfg.loop.cpu_affinity)
     try:
         svc.open()
+    except WorkerError as exc:
+        print(f"estimator-svc: cannot start the log or Zenoh: {exc}", file=sys.stderr)
+        svc.close()
+        return 1
     except (can.CanError, OSError, ValueError) as exc:
         print(
             f"estimator-svc: cannot open {cfg.bus.interface} {cfg.bus.channel}: {exc}",

@@ -103,6 +103,9 @@ class LoopConfig:
     realtime_priority: int
     """SCHED_FIFO priority of the loop; 0 leaves the scheduling policy alone."""
     cpu_affinity: tuple[int, ...]
+    output_worker: str = "process"
+    """Where the MCAP log and Zenoh run: ``process`` (a worker process, the loop only hands
+    over one write a period) or ``thread`` (threads of the service's own process)."""
 
     @property
     def period_s(self) -> float:
@@ -399,6 +402,7 @@ def from_tables(tables: dict[str, Any], base_dir: Path, source: str = "<tables>"
         max_catch_up=lp.integer("max_catch_up", lo=0, hi=10_000),
         realtime_priority=lp.integer("realtime_priority", lo=0, hi=99),
         cpu_affinity=_cpus(lp),
+        output_worker=lp.string("output_worker", choices=("process", "thread")),
     )
     lp.done()
     es = top.table("estimator")

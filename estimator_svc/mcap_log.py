@@ -35,7 +35,7 @@ import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, BinaryIO
+from typing import Any, BinaryIO, Protocol
 
 from mcap.writer import CompressionType, Writer
 
@@ -268,7 +268,11 @@ class McapLogger:
 
     def _open_file(self) -> None:
         stamp = time.strftime("%Y%m%dT%H%M%S", time.gmtime())
-        path = self.cfg.directory / f"{self.cfg.prefix}-{stamp}-{len(self.files):03d}.mcap"
+        n = len(self.files)
+        path = self.cfg.directory / f"{self.cfg.prefix}-{stamp}-{n:03d}.mcap"
+        while path.exists():  # a restarted service or worker, within the same second
+            n += 1
+            path = self.cfg.directory / f"{self.cfg.prefix}-{stamp}-{n:03d}.mcap"
         self._stream = self.opener(path)
         w = Writer(
             self._stream, chunk_size=self.cfg.chunk_kib * 1024, compression=CompressionType.ZSTD
@@ -362,10 +366,18 @@ class McapLogger:
             self._thread.join(timeout=10.0)
 
 
+class Recorder(Protocol):
+    """What takes the log's records: `McapLogger`, or the output worker's `WorkerLog`."""
+
+    offset_ns: int
+
+    def record(self, topic: int, t_mono_ns: int, values: tuple[Any, ...]) -> None: ...
+
+
 class McapLogHandler(logging.Handler):
     """Puts the service's log lines on the ``/log`` channel."""
 
-    def __init__(self, logger: McapLogger) -> None:
+    def __init__(self, logger: Recorder) -> None:
         super().__init__()
         self.mcap = logger
 

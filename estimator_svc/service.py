@@ -44,6 +44,7 @@ from .core import observer as obs
 from .core.design import NoiseSpec, default_noise_spec
 from .core.recovery import SurfaceClass, classify_surface
 from .offline import estimator_config
+from .output_worker import OutputWorker, WorkerLog, WorkerZenoh
 from .ratekeeper import Ratekeeper, set_realtime, set_timer_slack_ns
 from .zenoh_out import ZenohOutput
 
@@ -226,15 +227,30 @@ class Service:
         self.transmit = not cfg.bus.listen_only
         """Whether CAN frames are built and sent (off in listen-only mode and in playback, which
         only needs the estimates)."""
-        self.zenoh: ZenohOutput | None = None
-        if cfg.zenoh.enabled:
-            self.zenoh = ZenohOutput(cfg.zenoh, cfg.estimator.corner, cfg.raw)
+        self.zenoh: ZenohOutput | WorkerZenoh | None = None
+        self.mcap: mlog.McapLogger | WorkerLog | None = None
+        self.worker: OutputWorker | None = None
+        """The output worker process (``loop.output_worker = "process"``)."""
         self._switch_set = False
-        self.mcap: mlog.McapLogger | None = None
         self._log_handler: logging.Handler | None = None
-        if cfg.log.enabled:
-            offset = time.time_ns() - time.monotonic_ns()
-            self.mcap = mlog.McapLogger(cfg.log, run_metadata(cfg), offset)
+        offset = time.time_ns() - time.monotonic_ns()
+        if cfg.loop.output_worker == "process" and (cfg.zenoh.enabled or cfg.log.enabled):
+            self.worker = OutputWorker(
+                cfg.log if cfg.log.enabled else None,
+                run_metadata(cfg) if cfg.log.enabled else {},
+                offset,
+                cfg.zenoh if cfg.zenoh.enabled else None,
+                cfg.estimator.corner,
+                cfg.raw,
+                cfg.loop.cpu_affinity,
+            )
+            self.zenoh = WorkerZenoh(self.worker) if cfg.zenoh.enabled else None
+            self.mcap = WorkerLog(self.worker) if cfg.log.enabled else None
+        else:
+            if cfg.zenoh.enabled:
+                self.zenoh = ZenohOutput(cfg.zenoh, cfg.estimator.corner, cfg.raw)
+            if cfg.log.enabled:
+                self.mcap = mlog.McapLogger(cfg.log, run_metadata(cfg), offset)
 
     # -- one period -------------------------------------------------------------------------
 
@@ -328,10 +344,14 @@ class Service:
             status = self.status_fields()
             if self.transmit and self.enc_status is not None:
                 self._send(self.enc_status.frame(status))
+            if self.worker is not None:
+                self.worker.poll()
             if self.zenoh is not None:
                 self.zenoh.publish_status(now_ns, self.health(status))
         if self.mcap is not None:
             self._log_period(now_ns, inputs_valid, out)
+        if self.worker is not None:
+            self.worker.flush()
         if self.on_tick is None:
             return None
         rec = TickRecord(
@@ -468,9 +488,11 @@ class Service:
         if self.bus is None:
             self.bus = open_bus(self.cfg, self.mapping)
             self._owns_bus = True
-        if self.zenoh is not None and self.zenoh._session is None:
+        if self.worker is not None and "ready" not in self.worker.report:
+            self.worker.start()
+        if self.zenoh is not None and not self.zenoh.is_open:
             self.zenoh.open()
-        if (self.mcap is not None or self.zenoh is not None) and not self._switch_set:
+        if self.worker is None and (self.mcap or self.zenoh) and not self._switch_set:
             # The writer and publisher threads run pure Python: with the default 5 ms switch
             # interval, a thread holding the interpreter would keep the loop from waking for
             # up to 5 ms. Hand the interpreter over every 0.1 ms instead.
@@ -530,7 +552,7 @@ class Service:
         status = self.status_fields()
         if self.enc_status is not None and self.bus is not None:
             self._send(self.enc_status.frame(status))
-        if self.zenoh is not None and self.zenoh._session is not None:
+        if self.zenoh is not None and self.zenoh.is_open:
             self.zenoh.publish_status(time.monotonic_ns(), self.health(status))
         if self._owns_bus and self.bus is not None:
             self.bus.shutdown()
@@ -542,6 +564,8 @@ class Service:
                 log.removeHandler(self._log_handler)
                 self._log_handler = None
             self.mcap.finish()
+        if self.worker is not None:
+            self.worker.close()
 
     def stop(self) -> None:
         """Ask the loop to stop (thread- and signal-safe)."""

@@ -115,6 +115,16 @@ class ZenohOutput:
         self._thread: threading.Thread | None = None
         self._publisher: threading.Thread | None = None
 
+    @property
+    def is_open(self) -> bool:
+        return self._session is not None
+
+    @property
+    def matching(self) -> bool:
+        """Whether a subscriber matches the estimate's key (declarations arrive asynchronously)."""
+        pub = self._pubs.get(self.key_estimate)
+        return bool(pub is not None and pub.matching_status.matching)
+
     def open(self) -> None:
         """Open the session and declare everything (raises if Zenoh refuses the config)."""
         import zenoh

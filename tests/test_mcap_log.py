@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import io
 import json
@@ -87,6 +88,7 @@ import sys, time
 from estimator_svc import config as cfg_mod
 from estimator_svc.service import Service
 cfg = cfg_mod.load(overrides={"bus": {"interface": "virtual", "channel": "kill"},
+                              "loop": {"output_worker": sys.argv[2]},
                               "log": {"enabled": True, "directory": sys.argv[1], "flush_s": 0.5}})
 svc = Service(cfg)
 svc.open()
@@ -95,23 +97,49 @@ svc.run()
 """
 
 
-def test_kill_9_loses_at_most_the_last_flush_and_recovers(tmp_path: Path) -> None:
+def _kill_9_after(seconds: float, tmp_path: Path, where: str) -> int:
+    """Run a logging service in a subprocess, SIGKILL it; the wall-clock time of the kill."""
     proc = subprocess.Popen(
-        [sys.executable, "-c", RUNNER, str(tmp_path)], stdout=subprocess.PIPE, text=True
+        [sys.executable, "-c", RUNNER, str(tmp_path), where], stdout=subprocess.PIPE, text=True
     )
     assert proc.stdout is not None and proc.stdout.readline().strip() == "running"
-    time.sleep(2.5)
+    time.sleep(seconds)
     killed_ns = time.time_ns()
     proc.send_signal(signal.SIGKILL)
     proc.wait(10)
+    return killed_ns
+
+
+def _last_loop_ns(path: Path) -> int:
+    with path.open("rb") as f:
+        return max(m.log_time for _, _, m in make_reader(f).iter_messages(topics=["/loop"]))
+
+
+def test_kill_9_of_the_service_leaves_a_finished_log_when_a_worker_writes_it(
+    tmp_path: Path,
+) -> None:
+    killed_ns = _kill_9_after(2.5, tmp_path, "process")
+    (path,) = list(tmp_path.glob("*.mcap"))
+    t_end = time.monotonic() + 15
+    summary = None
+    while summary is None and time.monotonic() < t_end:
+        time.sleep(0.1)  # the orphaned worker drains the pipe and writes the index
+        with contextlib.suppress(Exception), path.open("rb") as f:
+            summary = make_reader(f).get_summary()
+    assert summary is not None and len(summary.channels) == len(TOPICS)
+    lost_s = (killed_ns - _last_loop_ns(path)) * 1e-9
+    # Everything the loop wrote into the pipe reaches the file: what is lost is the killed
+    # period and scheduling (0.3 s of slack on a loaded machine).
+    assert 0.0 <= lost_s < 0.3, lost_s
+
+
+def test_kill_9_loses_at_most_the_last_flush_and_recovers(tmp_path: Path) -> None:
+    killed_ns = _kill_9_after(2.5, tmp_path, "thread")
     (path,) = list(tmp_path.glob("*.mcap"))
     out = tmp_path / "recovered.mcap"
     counts = recover(path, out)
     assert counts["channels"] == len(TOPICS) and counts["messages"] > 1000
-    with out.open("rb") as f:
-        reader = make_reader(f)
-        last = max(m.log_time for _, _, m in reader.iter_messages(topics=["/loop"]))
-    lost_s = (killed_ns - last) * 1e-9
+    lost_s = (killed_ns - _last_loop_ns(out)) * 1e-9
     # flush_s = 0.5: a chunk closes at least every 0.5 s, plus the writer's 0.1 s cycle and
     # the scheduling of a loaded machine (0.4 s of slack).
     assert 0.0 <= lost_s < 1.0, lost_s

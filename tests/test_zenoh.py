@@ -9,9 +9,11 @@ import sys
 import time
 from pathlib import Path
 
+import pytest
+
 from estimator_svc import config as cfg_mod
 from estimator_svc.service import Service
-from estimator_svc.zenoh_out import ESTIMATE_SCHEMA, SCHEMA_VERSION, STATUS_SCHEMA
+from estimator_svc.zenoh_out import ESTIMATE_SCHEMA, SCHEMA_VERSION, STATUS_SCHEMA, ZenohOutput
 from sim_ecu.ecu import EcuConfig, SimulatedEcu
 from sim_ecu.scenarios import default_sensors, get_scenario
 
@@ -27,11 +29,24 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def test_a_subscriber_process_gets_every_estimate_status_config_and_liveliness() -> None:
+def _matching(svc: Service) -> bool:
+    """Whether the estimate publisher sees the subscriber, wherever the session runs."""
+    if svc.worker is not None:
+        svc.worker.poll()
+        return bool(svc.worker.report.get("zenoh", {}).get("matching"))
+    assert isinstance(svc.zenoh, ZenohOutput)
+    return svc.zenoh.matching
+
+
+@pytest.mark.parametrize("where", ["process", "thread"])
+def test_a_subscriber_process_gets_every_estimate_status_config_and_liveliness(
+    where: str,
+) -> None:
     endpoint = f"tcp/127.0.0.1:{_free_port()}"
     cfg = cfg_mod.load(
         overrides={
             "zenoh": {"enabled": True, "listen": [endpoint], "vehicle_id": "test-car"},
+            "loop": {"output_worker": where},
         }
     )
     bus = ScriptedBus()
@@ -45,11 +60,10 @@ def test_a_subscriber_process_gets_every_estimate_status_config_and_liveliness()
     )
     try:
         assert sub.stdout is not None and sub.stdout.readline().strip() == "ready"
-        pub = svc.zenoh._pubs[svc.zenoh.key_estimate]
         t_end = time.monotonic() + 10
-        while not pub.matching_status.matching and time.monotonic() < t_end:
+        while not _matching(svc) and time.monotonic() < t_end:
             time.sleep(0.05)  # declarations reach the peer asynchronously
-        assert pub.matching_status.matching
+        assert _matching(svc)
         ecu = SimulatedEcu(
             EcuConfig(get_scenario("paper"), default_sensors()), truth_of("paper", 1e3)
         )
@@ -65,7 +79,7 @@ def test_a_subscriber_process_gets_every_estimate_status_config_and_liveliness()
     finally:
         if sub.poll() is None:
             sub.kill()
-        svc.zenoh.close()
+        svc.close()
     res = json.loads(out.strip().splitlines()[-1])
     est_key = "vehicle/test-car/friction/FL"
     # Every estimate reaches the subscriber in order: loopback, one publisher, no congestion.

@@ -1,0 +1,133 @@
+"""The output worker process: start-up errors, a stalled or dead worker, its counters."""
+
+from __future__ import annotations
+
+import os
+import signal
+import time
+from pathlib import Path
+
+import pytest
+from mcap.reader import make_reader
+
+from estimator_svc import config as cfg_mod
+from estimator_svc import output_worker as ow
+from estimator_svc.service import Service
+from sim_ecu.ecu import EcuConfig, SimulatedEcu
+from sim_ecu.scenarios import default_sensors, get_scenario
+
+from .conftest import truth_of
+from .test_service import MS, ScriptedBus
+
+
+def _service(tmp_path: Path, **log: object) -> tuple[Service, ScriptedBus]:
+    cfg = cfg_mod.load(
+        overrides={
+            "log": {"enabled": True, "directory": str(tmp_path), **log},
+            "loop": {"output_worker": "process"},
+        }
+    )
+    bus = ScriptedBus()
+    return Service(cfg, bus=bus), bus
+
+
+def _ticks(svc: Service, bus: ScriptedBus, ecu: SimulatedEcu, k0: int, n: int) -> None:
+    for k in range(k0, k0 + n):
+        for name in ("VehicleSpeed", "WheelSpeedsFront", "BrakeTorqueFront"):
+            bus.rx.append(ecu.frame(name, k * 1e-3))
+        svc.keeper.index = k
+        svc.tick(k * MS, 1, k * 1e-3)
+
+
+def _ecu() -> SimulatedEcu:
+    return SimulatedEcu(EcuConfig(get_scenario("paper"), default_sensors()), truth_of("paper", 1e3))
+
+
+def _messages(path: Path, topic: str) -> int:
+    with path.open("rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None and summary.statistics is not None
+    ids = [cid for cid, c in summary.channels.items() if c.topic == topic]
+    return sum(summary.statistics.channel_message_counts.get(cid, 0) for cid in ids)
+
+
+def test_every_record_reaches_the_workers_file_and_its_counters_come_back(
+    tmp_path: Path,
+) -> None:
+    svc, bus = _service(tmp_path)
+    svc.open()
+    assert svc.worker is not None and svc.mcap is not None
+    _ticks(svc, bus, _ecu(), 0, 300)
+    svc.close()
+    (path,) = svc.mcap.files
+    assert _messages(path, "/can/rx") == 3 * 300
+    assert _messages(path, "/estimate") == 300
+    # The last report comes after the file is finished: it counts every record in it.
+    assert svc.mcap.written >= 300 * 5 and svc.mcap.dropped == 0
+
+
+def test_a_worker_that_cannot_start_fails_the_services_start_with_its_reason(
+    tmp_path: Path,
+) -> None:
+    cfg = cfg_mod.load(
+        overrides={
+            "zenoh": {"enabled": True, "listen": ["tcp/127.0.0.1:notaport"]},
+            "loop": {"output_worker": "process"},
+        }
+    )
+    svc = Service(cfg, bus=ScriptedBus())
+    with pytest.raises(ow.WorkerError, match="notaport|endpoint|port"):
+        svc.open()
+
+
+def test_a_stalled_worker_never_holds_the_loop_and_the_overflow_is_counted(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setattr(ow, "PENDING_LIMIT", 64 << 10)
+    svc, bus = _service(tmp_path)
+    svc.open()
+    assert svc.worker is not None and svc.worker._proc is not None and svc.mcap is not None
+    ecu = _ecu()
+    pid = svc.worker._proc.pid
+    os.kill(pid, signal.SIGSTOP)
+    try:
+        t0 = time.perf_counter()
+        _ticks(svc, bus, ecu, 0, 4000)
+        elapsed = time.perf_counter() - t0
+        # 4000 periods of ~0.5 kB overflow the 1 MiB pipe and the 64 KiB buffer: the rest
+        # is counted as lost, not waited for. At well under 1 ms a period when nothing waits
+        # (the observer step is ~30 us), 4000 periods take far less than 4 s.
+        assert svc.worker.lost_log > 0
+        assert len(svc.worker._pending) <= ow.PENDING_LIMIT + 4096
+        assert elapsed < 4.0, elapsed
+    finally:
+        os.kill(pid, signal.SIGCONT)
+    svc.close()
+    assert svc.mcap.dropped >= svc.worker.lost_log > 0
+
+
+def test_a_dead_worker_is_counted_and_replaced(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setattr(ow, "RESPAWN_S", 0.2)
+    svc, bus = _service(tmp_path)
+    svc.open()
+    worker = svc.worker
+    assert worker is not None and worker._proc is not None and svc.mcap is not None
+    ecu = _ecu()
+    _ticks(svc, bus, ecu, 0, 100)
+    worker._proc.kill()
+    worker._proc.wait()
+    k = 100
+    t_end = time.monotonic() + 10
+    while worker.respawns == 0 and time.monotonic() < t_end:
+        _ticks(svc, bus, ecu, k, 10)
+        k += 10
+        time.sleep(0.01)
+    assert worker.respawns == 1 and worker.lost_log > 0
+    _ticks(svc, bus, ecu, k, 200)
+    svc.close()
+    # The first worker's file was cut off by the kill; the new worker wrote a whole one.
+    files = sorted(tmp_path.glob("*.mcap"))
+    assert len(files) == 2
+    assert _messages(svc.mcap.files[-1], "/estimate") >= 200
