@@ -31,6 +31,7 @@ import contextlib
 import hashlib
 import json
 import logging
+import shutil
 import threading
 import time
 from dataclasses import dataclass
@@ -208,6 +209,9 @@ class LogConfig:
     flush_s: float
     rotate_mib: float
     rotate_s: float
+    min_free_mib: float = 0.0
+    """Free space kept on the log's file system: the oldest logs (of this prefix) are deleted
+    when a file is opened below it."""
 
 
 class McapLogger:
@@ -236,6 +240,8 @@ class McapLogger:
         self.written = 0
         self.write_errors = 0
         self.files: list[Path] = []
+        self.deleted: list[Path] = []
+        """Old logs deleted to keep the free-space floor."""
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._stream: BinaryIO | None = None
@@ -266,7 +272,25 @@ class McapLogger:
         self._thread = threading.Thread(target=self._run, name="mcap-writer", daemon=True)
         self._thread.start()
 
+    def _keep_free_space(self) -> None:
+        """Delete the oldest of our logs until the free-space floor holds (never the open one)."""
+        floor = self.cfg.min_free_mib * 2**20
+        if floor <= 0:
+            return
+        try:
+            old = sorted(
+                self.cfg.directory.glob(f"{self.cfg.prefix}-*.mcap"),
+                key=lambda p: p.stat().st_mtime,
+            )
+            while old and shutil.disk_usage(self.cfg.directory).free < floor:
+                victim = old.pop(0)
+                victim.unlink()
+                self.deleted.append(victim)
+        except OSError:
+            self.write_errors += 1
+
     def _open_file(self) -> None:
+        self._keep_free_space()
         stamp = time.strftime("%Y%m%dT%H%M%S", time.gmtime())
         n = len(self.files)
         path = self.cfg.directory / f"{self.cfg.prefix}-{stamp}-{n:03d}.mcap"

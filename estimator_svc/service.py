@@ -18,7 +18,9 @@ the observer restarts from the measurements.
 
 from __future__ import annotations
 
+import contextlib
 import enum
+import errno
 import gc
 import json
 import logging
@@ -45,7 +47,8 @@ from .core.design import NoiseSpec, default_noise_spec
 from .core.recovery import SurfaceClass, classify_surface
 from .offline import estimator_config
 from .output_worker import OutputWorker, WorkerLog, WorkerZenoh
-from .ratekeeper import Ratekeeper, set_realtime, set_timer_slack_ns
+from .ratekeeper import Ratekeeper, Tick, set_realtime, set_timer_slack_ns
+from .sdnotify import Notifier, WatchdogPinger, watchdog_period_s
 from .zenoh_out import ZenohOutput
 
 log = logging.getLogger("estimator_svc")
@@ -57,7 +60,15 @@ LATENCY_WINDOW = 1 << 16
 GIL_SWITCH_INTERVAL_S = 1e-4
 """Interpreter switch interval while output threads run beside the loop [s]."""
 LOG_INTERVAL_NS = 1_000_000_000
-"""State changes are logged at most once a second."""
+"""State changes are logged at most once a second, as is each kind of warning."""
+REOPEN_BACKOFF_S = (0.05, 0.1, 0.2, 0.5)
+"""Waits between attempts to re-open a lost bus (the last one repeats): the service is back
+on the bus within 0.5 s of the link returning (an attempt is one failed system call)."""
+STATE_LIMIT = 1e6
+"""Observer state components beyond this are divergence (speeds are below 1e2 m/s and
+rad/s, the bristle state below 1e-2 m)."""
+STATUS_TEXT_NS = 1_000_000_000
+"""How often systemd's STATUS= line is refreshed."""
 
 
 class ServiceState(enum.IntEnum):
@@ -108,7 +119,31 @@ def open_bus(cfg: ServiceConfig, mapping: Mapping) -> can.BusABC:
     }
     if cfg.bus.bitrate > 0:
         kwargs["bitrate"] = cfg.bus.bitrate
+    if cfg.bus.kernel_filters:
+        # The output IDs too: a frame with one of them comes from another node (our own
+        # frames are not looped back), which `Service` must notice to stop sending it.
+        kwargs["can_filters"] = kwargs["can_filters"] + [
+            {
+                "can_id": m.frame_id,
+                "can_mask": 0x1FFFFFFF if m.is_extended else 0x7FF,
+                "extended": m.is_extended,
+            }
+            for m in (mapping.estimate, mapping.status)
+            if m is not None
+        ]
     return can.Bus(**kwargs)
+
+
+def _healthy(out: est_mod.EstimatorOutput) -> bool:
+    """Whether the observer's state and estimate are finite and within physical bounds."""
+    x = out.x
+    e = out.estimate
+    return bool(
+        np.isfinite(x).all()
+        and np.abs(x).max() < STATE_LIMIT
+        and math.isfinite(float(out.nu))
+        and (not e.valid or math.isfinite(float(e.xi)))
+    )
 
 
 def _frame_values(msg: can.Message) -> tuple[Any, ...]:
@@ -227,6 +262,31 @@ class Service:
         self.transmit = not cfg.bus.listen_only
         """Whether CAN frames are built and sent (off in listen-only mode and in playback, which
         only needs the estimates)."""
+        mapping_ = self.mapping  # not `self`: a cycle would leave the bus to the collector
+        self.bus_factory: Callable[[], can.BusABC] = lambda: open_bus(cfg, mapping_)
+        """How `open` (and a re-open after the link was lost) gets the bus."""
+        self.bus_lost = 0
+        """Times the bus failed (interface down or deleted, socket error)."""
+        self.bus_reopened = 0
+        self._reopen_at_ns = 0
+        self._reopen_attempt = 0
+        self.tx_dropped = 0
+        """Frames the kernel refused to queue (ENOBUFS: the transmit queue is full)."""
+        self._own_ids = {
+            (m.frame_id, m.is_extended): m.frame_id
+            for m in (self.mapping.estimate, self.mapping.status)
+            if m is not None
+        }
+        self.foreign_ids: dict[int, int] = {}
+        """Output IDs another node was seen sending, with the count of its frames: we stop
+        sending those."""
+        self.observer_resets = 0
+        """Observer re-initialisations after a non-finite or diverging state."""
+        self._bus_off_mark: tuple[int, int, int] | None = None
+        """Input sample counts at the last bus-off: the inputs stay invalid until each has a
+        fresh sample."""
+        self._warned_ns: dict[str, int] = {}
+        self._warn_suppressed: dict[str, int] = {}
         self.zenoh: ZenohOutput | WorkerZenoh | None = None
         self.mcap: mlog.McapLogger | WorkerLog | None = None
         self.worker: OutputWorker | None = None
@@ -256,21 +316,88 @@ class Service:
 
     def _drain(self, now_ns: int) -> None:
         bus = self.bus
-        assert bus is not None
-        feed = self.parser.feed
+        if bus is None:
+            self._maybe_reopen(now_ns)
+            return
+        parser = self.parser
+        feed = parser.feed
         mcap = self.mcap
-        wheel_seq = self.parser.seq("wheel_speed")
+        own = self._own_ids
+        bus_off = parser.stats.bus_off
+        wheel_seq = parser.seq("wheel_speed")
         for _ in range(MAX_FRAMES_PER_PERIOD):
-            msg = bus.recv(timeout=0.0)
+            try:
+                msg = bus.recv(timeout=0.0)
+            except (can.CanError, OSError) as exc:
+                self._lose_bus(now_ns, exc)
+                break
             if msg is None:
                 break
-            feed(msg, now_ns)
             if mcap is not None:
                 mcap.record(mlog.RX, now_ns, _frame_values(msg))
-            seq = self.parser.seq("wheel_speed")
+            key = (msg.arbitration_id, msg.is_extended_id)
+            if own and key in own and not msg.is_error_frame:
+                self._foreign_sender(now_ns, msg.arbitration_id)
+                continue
+            feed(msg, now_ns)
+            seq = parser.seq("wheel_speed")
             if seq != wheel_seq:
                 wheel_seq = seq
-                self._pending_sources.append(self.parser.source_timestamp("wheel_speed"))
+                self._pending_sources.append(parser.source_timestamp("wheel_speed"))
+        if parser.stats.bus_off != bus_off:
+            self._bus_off_mark = self._input_seqs()
+            self._warn(now_ns, "bus-off", "bus-off reported: inputs invalid until fresh frames")
+
+    def _input_seqs(self) -> tuple[int, int, int]:
+        p = self.parser
+        return (p.seq("vehicle_speed"), p.seq("wheel_speed"), p.seq("brake"))
+
+    def _warn(self, now_ns: int, key: str, message: str) -> None:
+        """Log a warning of kind ``key`` at most once per `LOG_INTERVAL_NS` (the ones
+        held back are counted in the next line)."""
+        last = self._warned_ns.get(key)
+        if last is not None and now_ns - last < LOG_INTERVAL_NS:
+            self._warn_suppressed[key] = self._warn_suppressed.get(key, 0) + 1
+            return
+        held = self._warn_suppressed.pop(key, 0)
+        more = f" ({held} more since the last line)" if held else ""
+        log.warning("%s%s", message, more)
+        self._warned_ns[key] = now_ns
+
+    def _lose_bus(self, now_ns: int, exc: Exception) -> None:
+        """The bus failed: close it and re-open it with backoff (a bus we were given, we
+        keep and retry)."""
+        self.bus_lost += 1
+        self._warn(now_ns, "bus", f"bus {self.cfg.bus.channel} failed: {exc}; re-opening")
+        if not self._owns_bus or self.bus is None:
+            return
+        with contextlib.suppress(Exception):
+            self.bus.shutdown()
+        self.bus = None
+        self._reopen_attempt = 0
+        self._reopen_at_ns = now_ns + int(REOPEN_BACKOFF_S[0] * 1e9)
+
+    def _maybe_reopen(self, now_ns: int) -> None:
+        if not self._owns_bus or now_ns < self._reopen_at_ns:
+            return
+        try:
+            self.bus = self.bus_factory()
+        except (can.CanError, OSError, ValueError) as exc:
+            self._reopen_attempt += 1
+            wait = REOPEN_BACKOFF_S[min(self._reopen_attempt, len(REOPEN_BACKOFF_S) - 1)]
+            self._reopen_at_ns = now_ns + int(wait * 1e9)
+            self._warn(now_ns, "reopen", f"bus {self.cfg.bus.channel} not back yet: {exc}")
+            return
+        self.bus_reopened += 1
+        log.info("bus %s re-opened", self.cfg.bus.channel)
+
+    def _foreign_sender(self, now_ns: int, frame_id: int) -> None:
+        n = self.foreign_ids.get(frame_id, 0)
+        self.foreign_ids[frame_id] = n + 1
+        if n == 0:
+            log.error(
+                "another node sends 0x%X, one of our output IDs: we stop sending it", frame_id
+            )
 
     def _measurement(self, fresh: bool) -> obs.Measurement:
         p = self.parser
@@ -287,6 +414,11 @@ class Service:
         p = self.parser
         p.update(now_ns)
         inputs_valid = p.valid("vehicle_speed") and p.valid("wheel_speed") and p.valid("brake")
+        if self._bus_off_mark is not None:
+            if all(n > m for n, m in zip(self._input_seqs(), self._bus_off_mark, strict=True)):
+                self._bus_off_mark = None
+            else:
+                inputs_valid = False
         assert self.est is not None
         est = self.est
         out = None
@@ -305,6 +437,9 @@ class Service:
                 for _ in range(gap - 1):
                     self.est_state, out = est_mod.step(self.est_state, stale, est)
                 self.est_state, out = est_mod.step(self.est_state, self._measurement(fresh), est)
+                if not _healthy(out):
+                    self._reset_observer(now_ns, out)
+                    out = None
             self.invalid_periods = 0
         elif self.est_state is not None:
             self.invalid_periods += periods
@@ -417,6 +552,17 @@ class Service:
                 ),
             )
 
+    def _reset_observer(self, now_ns: int, out: est_mod.EstimatorOutput) -> None:
+        """Start the observer again from the measurements; the period publishes nothing new."""
+        self.observer_resets += 1
+        self._warn(
+            now_ns,
+            "observer",
+            f"observer state not finite or diverging (x = {np.array2string(out.x, precision=3)}):"
+            " re-initialised from the measurements",
+        )
+        self.est_state = est_mod.initial_state(self.est, self._measurement(True))  # type: ignore[arg-type]
+
     def _log_state(self, now_ns: int) -> None:
         """Log the state after it changed, at most once a second, so a flapping input cannot
         flood the journal (the changes in between are counted)."""
@@ -442,13 +588,23 @@ class Service:
         return ServiceState.RUNNING
 
     def _send(self, msg: can.Message) -> bool:
-        if self.cfg.bus.listen_only:
+        if self.cfg.bus.listen_only or self.bus is None:
             return False
-        assert self.bus is not None
+        if msg.arbitration_id in self.foreign_ids:
+            return False
         try:
             self.bus.send(msg, timeout=0.0)
-        except can.CanError:
+        except (can.CanError, OSError) as exc:
             self.tx_errors += 1
+            code = getattr(exc, "error_code", None) or getattr(exc, "errno", None)
+            now_ns = time.monotonic_ns()
+            if code == errno.ENOBUFS:
+                self.tx_dropped += 1
+                self._warn(now_ns, "tx", "transmit queue full (ENOBUFS): frame dropped")
+            elif code in (errno.ENETDOWN, errno.ENODEV, errno.ENXIO, errno.EBADF):
+                self._lose_bus(now_ns, exc)
+            else:
+                self._warn(now_ns, "tx", f"send failed: {exc}")
             return False
         self.sent += 1
         if self.mcap is not None:
@@ -486,7 +642,7 @@ class Service:
         """Open the configured bus (the service then owns it and shuts it down at the end)
         and the Zenoh session if configured."""
         if self.bus is None:
-            self.bus = open_bus(self.cfg, self.mapping)
+            self.bus = self.bus_factory()
             self._owns_bus = True
         if self.worker is not None and "ready" not in self.worker.report:
             self.worker.start()
@@ -508,17 +664,65 @@ class Service:
         return {
             **status,
             "state": ServiceState(int(status["state"])).name.lower(),
-            "rx": self.parser.stats.as_dict(),
-            "tx": {"sent": self.sent, "errors": self.tx_errors},
-            "restarts": self.restarts,
+            **self._fault_counters(),
             "zenoh_dropped": self.zenoh.dropped if self.zenoh is not None else 0,
             "log_dropped": self.mcap.dropped if self.mcap is not None else 0,
             "log_write_errors": self.mcap.write_errors if self.mcap is not None else 0,
         }
 
+    def _fault_counters(self) -> dict[str, Any]:
+        return {
+            "rx": self.parser.stats.as_dict(),
+            "tx": {
+                "sent": self.sent,
+                "errors": self.tx_errors,
+                "dropped_enobufs": self.tx_dropped,
+                "foreign_ids": {f"0x{k:X}": n for k, n in self.foreign_ids.items()},
+            },
+            "bus": {"lost": self.bus_lost, "reopened": self.bus_reopened},
+            "restarts": self.restarts,
+            "observer_resets": self.observer_resets,
+        }
+
+    def status_text(self) -> str:
+        """One line on the service's health (systemd's STATUS=, `systemctl status`)."""
+        pub = self.published
+        rx = self.parser.stats
+        parts = [
+            self.state.name.lower(),
+            f"xi {pub['xi']:.2f} {'valid' if pub['valid'] else 'not valid'}",
+            f"{rx.accepted} frames",
+            f"{rx.bad_frames} bad",
+            f"{self.keeper.overruns} overruns",
+        ]
+        if self.bus is None:
+            parts.append("bus lost, re-opening")
+        if self.foreign_ids:
+            parts.append("output ID sent by another node")
+        if self.mcap is not None:
+            parts.append(f"log dropped {self.mcap.dropped}")
+        return "; ".join(parts)
+
+    def _healthy_loop(self, tick: Tick) -> bool:
+        """Whether the loop may feed systemd's watchdog: it keeps its period (no stall beyond
+        what it catches up) and its receive path works (the bus is open or being re-opened)."""
+        return tick.periods <= self.cfg.loop.max_catch_up + 1 and (
+            self.bus is not None or self._owns_bus
+        )
+
     def run(self, duration_s: float | None = None) -> dict[str, Any]:
-        """Run until `stop` (or SIGTERM/SIGINT when installed) or for ``duration_s``."""
+        """Run until `stop` (or SIGTERM/SIGINT when installed) or for ``duration_s``.
+
+        Under systemd (``Type=notify``) READY=1 goes out once the bus, the log and Zenoh are
+        open; STATUS= every second; WATCHDOG=1 from the loop while it is healthy; STOPPING=1
+        at the end.
+        """
         self.open()
+        notifier = Notifier.from_environ()
+        wd_s = watchdog_period_s()
+        pinger = WatchdogPinger(notifier, wd_s) if wd_s is not None else None
+        notifier.ready(self.status_text())
+        next_status_ns = time.monotonic_ns() + STATUS_TEXT_NS
         set_timer_slack_ns(1)
         # Everything built so far (DBC, design tables, ~50k objects) lives as long as the
         # service: move it out of the cyclic collector's sight, so that a collection scans
@@ -540,10 +744,17 @@ class Service:
                         tick.now_ns,
                         (tick.index, tick.lateness_ns * 1e-3, tick.periods, keeper.overruns),
                     )
+                if pinger is not None and self._healthy_loop(tick):
+                    pinger.maybe_ping(tick.now_ns)
+                if notifier.enabled and tick.now_ns >= next_status_ns:
+                    notifier.status(self.status_text())
+                    next_status_ns = tick.now_ns + STATUS_TEXT_NS
                 if end_index is not None and tick.index >= end_index:
                     break
         finally:
+            notifier.stopping("stopping")
             self.close()
+            notifier.close()
         return self.summary()
 
     def close(self) -> None:
@@ -587,10 +798,8 @@ class Service:
         out: dict[str, Any] = {
             "state": self.state.name.lower(),
             "loop": self.keeper.stats(),
-            "rx": self.parser.stats.as_dict(),
-            "tx": {"sent": self.sent, "errors": self.tx_errors},
+            **self._fault_counters(),
             "estimates": self.estimates,
-            "restarts": self.restarts,
             "log": None
             if self.mcap is None
             else {

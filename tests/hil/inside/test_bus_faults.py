@@ -1,0 +1,135 @@
+"""Bus faults on a real vcan link: the link set down and up, the interface deleted and
+re-created, error and bus-off frames. The service keeps its loop, flags its inputs invalid,
+re-opens the bus within 1 s of the link returning and rate-limits its warnings."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import re
+import subprocess
+import time
+from pathlib import Path
+
+import can
+
+from .conftest import CHANNEL, DBC, Processes
+from .test_vcan import _start_service
+
+
+def _estimate_message():  # type: ignore[no-untyped-def]
+    import cantools
+
+    return cantools.database.load_file(str(DBC), strict=True).get_message_by_name(
+        "FrictionEstimate"
+    )
+
+
+def _ip(*args: str) -> None:
+    subprocess.run(["ip", "link", *args], check=True)
+
+
+class Watcher:
+    """The service's estimate frames as another node sees them (re-opened after a delete)."""
+
+    def __init__(self) -> None:
+        self.msg = _estimate_message()
+        self.frame_id = int(self.msg.frame_id)
+        self.bus: can.BusABC | None = None
+
+    def _open(self) -> can.BusABC | None:
+        with contextlib.suppress(OSError, can.CanError):
+            return can.Bus(
+                interface="socketcan",
+                channel=CHANNEL,
+                can_filters=[{"can_id": self.frame_id, "can_mask": 0x7FF}],
+                ignore_config=True,
+            )
+        return None
+
+    def next_estimate(self, timeout: float) -> can.Message | None:
+        """The next estimate frame within ``timeout`` seconds, or None."""
+        t_end = time.monotonic() + timeout
+        while time.monotonic() < t_end:
+            if self.bus is None:
+                self.bus = self._open()
+                if self.bus is None:
+                    time.sleep(0.02)
+                    continue
+            try:
+                msg = self.bus.recv(0.05)
+            except (OSError, can.CanError):
+                self.bus.shutdown()
+                self.bus = None
+                continue
+            if msg is not None and not msg.is_error_frame:
+                return msg
+        return None
+
+    def valid_within(self, timeout: float) -> bool:
+        t_end = time.monotonic() + timeout
+        while time.monotonic() < t_end:
+            msg = self.next_estimate(t_end - time.monotonic())
+            if msg is not None:
+                fields = self.msg.decode(msg.data, decode_choices=False)
+                if fields["FrictionValid"] == 1:
+                    return True
+        return False
+
+    def close(self) -> None:
+        if self.bus is not None:
+            self.bus.shutdown()
+
+
+def test_link_down_up_delete_recreate_and_error_frames(procs: Processes, workdir: Path) -> None:
+    svc = _start_service(procs, workdir)
+    ecu = procs.ecu("--scenario", "ice", "--duration", "600")
+    watch = Watcher()
+    try:
+        assert watch.valid_within(30.0), svc.text()
+        # 1. Down for 2 s, then up: estimates resume within 1 s, valid again after
+        #    the observer restarted (the outage is longer than max_catch_up).
+        _ip("set", "down", CHANNEL)
+        time.sleep(2.0)
+        _ip("set", "up", CHANNEL)
+        t_up = time.monotonic()
+        assert watch.next_estimate(1.0) is not None, svc.text()
+        resumed_s = time.monotonic() - t_up
+        assert watch.valid_within(20.0), svc.text()
+        # 2. The interface deleted for 2 s and re-created: the service re-opens it with
+        #    backoff; the ECU (another node) is restarted on the new link.
+        _ip("delete", CHANNEL)
+        time.sleep(2.0)
+        _ip("add", "dev", CHANNEL, "type", "vcan")
+        _ip("set", "up", CHANNEL)
+        t_up = time.monotonic()
+        assert watch.next_estimate(1.0) is not None, svc.text()
+        reopened_s = time.monotonic() - t_up
+        ecu.popen.kill()
+        ecu.popen.wait(5)
+        ecu = procs.ecu("--scenario", "ice", "--duration", "600")
+        assert watch.valid_within(30.0), svc.text()
+        # 3. Error frames and a bus-off frame from another node: counted, the loop goes on.
+        with can.Bus(interface="socketcan", channel=CHANNEL, ignore_config=True) as node:
+            for _ in range(20):
+                node.send(can.Message(arbitration_id=0x004, is_error_frame=True, dlc=8))
+            node.send(can.Message(arbitration_id=0x040, is_error_frame=True, dlc=8))
+        assert watch.valid_within(20.0), svc.text()
+        assert svc.popen.poll() is None, svc.text()
+    finally:
+        watch.close()
+    procs.stop(svc)
+    assert svc.popen.returncode == 0, svc.text()
+    stats = json.loads((workdir / "service-stats.json").read_text())
+    text = svc.text()
+    assert stats["bus"]["lost"] >= 2 and stats["bus"]["reopened"] >= 2, stats["bus"]
+    assert stats["rx"]["error_frames"] >= 21 and stats["rx"]["bus_off"] >= 1, stats["rx"]
+    assert stats["rx"]["timeouts"] >= 2  # the inputs were flagged invalid during each outage
+    # Rate-limited: 4 s of outage give a few warnings, not one per period (10 ms here).
+    warnings = re.findall(r"^WARNING .*(?:failed|not back yet).*$", text, re.M)
+    assert 1 <= len(warnings) <= 12, warnings
+    (workdir / "bus-faults.json").write_text(
+        json.dumps({"resumed_after_up_s": resumed_s, "reopened_after_recreate_s": reopened_s})
+    )
+    # Back within 1 s of the link returning (the longest backoff is 0.5 s).
+    assert resumed_s < 1.0 and reopened_s < 1.0, (resumed_s, reopened_s)
