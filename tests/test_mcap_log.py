@@ -9,6 +9,7 @@ import io
 import json
 import logging
 import os
+import random
 import shutil
 import signal
 import subprocess
@@ -136,16 +137,25 @@ def test_kill_9_of_the_service_leaves_a_finished_log_when_a_worker_writes_it(
     assert 0.0 <= lost_s < 0.3, lost_s
 
 
-def test_kill_9_loses_at_most_the_last_flush_and_recovers(tmp_path: Path) -> None:
-    killed_ns = _kill_9_after(2.5, tmp_path, "thread")
-    (path,) = list(tmp_path.glob("*.mcap"))
-    out = tmp_path / "recovered.mcap"
-    counts = recover(path, out)
-    assert counts["channels"] == len(TOPICS) and counts["messages"] > 1000
-    lost_s = (killed_ns - _last_loop_ns(out)) * 1e-9
+def test_kill_9_at_random_moments_loses_at_most_the_last_flush_and_recovers(
+    tmp_path: Path,
+) -> None:
+    # Ten runs killed at random moments, the log written by threads in the killed process
+    # (the case where the kill cuts the file: with the worker process it stays whole).
+    rng = random.Random(5)
+    losses = []
+    for run in range(10):
+        d = tmp_path / f"run{run}"
+        d.mkdir()
+        killed_ns = _kill_9_after(rng.uniform(0.6, 2.0), d, "thread")
+        (path,) = list(d.glob("*.mcap"))
+        out = d / "recovered.mcap"
+        counts = recover(path, out)
+        assert counts["channels"] == len(TOPICS) and counts["messages"] > 100
+        losses.append((killed_ns - _last_loop_ns(out)) * 1e-9)
     # flush_s = 0.5: a chunk closes at least every 0.5 s, plus the writer's 0.1 s cycle and
     # the scheduling of a loaded machine (0.4 s of slack).
-    assert 0.0 <= lost_s < 1.0, lost_s
+    assert all(0.0 <= s < 1.0 for s in losses), losses
 
 
 class _FillingFile(io.BytesIO):

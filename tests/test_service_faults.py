@@ -247,3 +247,21 @@ def test_run_speaks_systemds_notify_protocol(
     assert 10 <= len(pings) <= 17, len(pings)
     assert any(m.startswith("STATUS=starting") for m in got[1:-1])  # no ECU on this bus
     assert got[-1].startswith("STOPPING=1")
+
+
+def test_catching_up_after_a_stall_sends_no_burst(ecu: SimulatedEcu) -> None:
+    bus = ScriptedBus()
+    svc = Service(cfg_mod.load(), bus=bus)
+    for k in range(100):
+        _tick(svc, bus, ecu, k)
+    bus.sent.clear()
+    # A 20-period stall: the observer steps through every missed period, but only this
+    # wake-up's frames go out (never faster than the configured cycle).
+    for k in range(100, 120):
+        for name in INPUTS:
+            bus.rx.append(ecu.frame(name, k * 1e-3))
+    svc.keeper.index = 120
+    svc.tick(120 * MS, 20, 0.12)
+    assert [m.arbitration_id for m in bus.sent] == [svc.mapping.estimate.frame_id]  # type: ignore[union-attr]
+    assert all(m.dlc == svc.mapping.estimate.length for m in bus.sent)  # type: ignore[union-attr]
+    bus.shutdown()

@@ -21,7 +21,7 @@ from .uml import GUEST_RESULTS_DIR, run_in_uml, uml_available
 
 REPO = Path(__file__).resolve().parents[2]
 INSIDE = "tests/hil/inside"
-EXPECTED_TESTS = 4
+EXPECTED_TESTS = 5
 
 
 def _host_has_vcan() -> bool:

@@ -177,8 +177,11 @@ def test_bad_frames_are_counted_and_ignored(procs: Processes, workdir: Path) -> 
     assert rx["invalid_values"] >= 3 and rx["out_of_range"] >= 3
     assert rx["error_frames"] >= 5
     est = d.of("FrictionEstimate")
-    t_end = est[-1][0].timestamp
-    late = [v for m, v in est if t_end - 0.6 < m.timestamp < t_end - 0.4]
-    assert late and all(v["FrictionValid"] == 1 for v in late)  # still estimating, valid
+    # The last half second of the ECU's frames, ending a little before its last one (the
+    # inputs time out after it): still estimating, valid. A window this wide rides out a
+    # stall of the guest on a loaded host.
+    t_ecu = d.of("WheelSpeedsFront")[-1][0].timestamp
+    late = [v for m, v in est if t_ecu - 0.6 < m.timestamp < t_ecu - 0.1]
+    assert late and all(v["FrictionValid"] == 1 for v in late)
     status = d.of("FrictionEstimatorStatus")
     assert status[-1][1]["BadFrames"] >= 20
