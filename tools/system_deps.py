@@ -6,7 +6,8 @@ user-mode-linux  the kernel the HIL suite boots to get SocketCAN vcan links
 can-utils        candump, the HIL suite's independent listener
 kmod             insmod, to load the CAN modules inside that kernel
 gcc              builds the small ptrace shim the UML kernel needs on AMX CPUs
-systemd          systemd-analyze, which checks the deploy/ unit's syntax and sandbox
+systemd          systemd-analyze, which checks the deploy/ unit's syntax and sandbox, and
+                 /lib/systemd/systemd, which the systemd tests boot inside that kernel
 shellcheck       lints deploy/install.sh
 
 Does nothing when all are installed; uses sudo when not run as root.

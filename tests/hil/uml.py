@@ -25,9 +25,11 @@ Safety rules
 * The host root stays **read-only**: the kernel gets ``ro`` and nothing ever remounts ``/``.
   All guest-side writes go to guest-private tmpfs mounts, except the one hostfs mount of the
   results directory.
-* systemd (``/sbin/init``) is **never** started.  With a writable host root its tmpfiles
-  cleanup would wipe the host's ``/tmp``.  ``init=/bin/sh`` is used and, should exec of the
-  requested init fail, the kernel panics instead of falling back to ``/sbin/init``.
+* systemd (``/sbin/init``) is **never** started by this module.  With a writable host root
+  its tmpfiles cleanup would wipe the host's ``/tmp``.  ``init=/bin/sh`` is used and, should
+  exec of the requested init fail, the kernel panics instead of falling back to
+  ``/sbin/init``.  (:mod:`tests.hil.systemd_uml` boots systemd through the ``init_script``
+  hook, only after covering every place it writes to with tmpfs.)
 * Every boot gets its own ``umid`` and a private ``uml_dir`` on the host so parallel boots do
   not collide; the directory is removed afterwards.
 * ``linux.uml`` runs in its own session/process group.  On timeout (or any error/Ctrl-C) it
@@ -476,6 +478,7 @@ def run_in_uml(
     timeout_s: float = 600.0,
     mem: str = "1G",
     ipv6: bool = False,
+    init_script: Path | None = None,
 ) -> UmlResult:
     """Boot a UML guest with SocketCAN, run ``argv`` in it and return its outcome.
 
@@ -506,6 +509,12 @@ def run_in_uml(
     ipv6 : bool
         Load the guest's ``ipv6`` module (``::1`` on ``lo``).  Without it only IPv4 exists, so
         e.g. Zenoh peers need explicit ``tcp/127.0.0.1:PORT`` listen endpoints.
+    init_script : Path, optional
+        PID-1 shell script to boot instead of ``uml_init.sh`` (hook for other harnesses such
+        as :mod:`tests.hil.systemd_uml`).  It is run as ``/bin/sh SCRIPT JOB_DIR``, gets the
+        same ``config.sh`` and ``command.sh`` and must leave ``stdout.txt``, ``stderr.txt``
+        and ``rc`` in ``JOB_DIR`` and print :data:`START_MARKER` on the console when the
+        command starts.
 
     Returns
     -------
@@ -531,6 +540,10 @@ def run_in_uml(
         raise ValueError("vcan must be >= 0")
     if not re.fullmatch(r"\d+[KkMmGg]?", mem):
         raise ValueError(f"bad mem value {mem!r}")
+    init = INIT_SCRIPT if init_script is None else Path(init_script).resolve()
+    _check_path(init, "init_script")
+    if not init.is_file():
+        raise ValueError(f"init_script {init} is not a file")
 
     results_dir = Path(results_dir).resolve()
     cwd = Path(cwd).resolve() if cwd is not None else Path.cwd()
@@ -572,7 +585,7 @@ def run_in_uml(
         "con0=fd:0,fd:1",
         "init=/bin/sh",  # SAFETY: never systemd; a failing init= panics, it does not fall back
         "--",
-        str(INIT_SCRIPT),
+        str(init),
         str(harness),
     ]
     timed_out = False
