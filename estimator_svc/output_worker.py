@@ -20,9 +20,10 @@ Nothing here waits on the worker:
 * if the worker dies, the loop counts what it could not hand over and starts a
   new worker every `RESPAWN_S`.
 
-The worker ignores SIGINT and SIGTERM (a stop signal sent to the whole group
-must not end the log before the loop's last records): it ends at the end of its
-pipe. So a ``kill -9`` of the service still leaves a finished, indexed MCAP.
+The worker ignores SIGINT, SIGTERM and SIGABRT (a stop signal sent to the whole
+group, as systemd's stop and its watchdog send, must not end the log before the
+loop's last records): it ends at the end of its pipe. So a ``kill -9`` of the
+service, or a watchdog kill, still leaves a finished, indexed MCAP.
 """
 
 from __future__ import annotations
@@ -418,8 +419,10 @@ def _leave_the_loop_alone(loop_cpus: tuple[int, ...]) -> None:
 
 def worker_main(data_fd: int, back_fd: int) -> int:
     """The worker: open the outputs, then pass every record on until the pipe ends."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    # Stop signals to the whole group (Ctrl-C, systemd's stop, its watchdog's SIGABRT) are
+    # the service's: this process finishes the file once the service's end of the pipe closes.
+    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGABRT):
+        signal.signal(sig, signal.SIG_IGN)
     logging.basicConfig(level=logging.WARNING, format="%(name)s: %(message)s")
     setup = _read_setup(data_fd)
     _leave_the_loop_alone(setup["loop_cpus"])

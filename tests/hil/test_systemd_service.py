@@ -209,6 +209,16 @@ TEST_SCRIPT = textwrap.dedent(
     sleep 2
     systemctl status --no-pager --lines=0 "$U" >"$R/status.txt" 2>&1
 
+    # --- 2b. the wall clock jumps +1 h, then back: no missed ping, no restart (issue 5.8) ---
+    snap jump_before NRestarts,MainPID,ActiveState
+    mark jump
+    date -s "@$(( $(date +%s) + 3600 ))" >/dev/null || fail "date +1h"
+    sleep 3
+    date -s "@$(( $(date +%s) - 3600 ))" >/dev/null || fail "date -1h"
+    sleep 3
+    mark jump_end
+    snap jump_after NRestarts,MainPID,ActiveState,SubState,StatusText
+
     # --- 3. watchdog: a frozen main process is killed and restarted --------------------------
     pid=$(systemctl show -p MainPID --value "$U")
     echo "$pid" >"$R/wd_pid.txt"
@@ -447,6 +457,20 @@ def test_status_shows_the_status_text(run: Run) -> None:
     print(f"\nsystemctl status: Status: {text!r}")
 
 
+def test_a_wall_clock_jump_misses_no_watchdog_ping(run: Run) -> None:
+    before = snaps(run.dir / "jump_before.txt")[-1]
+    after = snaps(run.dir / "jump_after.txt")[-1]
+    # 3 s after each jump (longer than WatchdogSec): the same process, never restarted, and
+    # systemd saw no watchdog timeout (its watchdog and our pings both run on the monotonic
+    # clock, which the jumps do not move; the journal's times are monotonic too).
+    assert after["MainPID"] == before["MainPID"] and after["NRestarts"] == before["NRestarts"]
+    assert (after["ActiveState"], after["SubState"]) == ("active", "running"), after
+    assert count(run.journal, "Watchdog timeout", run.marks["jump"]) == count(
+        run.journal, "Watchdog timeout", run.marks["wd_stop"]
+    )
+    assert after["StatusText"].split(";")[0] in ("running", "degraded", "inputs_invalid")
+
+
 def test_watchdog_restarts_a_stopped_process(run: Run) -> None:
     started = snaps(run.dir / "started.txt")[-1]
     after = snaps(run.dir / "wd_after.txt")[-1]
@@ -536,6 +560,9 @@ def test_stop_is_quick_and_finishes_the_mcap(run: Run) -> None:
     assert per_topic.get("/estimate", 0) > 0, per_topic
     killed = summaries[names[1]]
     finished = killed is not None and not isinstance(killed, Exception)
+    # The output worker ignores the watchdog's SIGABRT and finishes its file once the killed
+    # service's end of the pipe closes: even that run's log is whole.
+    assert finished, f"the watchdog-killed run's MCAP {names[1]} is not finished: {killed!r}"
     print(
         f"\nstop: systemd 'Stopping' -> 'Stopped' {end - begin:.3f} s, systemctl stop "
         f"{wall:.2f} s; last line {last[0][1]!r}\nnewest MCAP {names[0]}: {per_topic}\n"
