@@ -136,34 +136,10 @@ mkdir -p "$HIL_RESULTS_HOST" && mount --bind "$HIL_RESULTS" "$HIL_RESULTS_HOST" 
 . "$SYSTEMD_JOB/systemd.sh"
 
 # --- kernel modules (as in uml_init.sh, plus overlay) -----------------------------------------
-read -r KERNEL_RELEASE </proc/sys/kernel/osrelease
-MODDIR="/usr/lib/uml/modules/$KERNEL_RELEASE/kernel"
-[ -d "$MODDIR" ] || die "no module directory $MODDIR"
-
-load_module() {
-    # $1: path below $MODDIR without suffix, $2: "required" or "optional"
-    for ext in ko ko.xz ko.zst ko.gz; do
-        if [ -e "$MODDIR/$1.$ext" ]; then
-            insmod "$MODDIR/$1.$ext" && return 0
-            [ "$2" = optional ] && return 0
-            die "insmod $1.$ext failed"
-        fi
-    done
-    [ "$2" = optional ] && return 0
-    die "module $1 not found under $MODDIR"
-}
-
+# shellcheck source=uml_modules.sh
+. "${0%/*}/uml_modules.sh"
 load_module fs/overlayfs/overlay required
-load_module net/can/can required
-load_module net/can/can-raw required
-load_module drivers/net/can/dev/can-dev required
-load_module drivers/net/can/vcan required
-load_module net/can/can-bcm optional
-load_module net/can/can-gw optional
-if [ "$HIL_IPV6" = 1 ]; then
-    load_module lib/crc-ccitt required
-    load_module net/ipv6/ipv6 required
-fi
+load_can_modules
 
 # --- /etc (and HIL_WRITABLE): writable overlays, the host's directory as read-only lower ------
 # Every write lands in the upper layer on the /run tmpfs; the host directory is never written.
