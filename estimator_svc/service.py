@@ -49,7 +49,7 @@ from .offline import estimator_config
 from .output_worker import OutputWorker, WorkerLog, WorkerZenoh
 from .ratekeeper import Ratekeeper, Tick, set_realtime, set_timer_slack_ns
 from .sdnotify import Notifier, WatchdogPinger, watchdog_period_s
-from .zenoh_out import ZenohOutput
+from .zenoh_out import ZenohOutput, redact_secrets
 
 log = logging.getLogger("estimator_svc")
 
@@ -168,7 +168,12 @@ def run_metadata(cfg: ServiceConfig) -> dict[str, dict[str, str]]:
     except importlib.metadata.PackageNotFoundError:
         version = "unknown"
     return {
-        "config": {"source": cfg.source, "toml_tables": json.dumps(cfg.raw, default=str)},
+        # Passwords and inline keys stay out of the log (it is read by more people than the
+        # configuration file).
+        "config": {
+            "source": cfg.source,
+            "toml_tables": json.dumps(redact_secrets(cfg.raw), default=str),
+        },
         "dbc": {str(p): mlog.file_sha256(p) for p in cfg.dbc_files},
         "software": {"friction-estimator": version, "python": platform.python_version()},
     }

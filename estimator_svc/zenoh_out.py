@@ -6,7 +6,8 @@ Key space, under ``<prefix>/<vehicle_id>``:
 * ``status``: the service's health at the status period (schema `STATUS_SCHEMA`);
 * ``alive``: a liveliness token while the service runs;
 * a queryable on ``friction/<corner>``, ``status`` and ``config`` answers the latest
-  estimate, the latest status and the effective configuration.
+  estimate, the latest status and the effective configuration (passwords and inline private
+  keys redacted, `redact_secrets`).
 
 Payloads carry their schema name and version and two times: ``t_mono_ns`` (the
 period's monotonic time, the clock the loop runs on) and ``t_wall_ns``.
@@ -43,6 +44,9 @@ PUBLISH_INTERVAL_S = 0.005
 """The publisher thread's cycle: samples reach subscribers within about this long."""
 PUBLISH_QUEUE = 5000
 """Samples waiting for the publisher thread at most (5 s at 1 kHz)."""
+SECRET_KEYS = ("password", "private_key_pem")
+"""Zenoh configuration keys whose values are secrets (the last ``/`` chunk of the key)."""
+REDACTED = "<redacted>"
 
 
 @dataclass(frozen=True)
@@ -56,8 +60,9 @@ class ZenohConfig:
     multicast_scouting: bool
     prefix: str
     vehicle_id: str
-    extra: dict[str, Any] = field(default_factory=dict)
-    """Zenoh configuration keys passed through as they are (TLS, user/password, ...)."""
+    extra: dict[str, Any] = field(default_factory=dict, repr=False)
+    """Zenoh configuration keys passed through as they are (TLS, user/password, ACL, ...);
+    not in the repr, which would show the password."""
 
 
 def zenoh_config(zc: ZenohConfig) -> Any:
@@ -72,6 +77,25 @@ def zenoh_config(zc: ZenohConfig) -> Any:
     for key, value in zc.extra.items():
         conf.insert_json5(key, json.dumps(value))
     return conf
+
+
+def redact_secrets(tables: Any) -> Any:
+    """A copy of configuration tables with every password and inline private key redacted.
+
+    A key is secret if its last ``/`` chunk is one of `SECRET_KEYS`, whether written as a
+    path (``"transport/auth/usrpwd/password"``) or nested. Answered by the ``config``
+    queryable, so that a reader never sees the service's credentials.
+    """
+    if isinstance(tables, dict):
+        return {
+            k: REDACTED
+            if isinstance(k, str) and k.rsplit("/", 1)[-1] in SECRET_KEYS and v is not None
+            else redact_secrets(v)
+            for k, v in tables.items()
+        }
+    if isinstance(tables, (list, tuple)):
+        return [redact_secrets(v) for v in tables]
+    return tables
 
 
 def _payload(schema: str, t_mono_ns: int, fields: dict[str, Any]) -> bytes:
@@ -97,7 +121,11 @@ class ZenohOutput:
         self.key_config = f"{base}/config"
         self.key_alive = f"{base}/alive"
         self._config_payload = json.dumps(
-            {"schema": "friction_estimator.Config", "version": SCHEMA_VERSION, **effective_config},
+            {
+                "schema": "friction_estimator.Config",
+                "version": SCHEMA_VERSION,
+                **redact_secrets(effective_config),
+            },
             default=str,
         ).encode()
         self.latest_estimate: bytes | None = None

@@ -231,3 +231,13 @@ def test_opening_a_file_deletes_the_oldest_logs_to_keep_the_free_space_floor(
         all(p.exists() for p in old[3:]) and (tmp_path / "other-20260101T000000-000.mcap").exists()
     )
     assert logger.files[0].exists()
+
+
+def test_the_logged_configuration_holds_no_password() -> None:
+    from estimator_svc.service import run_metadata
+
+    cfg = cfg_mod.load(
+        overrides={"zenoh": {"config": {"transport/auth/usrpwd/password": "s3cret-pw"}}}
+    )
+    tables = run_metadata(cfg)["config"]["toml_tables"]
+    assert "s3cret-pw" not in tables and "transport/auth/usrpwd/password" in tables
