@@ -148,8 +148,9 @@ def per_period(periods: int, log_dir: Path) -> dict[str, Any]:
                 times[name].append((time.perf_counter_ns() - t) * 1e-3)
                 k[name] = i + 1
         done += BLOCK
-    for svc, _ in services.values():
+    for svc, bus in services.values():
         svc.close()
+        bus.shutdown()
     for p in subs:
         p.kill()
         p.wait()
@@ -163,10 +164,11 @@ def per_period(periods: int, log_dir: Path) -> dict[str, Any]:
     }
 
 
-def handover(log_dir: Path, n: int = 20000) -> dict[str, float]:
-    """What the loop itself spends on the outputs a period [us]: the three received frames,
-    the inputs, estimate, observer and loop records, one estimate for Zenoh and, with the
-    worker, the one write into its pipe. Timed alone, without the worker's CPU competing."""
+def handover(log_dir: Path, n: int = 20000) -> dict[str, dict[str, float]]:
+    """What the loop itself spends on the outputs a period [us], per output and where they
+    run: for the log the three received frames and the inputs, estimate, observer and loop
+    records; for Zenoh one estimate; with the worker, the one write into its pipe. Timed
+    alone (best of 5), without the worker's CPU competing on this 2-core machine."""
     import timeit
 
     from estimator_svc import mcap_log as mlog
@@ -176,39 +178,39 @@ def handover(log_dir: Path, n: int = 20000) -> dict[str, float]:
     sc = get_scenario("paper")
     ecu = SimulatedEcu(EcuConfig(sc, default_sensors(NoiseModel.REALISTIC)), cached_truth(sc))
     frames = [ecu.frame(n, 0.0) for n in ("VehicleSpeed", "WheelSpeedsFront", "BrakeTorqueFront")]
-    out = {}
+    out: dict[str, dict[str, float]] = {}
     for where in ("process", "thread"):
-        over = {
-            "log": {"enabled": True, "directory": str(log_dir)},
-            "zenoh": {"enabled": True, "listen": [f"tcp/127.0.0.1:{_free_port()}"]},
-            "loop": {"output_worker": where},
-        }
-        q = _Queued()
-        svc = Service(cfg_mod.load(overrides=over), bus=q.bus)  # type: ignore[arg-type]
-        svc.open()
-        for k in range(50):
-            q.bus.q.extend(frames)  # type: ignore[attr-defined]
-            svc.tick(time.monotonic_ns(), 1, k * 1e-3)
-        assert svc.est_state is not None and svc.mcap is not None and svc.zenoh is not None
-        _, step_out = est_mod.step(svc.est_state, svc._measurement(True), svc.est)
-        mcap, zen, worker = svc.mcap, svc.zenoh, svc.worker
+        for outputs in ("log", "zenoh", "both"):
+            over: dict[str, Any] = {"loop": {"output_worker": where}}
+            if outputs in ("log", "both"):
+                over["log"] = {"enabled": True, "directory": str(log_dir)}
+            if outputs in ("zenoh", "both"):
+                over["zenoh"] = {"enabled": True, "listen": [f"tcp/127.0.0.1:{_free_port()}"]}
+            q = _Queued()
+            svc = Service(cfg_mod.load(overrides=over), bus=q.bus)  # type: ignore[arg-type]
+            svc.open()
+            for k in range(50):
+                q.bus.q.extend(frames)  # type: ignore[attr-defined]
+                svc.tick(time.monotonic_ns(), 1, k * 1e-3)
+            assert svc.est_state is not None
+            _, step_out = est_mod.step(svc.est_state, svc._measurement(True), svc.est)
 
-        def period(svc: Service = svc, step_out: Any = step_out) -> None:
-            mcap, zen, worker = svc.mcap, svc.zenoh, svc.worker
-            assert mcap is not None and zen is not None
-            for msg in frames:
-                mcap.record(mlog.RX, 0, _frame_values(msg))
-            svc._log_period(0, True, step_out)
-            mcap.record(mlog.LOOP, 0, (1, 10.0, 1, 0))
-            zen.publish_estimate(0, svc.published)
-            if worker is not None:
-                worker.flush()
+            def period(svc: Service = svc, step_out: Any = step_out) -> None:
+                mcap, zen, worker = svc.mcap, svc.zenoh, svc.worker
+                if mcap is not None:
+                    for msg in frames:
+                        mcap.record(mlog.RX, 0, _frame_values(msg))
+                    svc._log_period(0, True, step_out)
+                    mcap.record(mlog.LOOP, 0, (1, 10.0, 1, 0))
+                if zen is not None:
+                    zen.publish_estimate(0, svc.published)
+                if worker is not None:
+                    worker.flush()
 
-        out[where] = min(timeit.repeat(period, number=n // 5, repeat=5)) / (n // 5) * 1e6
-        if worker is None:  # nothing drains the thread mode's queue fast enough here
-            mcap._queue.clear()  # type: ignore[union-attr]
-            zen._outbox.clear()  # type: ignore[union-attr]
-        svc.close()
+            best = min(timeit.repeat(period, number=n // 5, repeat=5)) / (n // 5) * 1e6
+            out.setdefault(where, {})[outputs] = best
+            svc.close()  # the thread mode's writer drains its queue here
+            q.bus.shutdown()
     return out
 
 
@@ -322,10 +324,9 @@ def main() -> int:
         )
     with tempfile.TemporaryDirectory() as tmp:
         ho = handover(Path(tmp))
-    print(
-        "hand-over per period (log + Zenoh, the loop's own time, best of 5): "
-        f"worker process {ho['process']:.1f} us, threads {ho['thread']:.1f} us"
-    )
+    print("hand-over per period (the loop's own time, best of 5) [us]:")
+    for where, row in ho.items():
+        print(f"  {where:8s} " + "  ".join(f"{k} {v:5.1f}" for k, v in row.items()))
     zr = zenoh_real_time(args.zenoh_seconds)
     print(
         f"zenoh {zr['seconds']:g} s at 1 kHz: {zr['zenoh_puts']} puts, "
@@ -354,6 +355,10 @@ def main() -> int:
         return float(rt[mode]["loop"]["busy_fraction"])
 
     targets = {
+        # The loop's own time on each output (the default worker process), timed alone.
+        "mcap_handover_le_50us": ho["process"]["log"] <= TARGET_MCAP_US,
+        "zenoh_handover_le_20us": ho["process"]["zenoh"] <= TARGET_ZENOH_US,
+        # Back to back with the workers and subscribers competing for the 2 cores.
         "mcap_cost_le_50us": pp["cost_us"]["mcap"] <= TARGET_MCAP_US,
         "zenoh_cost_le_20us": pp["cost_us"]["zenoh"] <= TARGET_ZENOH_US,
         # In real time at 1 kHz: the loop's mean busy time per period, against the plain loop.

@@ -16,12 +16,18 @@ import argparse
 import json
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from sim_ecu.scenarios import SCENARIOS, NoiseModel
 
 from .core.design import DesignError, SlidingOutput
 from .core.estimator import EstimatorKind
 from .core.model import ModelKind
+
+if TYPE_CHECKING:
+    from .can.mapping import Mapping
+    from .config import ServiceConfig
+    from .core.estimator import Estimator
 
 
 def _positive_float(text: str) -> float:
@@ -124,19 +130,36 @@ def _add_service_parsers(sub: argparse._SubParsersAction) -> None:  # type: igno
     demo.add_argument("--no-live", action="store_true", help="no live view")
 
 
-def _load_checked(path: Path):  # type: ignore[no-untyped-def]
+def _load_checked(path: Path) -> tuple[ServiceConfig, Mapping, Estimator]:
+    """Everything ``run`` checks before it opens anything: the configuration, its mapping onto
+    the DBC and the observer's design, so that ``check-config`` refuses what ``run`` would.
+
+    Returns the configuration, the mapping and the built estimator; raises `ConfigError`.
+    """
     from .can.mapping import resolve
-    from .config import load
+    from .config import ConfigError, load
+    from .core import estimator as est_mod
+    from .service import declared_noise, estimator_config
 
     cfg = load(path)
-    return cfg, resolve(cfg)
+    mapping = resolve(cfg)
+    ecfg = estimator_config(cfg.estimator.kind, 1.0 / cfg.loop.period_s, declared_noise(cfg))
+    try:
+        est = est_mod.build_estimator(ecfg, cfg.vehicle)
+    except DesignError as exc:
+        raise ConfigError(
+            "vehicle",
+            f"no observer design for these parameters ({cfg.estimator.kind.value} at "
+            f"loop.period_ms = {cfg.loop.period_ms:g}): {exc}",
+        ) from None
+    return cfg, mapping, est
 
 
 def _run_check_config(args: argparse.Namespace) -> int:
     from .config import ConfigError
 
     try:
-        cfg, mapping = _load_checked(args.config)
+        cfg, mapping, _ = _load_checked(args.config)
     except ConfigError as exc:
         print(f"estimator-svc: config error: {exc}", file=sys.stderr)
         return 2
@@ -159,8 +182,8 @@ def _run_service(args: argparse.Namespace) -> int:
     logging.basicConfig(level=args.log_level, format="%(levelname)s %(name)s: %(message)s")
     log = logging.getLogger("estimator_svc")
     try:
-        cfg, mapping = _load_checked(args.config)
-        svc = Service(cfg, mapping=mapping)
+        cfg, mapping, estimator = _load_checked(args.config)
+        svc = Service(cfg, mapping=mapping, estimator=estimator)
     except (ConfigError, DesignError) as exc:
         print(f"estimator-svc: config error: {exc}", file=sys.stderr)
         return 2

@@ -3,20 +3,26 @@
 Every key is checked for type and range, unknown keys are refused, and each
 error names the key and the reason, so ``estimator-svc check-config`` and
 the start-up of the service report the same one-line message. Checks that
-need the DBC (message and signal names, units) happen when the mapping is
-resolved (`estimator_svc.can.mapping`).
+need the DBC (message and signal names, units, gains) happen when the mapping
+is resolved (`estimator_svc.can.mapping`); the ``[zenoh]`` settings are handed
+to Zenoh's own parser here, whether or not Zenoh is enabled. An empty file (or
+one holding only comments) means all defaults.
 """
 
 from __future__ import annotations
 
 import copy
+import json
 import math
+import re
 import sys
 import tomllib
 from dataclasses import dataclass, field, fields
 from importlib import resources
 from pathlib import Path
 from typing import Any
+
+import can.interfaces
 
 from .core.estimator import EstimatorKind
 from .core.params import QuarterVehicleParams, paper_parameters
@@ -38,11 +44,46 @@ ESTIMATE_FIELDS = (
 STATUS_FIELDS = ("state", "loop_lag_max", "loop_overruns", "input_timeouts", "bad_frames")
 INPUT_NAMES = ("vehicle_speed", "wheel_speed", "brake")
 
+VEHICLE_RANGES: dict[str, tuple[float, float, bool]] = {
+    "mass_kg": (0.0, 10_000.0, True),
+    "gravity_mps2": (9.7, 9.9, False),
+    "torsional_damping_nms_per_rad": (0.0, 1e5, True),
+    "torsional_stiffness_nm_per_rad": (0.0, 1e9, True),
+    "wheel_radius_m": (0.1, 2.0, False),
+    "hub_inertia_kgm2": (0.0, 100.0, True),
+    "ring_inertia_kgm2": (0.0, 100.0, True),
+    "rolling_resistance_s_per_m": (0.0, 1.0, True),
+    "lugre_stiffness_per_m": (0.0, 1e5, True),
+    "lugre_damping_s_per_m": (0.0, 100.0, True),
+    "lugre_viscous_s_per_m": (0.0, 10.0, True),
+    "coulomb_friction": (0.0, 2.0, True),
+    "static_friction": (0.0, 2.0, True),
+    "load_distribution_per_m": (0.0, 1000.0, True),
+    "stribeck_velocity_mps": (0.0, 100.0, True),
+    "air_drag_kg_per_m": (0.0, 10.0, False),
+}
+"""Accepted range of each ``[vehicle]`` key: (lo, hi, lo excluded). Generous physical bounds
+(a quarter of a 40 t truck is 10 t; gravity anywhere on Earth is 9.78-9.83 m/s^2; tyre friction
+levels above 2 do not occur on roads); they keep a mistyped exponent from reaching the design."""
+
+MAX_SCALE = 1e9
+"""Largest ``inputs.*.scale``: beyond any unit conversion (Pa to MPa is 1e6)."""
+MAX_TIMEOUT_MS = 60_000.0
+"""Largest ``inputs.*.timeout_ms``: an input older than a minute is no input."""
+MAX_GAIN_NM_PER_BAR = 1000.0
+"""Largest ``inputs.brake.gain_nm_per_bar``: passenger-car brakes give 10-40 N m/bar."""
+
+
+STUCK_FRAMES_MIN = 10
+"""Smallest ``plausibility.stuck_frames`` other than 0 (off): a shorter run of equal readings
+is ordinary quantisation, not a stuck sensor."""
+
 
 class ConfigError(ValueError):
     """A configuration that the service refuses; the message names the key."""
 
     def __init__(self, key: str, reason: str) -> None:
+        reason = " ".join(reason.splitlines())  # one line, whatever a library's text holds
         super().__init__(f"{key}: {reason}" if key else reason)
         self.key = key
         self.reason = reason
@@ -121,6 +162,22 @@ class EstimatorSection:
 
 
 @dataclass(frozen=True)
+class PlausibilityConfig:
+    """Limits of the receive path's plausibility checks (``[plausibility]``)."""
+
+    max_wheel_accel_radps2: float
+    """Largest wheel angular acceleration a new sample may imply [rad/s^2]."""
+    speed_margin_mps: float
+    speed_margin_fraction: float
+    """The wheel's surface speed r |w| may exceed the vehicle speed |v| by
+    max(``speed_margin_mps``, ``speed_margin_fraction`` |v|) [m/s, -]."""
+    stuck_frames: int
+    """Equal raw speed readings in a row that make a moving signal stuck; 0: off."""
+    standstill_mps: float
+    """Surface speed below which a constant reading is standstill, not stuck [m/s]."""
+
+
+@dataclass(frozen=True)
 class ServiceConfig:
     """A validated configuration."""
 
@@ -136,6 +193,7 @@ class ServiceConfig:
     vehicle: QuarterVehicleParams
     zenoh: ZenohConfig
     log: LogConfig
+    plausibility: PlausibilityConfig
     source: str = "<defaults>"
     raw: dict[str, Any] = field(default_factory=dict, repr=False, compare=False)
     """The merged TOML tables, for logging the effective configuration."""
@@ -231,11 +289,13 @@ class _Table:
             raise ConfigError(self.key(name), f"must be in {bracket}{lo:g}, {hi:g}], got {value:g}")
         return value
 
-    def optional_number(self, name: str, lo: float = 0.0, lo_open: bool = True) -> float | None:
+    def optional_number(
+        self, name: str, lo: float = 0.0, hi: float = math.inf, lo_open: bool = True
+    ) -> float | None:
         if name not in self.data:
             self.seen.add(name)
             return None
-        return self.number(name, lo=lo, lo_open=lo_open)
+        return self.number(name, lo=lo, hi=hi, lo_open=lo_open)
 
     def done(self) -> None:
         unknown = sorted(set(self.data) - self.seen)
@@ -256,9 +316,9 @@ def _input(t: _Table) -> InputSource:
     src = InputSource(
         message=message,
         signal=signal,
-        scale=t.optional_number("scale"),
-        timeout_ms=t.optional_number("timeout_ms"),
-        gain_nm_per_bar=t.optional_number("gain_nm_per_bar"),
+        scale=t.optional_number("scale", hi=MAX_SCALE),
+        timeout_ms=t.optional_number("timeout_ms", hi=MAX_TIMEOUT_MS),
+        gain_nm_per_bar=t.optional_number("gain_nm_per_bar", hi=MAX_GAIN_NM_PER_BAR),
     )
     t.done()
     return src
@@ -267,13 +327,16 @@ def _input(t: _Table) -> InputSource:
 def _output(t: _Table, allowed: tuple[str, ...]) -> OutputMessage | None:
     message = t.string("message")
     sig = t.table("signals")
-    signals = {}
+    signals: dict[str, str] = {}
     for name in allowed:
         value = sig.raw(name, None)
         if value is None or value == "":
             continue
         if not isinstance(value, str):
             raise ConfigError(sig.key(name), f"must be a signal name, got {value!r}")
+        twin = next((f for f, s in signals.items() if s == value), None)
+        if twin is not None:
+            raise ConfigError(sig.key(name), f"signal {value!r} is already the field {twin}")
         signals[name] = value
     sig.done()
     t.done()
@@ -305,6 +368,8 @@ def _cpus(t: _Table) -> tuple[int, ...]:
         isinstance(c, int) and not isinstance(c, bool) and 0 <= c < 1024 for c in cpus
     ):
         raise ConfigError(t.key("cpu_affinity"), f"must be a list of CPU numbers, got {cpus!r}")
+    if len(set(cpus)) != len(cpus):
+        raise ConfigError(t.key("cpu_affinity"), f"lists a CPU twice: {cpus!r}")
     return tuple(cpus)
 
 
@@ -332,7 +397,40 @@ def _zenoh(t: _Table) -> ZenohConfig:
         value = getattr(zc, name)
         if not value or any(c in value for c in "/*$?#"):
             raise ConfigError(t.key(name), f"must be one key chunk (no / * $ ? #), got {value!r}")
+    _check_zenoh(zc, t)
     return zc
+
+
+def _zenoh_reason(text: str) -> str:
+    """The message of a Zenoh configuration error, without its Rust debug wrapping."""
+    for pattern in (r'msg: "((?:[^"\\]|\\.)*)"', r'Str\("((?:[^"\\]|\\.)*)"\)'):
+        m = re.search(pattern, text)
+        if m:
+            text = m.group(1).replace('\\"', '"')
+            break
+    # Zenoh appends the Rust source location (" at /path/file.rs:LINE.").
+    return text.split(" at /")[0]
+
+
+def _check_zenoh(zc: ZenohConfig, t: _Table) -> None:
+    """Let Zenoh parse every setting at start-up, also while ``enabled`` is false, so that a typo
+    is refused with its key now rather than when the session opens after the bus. The settings
+    are those `zenoh_out.zenoh_config` inserts."""
+    import zenoh
+
+    conf = zenoh.Config()
+    items: list[tuple[str, str, Any]] = [
+        (t.key("mode"), "mode", zc.mode),
+        (t.key("listen"), "listen/endpoints", list(zc.listen)),
+        (t.key("connect"), "connect/endpoints", list(zc.connect)),
+        (t.key("multicast_scouting"), "scouting/multicast/enabled", zc.multicast_scouting),
+    ]
+    items += [(f"{t.key('config')}.{k}", k, v) for k, v in zc.extra.items()]
+    for key, path, value in items:
+        try:
+            conf.insert_json5(path, json.dumps(value))
+        except zenoh.ZError as exc:
+            raise ConfigError(key, f"refused by Zenoh: {_zenoh_reason(str(exc))}") from None
 
 
 def _vehicle(t: _Table) -> QuarterVehicleParams:
@@ -340,12 +438,37 @@ def _vehicle(t: _Table) -> QuarterVehicleParams:
     changes = {}
     for f in fields(QuarterVehicleParams):
         if f.name in t.data:
-            changes[f.name] = t.number(f.name, lo=0.0)
+            lo, hi, lo_open = VEHICLE_RANGES[f.name]
+            changes[f.name] = t.number(f.name, lo=lo, hi=hi, lo_open=lo_open)
     t.done()
+    static = changes.get("static_friction", base.static_friction)
+    coulomb = changes.get("coulomb_friction", base.coulomb_friction)
+    if static < coulomb:
+        name = "static_friction" if "static_friction" in changes else "coulomb_friction"
+        raise ConfigError(
+            t.key(name), f"static_friction ({static:g}) must be >= coulomb_friction ({coulomb:g})"
+        )
     try:
         return base.with_changes(**changes)
-    except ValueError as exc:
+    except ValueError as exc:  # VEHICLE_RANGES keep every field valid: a safety net
         raise ConfigError(t.path, str(exc)) from None
+
+
+def _plausibility(t: _Table) -> PlausibilityConfig:
+    pc = PlausibilityConfig(
+        max_wheel_accel_radps2=t.number("max_wheel_accel_radps2", lo=100.0, hi=1e6),
+        speed_margin_mps=t.number("speed_margin_mps", lo=0.0, lo_open=True, hi=100.0),
+        speed_margin_fraction=t.number("speed_margin_fraction", lo=0.0, hi=10.0),
+        stuck_frames=t.integer("stuck_frames", lo=0, hi=1_000_000),
+        standstill_mps=t.number("standstill_mps", lo=0.0, hi=10.0),
+    )
+    t.done()
+    if 0 < pc.stuck_frames < STUCK_FRAMES_MIN:
+        raise ConfigError(
+            t.key("stuck_frames"),
+            f"must be 0 (off) or at least {STUCK_FRAMES_MIN}, got {pc.stuck_frames}",
+        )
+    return pc
 
 
 def from_tables(tables: dict[str, Any], base_dir: Path, source: str = "<tables>") -> ServiceConfig:
@@ -361,8 +484,13 @@ def from_tables(tables: dict[str, Any], base_dir: Path, source: str = "<tables>"
         listen_only=b.boolean("listen_only"),
     )
     b.done()
-    if not bus.interface:
-        raise ConfigError("bus.interface", "must not be empty")
+    if bus.interface not in can.interfaces.VALID_INTERFACES:
+        known = ", ".join(sorted(can.interfaces.VALID_INTERFACES))
+        raise ConfigError(
+            "bus.interface", f"unknown python-can interface {bus.interface!r} (known: {known})"
+        )
+    if not bus.channel:
+        raise ConfigError("bus.channel", "must not be empty")
     dbc_files = _dbc_files(top.table("dbc"), base_dir)
     e = top.table("e2e")
     from .can.e2e import CHECKSUMS
@@ -405,6 +533,12 @@ def from_tables(tables: dict[str, Any], base_dir: Path, source: str = "<tables>"
         output_worker=lp.string("output_worker", choices=("process", "thread")),
     )
     lp.done()
+    if 0.0 < loop.status_period_ms < loop.period_ms:
+        raise ConfigError(
+            "loop.status_period_ms",
+            f"must be 0 (the DBC's cycle time) or at least loop.period_ms ({loop.period_ms:g}), "
+            f"got {loop.status_period_ms:g}",
+        )
     es = top.table("estimator")
     estimator = EstimatorSection(
         kind=EstimatorKind(es.string("kind", choices=tuple(k.value for k in EstimatorKind))),
@@ -424,8 +558,10 @@ def from_tables(tables: dict[str, Any], base_dir: Path, source: str = "<tables>"
         flush_s=lg.number("flush_s", lo=0.01, hi=3600.0),
         rotate_mib=lg.number("rotate_mib", lo=0.01, hi=1e6),
         rotate_s=lg.number("rotate_s", lo=1.0, hi=1e7),
+        min_free_mib=lg.number("min_free_mib", lo=0.0, hi=1e7),
     )
     lg.done()
+    plausibility = _plausibility(top.table("plausibility"))
     top.done()
     return ServiceConfig(
         bus=bus,
@@ -440,6 +576,7 @@ def from_tables(tables: dict[str, Any], base_dir: Path, source: str = "<tables>"
         vehicle=vehicle,
         zenoh=zenoh,
         log=log_cfg,
+        plausibility=plausibility,
         source=source,
         raw=tables,
     )
@@ -463,6 +600,8 @@ def load(path: Path | None = None, overrides: dict[str, Any] | None = None) -> S
             text = Path(path).read_text(encoding="utf-8")
         except OSError as exc:
             raise ConfigError("", f"cannot read {path}: {exc.strerror or exc}") from None
+        except UnicodeDecodeError as exc:
+            raise ConfigError("", f"{path} is not UTF-8 text (byte {exc.start})") from None
         try:
             user = tomllib.loads(text)
         except tomllib.TOMLDecodeError as exc:

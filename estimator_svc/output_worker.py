@@ -380,6 +380,7 @@ def _report(fd: int, logger: mlog.McapLogger | None, zen: ZenohOutput | None) ->
             "dropped": logger.dropped,
             "write_errors": logger.write_errors,
             "files": [str(p) for p in logger.files],
+            "deleted": len(logger.deleted),
         }
     if zen is not None:
         msg["zenoh"] = {

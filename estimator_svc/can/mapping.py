@@ -8,7 +8,10 @@ not a whole byte) is a `ConfigError` that names the configuration key.
 
 from __future__ import annotations
 
+import contextlib
+import logging
 import math
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -102,6 +105,33 @@ class TxMessage:
 
 
 @dataclass(frozen=True)
+class Plausibility:
+    """Limits of the receive path's plausibility checks, resolved for the mapped signals."""
+
+    max_wheel_accel_radps2: float
+    """Largest wheel angular acceleration a new sample may imply [rad/s^2]."""
+    wheel_step_tolerance_radps: float
+    """Allowed on top of the acceleration bound per sample: noise and quantisation [rad/s]."""
+    speed_margin_mps: float
+    speed_margin_fraction: float
+    """r |w| may exceed |v| by max(margin, fraction |v|) [m/s, -]."""
+    stuck_frames: int
+    """Equal raw readings in a row that make a moving speed stuck; 0: off."""
+    standstill_mps: float
+    """Surface speed below which a constant reading is not stuck [m/s]."""
+    wheel_radius_m: float
+    """Rolling radius r that turns the wheel speed into a surface speed [m]."""
+
+
+GRADIENT_NOISE_SIGMAS = 6.0
+"""Standard deviations of the difference of two noisy wheel samples allowed beyond the
+acceleration bound (a false rejection about once in 5e8 samples of Gaussian noise)."""
+GRADIENT_QUANT_STEPS = 2.0
+"""Quantisation steps of the wheel speed signal allowed beyond the acceleration bound (each of
+the two samples may be rounded by up to one step)."""
+
+
+@dataclass(frozen=True)
 class Mapping:
     """Everything the receive and transmit paths need from the DBC."""
 
@@ -111,6 +141,7 @@ class Mapping:
     input_message: dict[str, RxMessage]
     estimate: TxMessage | None
     status: TxMessage | None
+    plausibility: Plausibility
 
     def can_filters(self) -> list[dict[str, int | bool]]:
         """Kernel filters that pass exactly the mapped input frames."""
@@ -124,14 +155,47 @@ class Mapping:
         ]
 
 
+class _Collect(logging.Handler):
+    """Keeps the messages of the records it is handed."""
+
+    def __init__(self) -> None:
+        super().__init__(logging.WARNING)
+        self.messages: list[str] = []
+
+    def emit(self, record: logging.LogRecord) -> None:
+        self.messages.append(record.getMessage())
+
+
+@contextlib.contextmanager
+def _cantools_warnings() -> Iterator[list[str]]:
+    """Collect cantools' warnings instead of letting them reach stderr or the log."""
+    logger = logging.getLogger("cantools")
+    handler = _Collect()
+    propagate = logger.propagate
+    logger.addHandler(handler)
+    logger.propagate = False
+    try:
+        yield handler.messages
+    finally:
+        logger.removeHandler(handler)
+        logger.propagate = propagate
+
+
 def load_databases(paths: tuple[Path, ...]) -> Database:
-    """Load DBC files strictly and merge them into one database."""
+    """Load DBC files strictly and merge them into one database.
+
+    A warning of cantools while loading (such as two messages with one frame ID, which it
+    resolves by dropping one) refuses the file, like its errors.
+    """
     db = Database(strict=True)
     for path in paths:
-        try:
-            part = cantools.database.load_file(str(path), strict=True)
-        except Exception as exc:  # cantools raises several types for a bad file
-            raise ConfigError("dbc.files", f"cannot load {path}: {exc}") from None
+        with _cantools_warnings() as warned:
+            try:
+                part = cantools.database.load_file(str(path), strict=True)
+            except Exception as exc:  # cantools raises several types for a bad file
+                raise ConfigError("dbc.files", f"cannot load {path}: {exc}") from None
+        if warned:
+            raise ConfigError("dbc.files", f"cannot load {path}: {warned[0]}")
         if not isinstance(part, Database):
             raise ConfigError("dbc.files", f"{path} is not a CAN database")
         for msg in part.messages:
@@ -291,8 +355,16 @@ def tx_message(
     """A message to transmit; ``fields`` maps field names to signals (default: every signal by
     its own name)."""
     msg = _message(db, name, f"{key}.message" if key else "message")
+    protection = protection_of(msg, cfg)
     if fields is None:
         fields = {s.name: s.name for s in msg.signals}
+    else:
+        for field, sig in fields.items():
+            if sig in (protection.counter, protection.checksum):
+                # The encoder writes these itself: a field there would be overwritten.
+                raise ConfigError(
+                    f"{key}.signals.{field}", f"{sig} is the message's counter or checksum"
+                )
     sigs = {field: _signal(msg, sig, f"{key}.signals.{field}") for field, sig in fields.items()}
     return TxMessage(
         db=msg,
@@ -300,7 +372,7 @@ def tx_message(
         is_extended=msg.is_extended_frame,
         length=msg.length,
         cycle_s=cycle_time_s(msg),
-        protection=protection_of(msg, cfg),
+        protection=protection,
         fields=dict(fields),
         signals=sigs,
     )
@@ -310,15 +382,32 @@ def resolve(cfg: ServiceConfig, db: Database | None = None) -> Mapping:
     """Build the mapping of a configuration (loading its DBC files unless ``db`` is given)."""
     if db is None:
         db = load_databases(cfg.dbc_files)
+    for name in cfg.e2e.messages:
+        _message(db, name, f"e2e.messages.{name}")
     by_message: dict[str, list[Binding]] = {}
     timeouts: dict[str, float] = {}
-    inputs = {}
+    inputs: dict[str, Binding] = {}
     for name, src in cfg.inputs.items():
-        msg = _message(db, src.message, f"inputs.{name}.signal")
+        key = f"inputs.{name}"
+        msg = _message(db, src.message, f"{key}.signal")
         b = _binding(name, src, msg, cfg.vehicle.wheel_radius_m)
+        same = (b.message, b.signal.name)
+        twin = next((o for o in inputs.values() if (o.message, o.signal.name) == same), None)
+        if twin is not None:
+            raise ConfigError(
+                f"{key}.signal", f"{b.message}.{b.signal.name} is already inputs.{twin.name}"
+            )
         inputs[name] = b
         by_message.setdefault(msg.name, []).append(b)
-        cycle = cycle_time_s(msg) or FALLBACK_CYCLE_S
+        dbc_cycle = cycle_time_s(msg)
+        if src.timeout_ms is not None and dbc_cycle and src.timeout_ms * 1e-3 < dbc_cycle:
+            # Such an input would time out between two frames sent on time.
+            raise ConfigError(
+                f"{key}.timeout_ms",
+                f"must be at least the cycle time of {msg.name} ({dbc_cycle * 1e3:g} ms), "
+                f"got {src.timeout_ms:g}",
+            )
+        cycle = dbc_cycle or FALLBACK_CYCLE_S
         timeout = src.timeout_ms * 1e-3 if src.timeout_ms else cfg.timeout_factor * cycle
         timeouts[msg.name] = min(timeouts.get(msg.name, math.inf), timeout)
     rx: dict[tuple[int, bool], RxMessage] = {}
@@ -346,7 +435,25 @@ def resolve(cfg: ServiceConfig, db: Database | None = None) -> Mapping:
         )
     if cfg.status is not None:
         status = tx_message(db, cfg.status.message, cfg.e2e, cfg.status.signals, "outputs.status")
-    for tx in (estimate, status):
+    for which, tx in (("estimate", estimate), ("status", status)):
         if tx is not None and (tx.frame_id, tx.is_extended) in rx:
-            raise ConfigError("outputs", f"{tx.db.name} is also mapped as an input")
-    return Mapping(db, rx, inputs, input_message, estimate, status)
+            raise ConfigError(
+                f"outputs.{which}.message", f"{tx.db.name} is also mapped as an input"
+            )
+    return Mapping(db, rx, inputs, input_message, estimate, status, _plausibility(cfg, inputs))
+
+
+def _plausibility(cfg: ServiceConfig, inputs: dict[str, Binding]) -> Plausibility:
+    pc = cfg.plausibility
+    wheel = inputs["wheel_speed"]
+    quantum_radps = abs(wheel.signal.scale * wheel.factor)
+    noise_radps = GRADIENT_NOISE_SIGMAS * math.sqrt(2.0) * cfg.estimator.wheel_sigma_radps
+    return Plausibility(
+        max_wheel_accel_radps2=pc.max_wheel_accel_radps2,
+        wheel_step_tolerance_radps=noise_radps + GRADIENT_QUANT_STEPS * quantum_radps,
+        speed_margin_mps=pc.speed_margin_mps,
+        speed_margin_fraction=pc.speed_margin_fraction,
+        stuck_frames=pc.stuck_frames,
+        standstill_mps=pc.standstill_mps,
+        wheel_radius_m=cfg.vehicle.wheel_radius_m,
+    )

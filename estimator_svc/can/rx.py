@@ -12,10 +12,33 @@ mapped signal the last good value. A frame is
   if a mapped signal carries the DBC's invalid value (``GenSigInvalidValue``)
   or lies outside the DBC's range.
 
-An input is valid while its message is not timed out and its signal is
-available. Error frames and frames of unmapped IDs are counted and ignored.
-No value is ever extrapolated: the caller sees the last good value, its
-age and whether it is valid.
+Then the speed inputs are checked for plausibility (`Plausibility`, from
+``[plausibility]``), each check with its own counter:
+
+* gradient: a wheel speed sample that differs from the last accepted one by
+  more than ``max_wheel_accel_radps2`` times the time between them (plus the
+  noise and quantisation allowance) is dropped and counted
+  (``implausible_gradient``). The time between them is the larger of the
+  arrival times' difference and the frames sent meanwhile (counter gaps
+  included) times the DBC cycle time, so frames drained together after a
+  stall are not judged as simultaneous. If samples keep being dropped for
+  longer than the message's timeout, the input becomes unavailable. After a
+  timeout the next sample is accepted as it is (a resynchronisation);
+* speed mismatch: whenever a new vehicle or wheel speed sample arrives, a
+  wheel surface speed r |w| above |v| + max(margin, fraction |v|) makes the
+  wheel speed invalid until a sample brings it back within (episodes counted,
+  ``speed_mismatch``). A braked or locked wheel is slower than the vehicle,
+  which is never flagged;
+* stuck: the same raw vehicle or wheel speed in ``stuck_frames`` accepted
+  frames in a row, at a surface speed of at least ``standstill_mps``, makes
+  that input invalid until the raw value changes (episodes counted,
+  ``stuck``). A standstill reads a constant zero legitimately, and the brake
+  input is not checked (a steady brake is steady).
+
+An input is valid while its message is not timed out, its signal is
+available and no plausibility check holds it. Error frames and frames of
+unmapped IDs are counted and ignored. No value is ever extrapolated: the
+caller sees the last good value, its age and whether it is valid.
 """
 
 from __future__ import annotations
@@ -28,12 +51,17 @@ from typing import cast
 import can
 
 from . import e2e
-from .mapping import Binding, Mapping, RxMessage
+from .mapping import Binding, Mapping, Plausibility, RxMessage
 
 CAN_ERR_BUSOFF = 0x00000040
 """Bus-off bit in the ID of an error frame (linux/can/error.h)."""
 
 MS_NS = 1_000_000
+NS_S = 1e-9
+"""Seconds per nanosecond."""
+
+VEHICLE_SPEED = "vehicle_speed"
+WHEEL_SPEED = "wheel_speed"
 
 
 @dataclass
@@ -59,6 +87,12 @@ class RxStats:
     timeouts: int = 0
     """Transitions of a message from received to timed out."""
     non_finite: int = 0
+    implausible_gradient: int = 0
+    """Wheel speed samples dropped for implying an impossible angular acceleration."""
+    speed_mismatch: int = 0
+    """Episodes of the wheel's surface speed exceeding the vehicle speed beyond the margin."""
+    stuck: int = 0
+    """Episodes of a moving speed signal repeating one raw value ``stuck_frames`` times."""
 
     @property
     def bad_frames(self) -> int:
@@ -73,6 +107,7 @@ class RxStats:
             + self.out_of_range
             + self.remote_frames
             + self.non_finite
+            + self.implausible_gradient
         )
 
     def as_dict(self) -> dict[str, int]:
@@ -100,6 +135,23 @@ class _InputState:
     """Number of good samples so far (tells a fresh sample from a held one)."""
     source_ts: float = math.nan
     """The frame's own timestamp of the last good sample (python-can's, wall clock)."""
+    surface_m: float = 0.0
+    """Rolling radius turning the value into a surface speed [m]; 0: not a speed (no stuck
+    check)."""
+    gradient: bool = False
+    """Whether the wheel-speed gradient check applies."""
+    good_ns: int | None = None
+    """Arrival time of the last accepted sample [ns, monotonic]."""
+    good_stamp: float = math.inf
+    """Receive timestamp of the last accepted sample [s] (inf: none yet)."""
+    frames_since_good: int = 0
+    """Frames of the message sent since the last accepted sample (lost ones included)."""
+    last_raw: float | None = None
+    repeats: int = 0
+    """Accepted samples in a row with the raw value ``last_raw``."""
+    stuck: bool = False
+    mismatch: bool = False
+    """Only the wheel speed: its surface speed exceeds the vehicle speed beyond the margin."""
 
 
 @dataclass
@@ -114,14 +166,23 @@ class InputParser:
             key: _MessageState(spec, int(round(spec.timeout_s * 1e9)))
             for key, spec in self.mapping.rx.items()
         }
+        self._limits: Plausibility = self.mapping.plausibility
         self._inputs: dict[str, _InputState] = {}
         self._by_message: dict[tuple[int, bool], list[_InputState]] = {}
+        radius = self._limits.wheel_radius_m
         for name, binding in self.mapping.inputs.items():
             spec = self.mapping.input_message[name]
             key = (spec.frame_id, spec.is_extended)
             st = _InputState(binding, self._messages[key])
+            if name == VEHICLE_SPEED:
+                st.surface_m = 1.0
+            elif name == WHEEL_SPEED:
+                st.surface_m = radius
+                st.gradient = True
             self._inputs[name] = st
             self._by_message.setdefault(key, []).append(st)
+        self._vehicle = self._inputs.get(VEHICLE_SPEED)
+        self._wheel = self._inputs.get(WHEEL_SPEED)
 
     def feed(self, msg: can.Message, now_ns: int) -> bool:
         """Process one received frame; True if it was accepted."""
@@ -157,10 +218,14 @@ class InputParser:
             st.decode_errors += 1
             return False
         # Raw decoding without choices gives a flat signal -> integer mapping.
-        raw = cast(collections.abc.Mapping[str, int], decoded)
+        raw = cast(collections.abc.Mapping[str, float], decoded)
+        advance = 1  # frames of this message sent since the previous accepted one
+        fresh_link = ms.last_ns is not None and not ms.timed_out
         if prot.counter is not None:
+            if prot.counter not in raw:  # a multiplexed message without it in this frame
+                st.decode_errors += 1
+                return False
             counter = int(raw[prot.counter])
-            fresh_link = ms.last_ns is not None and not ms.timed_out
             if fresh_link and ms.counter is not None:
                 gap = e2e.counter_gap(ms.counter, counter, prot.counter_bits)
                 if gap < 0:
@@ -171,13 +236,18 @@ class InputParser:
                     st.stale_counter += 1
                     return False
                 st.lost_frames += gap
+                advance = gap + 1
             ms.counter = counter
         ms.last_ns = now_ns
         ms.timed_out = False
         st.accepted += 1
+        speeds = False
         for inp in self._by_message[key]:
+            inp.frames_since_good += advance
             check = inp.binding.signal
-            r = raw[check.name]
+            r = raw.get(check.name)
+            if r is None:  # a multiplexed signal not carried by this frame
+                continue
             if check.invalid_raw is not None and r == check.invalid_raw:
                 st.invalid_values += 1
                 inp.available = False
@@ -192,11 +262,77 @@ class InputParser:
                 st.non_finite += 1
                 inp.available = False
                 continue
+            stamp = float(msg.timestamp)
+            if inp.gradient and fresh_link and not self._plausible_step(inp, value, now_ns, stamp):
+                continue
+            inp.good_ns = now_ns
+            inp.good_stamp = stamp
+            inp.frames_since_good = 0
+            if inp.surface_m > 0.0:
+                speeds = True
+                if not self._judge_stuck(inp, r, value):
+                    continue
             inp.value = value
             inp.available = True
             inp.seq += 1
             inp.source_ts = float(msg.timestamp)
+        if speeds:
+            self._judge_mismatch()
         return True
+
+    def _plausible_step(self, inp: _InputState, value: float, now_ns: int, stamp: float) -> bool:
+        """Whether a wheel speed sample is reachable from the last accepted one (counts and,
+        after a timeout's worth of dropped samples, clears availability if not)."""
+        if inp.good_ns is None:
+            return True
+        spec = inp.message.spec
+        # The frames' own receive times too (the kernel's, for socketcan): a sender slower
+        # than the DBC's cycle, drained in a burst after a stall, is judged on its real
+        # spacing. Clocks that step only make this larger, never the check stricter.
+        elapsed_s = max(
+            (now_ns - inp.good_ns) * NS_S,
+            inp.frames_since_good * spec.cycle_s,
+            stamp - inp.good_stamp if math.isfinite(stamp - inp.good_stamp) else 0.0,
+        )
+        lim = self._limits
+        allowed = lim.max_wheel_accel_radps2 * elapsed_s + lim.wheel_step_tolerance_radps
+        if abs(value - inp.value) <= allowed:
+            return True
+        self.stats.implausible_gradient += 1
+        if elapsed_s > spec.timeout_s:
+            inp.available = False  # the held value is as old as a timed-out one
+        return False
+
+    def _judge_stuck(self, inp: _InputState, raw: float, value: float) -> bool:
+        """Track runs of one raw value; False while the input is stuck."""
+        if raw == inp.last_raw:
+            inp.repeats += 1
+        else:
+            inp.last_raw = raw
+            inp.repeats = 1
+        lim = self._limits
+        stuck = (
+            lim.stuck_frames > 0
+            and inp.repeats >= lim.stuck_frames
+            and abs(value) * inp.surface_m >= lim.standstill_mps
+        )
+        if stuck and not inp.stuck:
+            self.stats.stuck += 1
+        inp.stuck = stuck
+        return not stuck
+
+    def _judge_mismatch(self) -> None:
+        """Compare the wheel's surface speed with the vehicle speed (latest good values)."""
+        w, v = self._wheel, self._vehicle
+        if w is None or v is None or w.seq == 0 or v.seq == 0:
+            return
+        lim = self._limits
+        speed = abs(v.value)
+        limit = speed + max(lim.speed_margin_mps, lim.speed_margin_fraction * speed)
+        mismatch = abs(w.value) * w.surface_m > limit
+        if mismatch and not w.mismatch:
+            self.stats.speed_mismatch += 1
+        w.mismatch = mismatch
 
     def update(self, now_ns: int) -> None:
         """Mark messages whose last frame is older than their timeout (counted once each)."""
@@ -210,7 +346,7 @@ class InputParser:
     def valid(self, name: str) -> bool:
         """Whether an input is usable now (call `update` first)."""
         inp = self._inputs[name]
-        return inp.available and not inp.message.timed_out
+        return inp.available and not inp.message.timed_out and not inp.stuck and not inp.mismatch
 
     def value(self, name: str) -> float:
         """Last good value of an input in the observer's unit (NaN before the first)."""

@@ -72,7 +72,8 @@ def _mutated(msg: can.Message, **changes: object) -> can.Message:
 
 def test_bad_frames_are_dropped_and_counted(mapping: Mapping, frames: InputFrames) -> None:
     p = _fed(mapping, frames)
-    good = frames.frame("WheelSpeedsFront", WheelSpeed_FL=50.0)
+    # Values within a wheel's reach in a millisecond or two (plausibility.max_wheel_accel).
+    good = frames.frame("WheelSpeedsFront", WheelSpeed_FL=36.0)
     assert not p.feed(_mutated(good, data=bytes(good.data[:6])), MS)
     assert not p.feed(_mutated(good, byte=(0, good.data[0] ^ 0x01)), MS)  # checksum breaks
     assert not p.feed(_mutated(good, is_remote_frame=True, data=b""), MS)
@@ -81,11 +82,11 @@ def test_bad_frames_are_dropped_and_counted(mapping: Mapping, frames: InputFrame
     assert p.feed(good, MS)
     assert not p.feed(good, 2 * MS)  # the same counter again
     assert p.stats.repeated_counter == 1
-    assert p.value("wheel_speed") == pytest.approx(50.0)
-    newer = frames.frame("WheelSpeedsFront", WheelSpeed_FL=51.0)
+    assert p.value("wheel_speed") == pytest.approx(36.0)
+    newer = frames.frame("WheelSpeedsFront", WheelSpeed_FL=37.0)
     assert p.feed(newer, 3 * MS)
     assert not p.feed(good, 4 * MS)  # replayed later: its counter is behind
-    assert p.stats.stale_counter == 1 and p.value("wheel_speed") == pytest.approx(51.0)
+    assert p.stats.stale_counter == 1 and p.value("wheel_speed") == pytest.approx(37.0)
 
 
 def test_counter_gaps_count_lost_frames(mapping: Mapping, frames: InputFrames) -> None:

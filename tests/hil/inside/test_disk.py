@@ -30,6 +30,7 @@ def _config(workdir: Path, log_dir: Path) -> Path:
         f'directory = "{log_dir}"',
         "chunk_kib = 16",
         "flush_s = 0.5",
+        "min_free_mib = 0",  # this 2 MiB disk is always below a floor: keep every file here
     ]
     path = workdir / "disk.toml"
     path.write_text("\n".join(lines) + "\n")
