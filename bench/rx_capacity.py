@@ -8,7 +8,7 @@ the simulated ECU's frames released on the clock by an in-process bus
 (each frame a valid one: counters advance, checksums hold, so every frame takes the
 whole decode and check path). For each rate: frames due by the end, frames drained,
 the backlog left, missed periods, wake-up lateness and the loop's busy time per period.
-The receive path keeps up at a rate when the backlog stays within two periods' frames and
+The receive path keeps up at a rate when every frame due by the last deadline was drained and
 the loop's work stays under 90% of the period (a missed period is caught up: the next
 wake-up drains what came meanwhile, up to 2000 frames). The highest such rate is given
 as a multiple of what the service needs (its mapped messages at 1 kHz), with the missed
@@ -29,7 +29,7 @@ sys.path.insert(0, str(ROOT))
 
 from bench._report import finish  # noqa: E402
 
-CYCLES_MS = (1.0, 0.25, 0.1, 0.05, 0.04, 0.03, 0.025, 0.02)
+CYCLES_MS = (1.0, 0.25, 0.1, 0.06, 0.05, 0.04, 0.03, 0.025)
 TARGET_RATIO = 1.0
 
 WORKER = """
@@ -56,7 +56,9 @@ svc.bus = bus
 svc.open()
 bus.start()
 s = svc.run(seconds)
-elapsed = (time.monotonic_ns() - bus._t0_ns) * 1e-9
+# Frames due by the last period's deadline: the last wake-up drained them all, if it kept up.
+last_deadline_ns = svc.keeper.t0_ns + svc.keeper.index * svc.keeper.period_ns
+elapsed = (last_deadline_ns - bus._t0_ns) * 1e-9
 due = int((table.t_s <= elapsed).sum())
 print(json.dumps({
     "cycle_ms": cycle_s * 1e3,
@@ -84,13 +86,13 @@ def run_rate(cycle_ms: float, seconds: float) -> dict[str, Any]:
     periods = out["loop"]["wakeups"] + out["loop"]["overruns"]
     out["backlog"] = out["due"] - out["drained"]
     out["missed_fraction"] = out["loop"]["overruns"] / max(1, periods)
-    # Nothing left behind (a real bus would overflow the socket's queue and drop): the
-    # frames still due at the end are at most two periods' worth (the last, partial one
-    # and the one being drained when the run stopped).
+    # Nothing left behind (a real bus would overflow the socket's queue and drop): every
+    # frame due by the last deadline was drained, give or take a period's worth (the
+    # schedule's clock starts a little before the loop's).
     # And the loop has time left: a period's work (mostly draining) under 90% of the
     # period. Beyond, a missed period is caught up at the next wake-up only while the work
     # fits on average; a real socket's queue overflows (drops) once it does not.
-    out["keeps_up"] = out["backlog"] <= 2 * per_period + 1 and out["loop"]["busy_fraction"] < 0.9
+    out["keeps_up"] = out["backlog"] <= per_period + 1 and out["loop"]["busy_fraction"] < 0.9
     return out
 
 
@@ -116,12 +118,24 @@ def main() -> int:
     need = rows[0]["mapped_messages"] * 1000.0
     ok = [r["frames_per_s"] for r in rows if r["keeps_up"]]
     best = max(ok) if ok else 0.0
+    # And with the loop's timing intact: no more missed periods than 2% (this VM's plain
+    # loop misses 0.5-1.5% at 1 kHz).
+    timely = [r["frames_per_s"] for r in rows if r["keeps_up"] and r["missed_fraction"] <= 0.02]
+    best_timely = max(timely) if timely else 0.0
     print(
-        f"absorbs {best:.0f} frames/s at 1 kHz: {best / need:.1f}x the {need:.0f} frames/s "
-        "the service needs"
+        f"absorbs {best:.0f} frames/s at 1 kHz without leaving any behind: {best / need:.1f}x "
+        f"the {need:.0f} frames/s the service needs; {best_timely:.0f} frames/s "
+        f"({best_timely / need:.1f}x) with at most 2% of the periods missed"
     )
-    out = {"rows": rows, "needed_frames_per_s": need, "capacity_frames_per_s": best}
-    return finish(out, args.out, {"absorbs_what_the_service_needs": best / need >= TARGET_RATIO})
+    out = {
+        "rows": rows,
+        "needed_frames_per_s": need,
+        "capacity_frames_per_s": best,
+        "capacity_timely_frames_per_s": best_timely,
+    }
+    return finish(
+        out, args.out, {"absorbs_what_the_service_needs": best_timely / need >= TARGET_RATIO}
+    )
 
 
 if __name__ == "__main__":

@@ -31,6 +31,7 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import can
@@ -64,6 +65,7 @@ LOG_INTERVAL_NS = 1_000_000_000
 REOPEN_BACKOFF_S = (0.05, 0.1, 0.2, 0.5)
 """Waits between attempts to re-open a lost bus (the last one repeats): the service is back
 on the bus within 0.5 s of the link returning (an attempt is one failed system call)."""
+IFF_UP = 0x1
 STATE_LIMIT = 1e6
 """Observer state components beyond this are divergence (speeds are below 1e2 m/s and
 rad/s, the bristle state below 1e-2 m)."""
@@ -132,6 +134,19 @@ def open_bus(cfg: ServiceConfig, mapping: Mapping) -> can.BusABC:
             if m is not None
         ]
     return can.Bus(**kwargs)
+
+
+def _link_up(interface: str, channel: str) -> None:
+    """Raise OSError(ENETDOWN) if a socketcan link is administratively down: a socket opens on
+    a down link, and its first send would fail again."""
+    if interface != "socketcan":
+        return
+    try:
+        flags = int(Path(f"/sys/class/net/{channel}/flags").read_text(), 16)
+    except (OSError, ValueError):
+        return  # gone or unreadable: opening the bus says which
+    if not flags & IFF_UP:
+        raise OSError(errno.ENETDOWN, f"{channel} is down")
 
 
 def _healthy(out: est_mod.EstimatorOutput) -> bool:
@@ -386,6 +401,7 @@ class Service:
         if not self._owns_bus or now_ns < self._reopen_at_ns:
             return
         try:
+            _link_up(self.cfg.bus.interface, self.cfg.bus.channel)
             self.bus = self.bus_factory()
         except (can.CanError, OSError, ValueError) as exc:
             self._reopen_attempt += 1

@@ -116,6 +116,14 @@ class RxStats:
         return out
 
 
+MAX_QUEUE_DELAY_S = 2.0
+"""Longer than frames wait in a receive queue (a socket's holds well under a second of a
+busy bus): a larger gap between receive and arrival times is a wall-clock step."""
+SPACING_OUTLIER = 3.5
+"""A gap between frames beyond this many typical spacings means frames were lost in numbers
+the counter cannot tell apart (a 4-bit counter wraps every 16)."""
+
+
 @dataclass
 class _MessageState:
     spec: RxMessage
@@ -123,6 +131,10 @@ class _MessageState:
     last_ns: int | None = None
     counter: int | None = None
     timed_out: bool = True
+    stamp: float = math.inf
+    """Receive timestamp of the last accepted frame [s] (inf: none yet)."""
+    spacing: float = 0.0
+    """Typical time between its frames, from their receive times [s] (0: not known yet)."""
 
 
 @dataclass
@@ -226,7 +238,18 @@ class InputParser:
                 st.decode_errors += 1
                 return False
             counter = int(raw[prot.counter])
-            if fresh_link and ms.counter is not None:
+            stamp = float(msg.timestamp)
+            dt = stamp - ms.stamp
+            lost_by_time = self._lost_by_time(ms, dt, now_ns) if fresh_link else None
+            if lost_by_time is not None and ms.counter is not None:
+                # More frames went missing than the counter can tell (a burst dropped by a
+                # full socket queue): count them by time, consistent with the counter.
+                m = 1 << prot.counter_bits
+                residue = (counter - ms.counter - 1) & (m - 1)
+                lost = residue + m * max(0, round((lost_by_time - residue) / m))
+                st.lost_frames += lost
+                advance = lost + 1
+            elif fresh_link and ms.counter is not None:
                 gap = e2e.counter_gap(ms.counter, counter, prot.counter_bits)
                 if gap < 0:
                     st.repeated_counter += 1
@@ -237,7 +260,15 @@ class InputParser:
                     return False
                 st.lost_frames += gap
                 advance = gap + 1
+                each = dt / advance  # the frames lost in between took their share
+                if 0.0 < each < SPACING_OUTLIER * ms.spacing or (
+                    ms.spacing == 0.0 and 0.0 < each < spec.timeout_s
+                ):
+                    ms.spacing = (
+                        each if ms.spacing == 0.0 else ms.spacing + 0.05 * (each - ms.spacing)
+                    )
             ms.counter = counter
+            ms.stamp = stamp
         ms.last_ns = now_ns
         ms.timed_out = False
         st.accepted += 1
@@ -279,6 +310,22 @@ class InputParser:
         if speeds:
             self._judge_mismatch()
         return True
+
+    @staticmethod
+    def _lost_by_time(ms: _MessageState, dt: float, now_ns: int) -> int | None:
+        """Frames missed since the last accepted one by the receive times, when that is more
+        than a few (None otherwise, or before the spacing is known).
+
+        Receive times are wall-clock times: a gap that the arrival (monotonic) times do not
+        show, beyond what a socket's queue can hold back, is the wall clock stepping, not
+        frames lost.
+        """
+        if ms.spacing <= 0.0 or not dt > SPACING_OUTLIER * ms.spacing or not math.isfinite(dt):
+            return None
+        assert ms.last_ns is not None
+        if dt - (now_ns - ms.last_ns) * 1e-9 > MAX_QUEUE_DELAY_S:
+            return None
+        return max(0, round(dt / ms.spacing) - 1)
 
     def _plausible_step(self, inp: _InputState, value: float, now_ns: int, stamp: float) -> bool:
         """Whether a wheel speed sample is reachable from the last accepted one (counts and,

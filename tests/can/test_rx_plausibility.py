@@ -271,3 +271,42 @@ def test_a_slow_sender_drained_in_a_burst_is_judged_on_its_frame_times(feeder: F
     # ...while the same step 1 ms apart (12000 rad/s^2) is still refused.
     assert p.feed(frames.frame("WheelSpeedsFront", t0 + 0.011, WheelSpeed_FL=40.0), feeder.now)
     assert p.value("wheel_speed") == 28.0 and p.stats.implausible_gradient == 1
+
+
+def test_a_burst_lost_beyond_the_counters_range_is_counted_by_the_frames_times(
+    feeder: Feeder,
+) -> None:
+    # 40 frames lost in a row (a full socket queue): the 4-bit counter moves by 41 = 9 mod 16
+    # and alone would take the next frame for a stale one. The receive times, 1 ms apart
+    # until then, say 40 are missing: counted, and the frame is taken.
+    p, frames = feeder.p, feeder.frames
+    t0 = 1_700_000_000.0
+    for k in range(20):  # the parser learns the spacing
+        feeder.now += MS
+        assert p.feed(
+            frames.frame("WheelSpeedsFront", t0 + k * 1e-3, WheelSpeed_FL=33.0), feeder.now
+        )
+    lost0 = p.stats.lost_frames
+    for _ in range(40):
+        frames.frame("WheelSpeedsFront", WheelSpeed_FL=33.0)  # sent, dropped before us
+    feeder.now += 41 * MS
+    assert p.feed(frames.frame("WheelSpeedsFront", t0 + 60e-3, WheelSpeed_FL=33.0), feeder.now)
+    assert p.stats.lost_frames - lost0 == 40 and p.stats.stale_counter == 0
+
+
+def test_a_wall_clock_step_in_the_receive_times_is_not_counted_as_lost_frames(
+    feeder: Feeder,
+) -> None:
+    # Receive times are wall-clock times: +1 h between two frames 1 ms apart on the
+    # monotonic clock is the clock stepping. Nothing lost, the frame taken as it is.
+    p, frames = feeder.p, feeder.frames
+    t0 = 1_700_000_000.0
+    for k in range(20):
+        feeder.now += MS
+        assert p.feed(
+            frames.frame("WheelSpeedsFront", t0 + k * 1e-3, WheelSpeed_FL=33.0), feeder.now
+        )
+    lost0 = p.stats.lost_frames
+    feeder.now += MS
+    assert p.feed(frames.frame("WheelSpeedsFront", t0 + 3600.02, WheelSpeed_FL=33.0), feeder.now)
+    assert p.stats.lost_frames == lost0 and p.valid("wheel_speed")

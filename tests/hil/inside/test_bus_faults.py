@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import os
 import re
 import subprocess
 import time
@@ -27,6 +28,19 @@ def _estimate_message():  # type: ignore[no-untyped-def]
 
 def _ip(*args: str) -> None:
     subprocess.run(["ip", "link", *args], check=True)
+
+
+def _plug_queue(seconds: float) -> None:
+    """Block vcan0's transmit queue for ``seconds`` (sch_plug), then release it."""
+    release = os.uname().release
+    module = Path(f"/usr/lib/uml/modules/{release}/kernel/net/sched/sch_plug.ko")
+    if module.exists() and not Path("/sys/module/sch_plug").exists():
+        subprocess.run(["insmod", str(module)], check=True)
+    tc = ["tc", "qdisc"]
+    subprocess.run([*tc, "add", "dev", CHANNEL, "root", "plug", "limit", "4096"], check=True)
+    subprocess.run([*tc, "change", "dev", CHANNEL, "root", "plug", "block"], check=True)
+    time.sleep(seconds)
+    subprocess.run([*tc, "del", "dev", CHANNEL, "root"], check=True)
 
 
 class Watcher:
@@ -115,6 +129,11 @@ def test_link_down_up_delete_recreate_and_error_frames(procs: Processes, workdir
                 node.send(can.Message(arbitration_id=0x004, is_error_frame=True, dlc=8))
             node.send(can.Message(arbitration_id=0x040, is_error_frame=True, dlc=8))
         assert watch.valid_within(20.0), svc.text()
+        # 4. The transmit queue full: a plug qdisc holds vcan0's frames, so sends end in
+        #    ENOBUFS once its 4 KiB are queued (what a CAN controller with a full queue
+        #    answers). Counted as dropped frames; the bus is not taken as lost.
+        _plug_queue(1.5)
+        assert watch.valid_within(20.0), svc.text()
         assert svc.popen.poll() is None, svc.text()
     finally:
         watch.close()
@@ -125,6 +144,7 @@ def test_link_down_up_delete_recreate_and_error_frames(procs: Processes, workdir
     assert stats["bus"]["lost"] >= 2 and stats["bus"]["reopened"] >= 2, stats["bus"]
     assert stats["rx"]["error_frames"] >= 21 and stats["rx"]["bus_off"] >= 1, stats["rx"]
     assert stats["rx"]["timeouts"] >= 2  # the inputs were flagged invalid during each outage
+    assert stats["tx"]["dropped_enobufs"] >= 1, stats["tx"]
     # Rate-limited: 4 s of outage give a few warnings, not one per period (10 ms here).
     warnings = re.findall(r"^WARNING .*(?:failed|not back yet).*$", text, re.M)
     assert 1 <= len(warnings) <= 12, warnings
