@@ -16,7 +16,6 @@ import dataclasses
 import json
 import queue
 import shutil
-import socket
 import subprocess
 import sys
 import threading
@@ -29,6 +28,8 @@ import pytest
 from estimator_svc import config as cfg_mod
 from estimator_svc.zenoh_out import ESTIMATE_SCHEMA, REDACTED, ZenohOutput, redact_secrets
 
+from .test_zenoh import _free_port
+
 ROOT = Path(__file__).resolve().parents[1]
 SECURE = ROOT / "config" / "zenoh-secure.toml"
 MAKE_CERTS = ROOT / "tools" / "make_zenoh_certs.sh"
@@ -38,12 +39,6 @@ EXAMPLE_LISTEN = "tls/127.0.0.1:7448"
 READER_PASSWORD = "reader-secret"
 N_PUT = 20
 LINE_TIMEOUT_S = 15.0
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 @pytest.fixture(scope="module")

@@ -119,6 +119,9 @@ class RxStats:
 MAX_QUEUE_DELAY_S = 2.0
 """Longer than frames wait in a receive queue (a socket's holds well under a second of a
 busy bus): a larger gap between receive and arrival times is a wall-clock step."""
+OFFSET_DECAY_S = 1e-5
+"""Per frame, how fast the least-delay offset follows a backward clock step (10 ms/s at
+1 kHz)."""
 SPACING_OUTLIER = 3.5
 """A gap between frames beyond this many typical spacings means frames were lost in numbers
 the counter cannot tell apart (a 4-bit counter wraps every 16)."""
@@ -135,6 +138,10 @@ class _MessageState:
     """Receive timestamp of the last accepted frame [s] (inf: none yet)."""
     spacing: float = 0.0
     """Typical time between its frames, from their receive times [s] (0: not known yet)."""
+    offset: float = -math.inf
+    """Receive time minus arrival time of its least delayed recent frames [s]."""
+    queued_s: float = 0.0
+    """How long the last accepted frame waited between its receive time and our reading it."""
 
 
 @dataclass
@@ -241,6 +248,14 @@ class InputParser:
             stamp = float(msg.timestamp)
             dt = stamp - ms.stamp
             lost_by_time = self._lost_by_time(ms, dt, now_ns) if fresh_link else None
+            # How long this frame waited for us: its receive time against its arrival, on
+            # the offset of the least delayed frames (decaying, so a clock step is followed).
+            offset = stamp - now_ns * NS_S
+            if math.isfinite(offset):
+                ms.offset = max(offset, ms.offset - OFFSET_DECAY_S)
+                queued_s = ms.offset - offset
+            else:
+                queued_s = 0.0
             if lost_by_time is not None and ms.counter is not None:
                 # More frames went missing than the counter can tell (a burst dropped by a
                 # full socket queue): count them by time, consistent with the counter.
@@ -269,6 +284,7 @@ class InputParser:
                     )
             ms.counter = counter
             ms.stamp = stamp
+            ms.queued_s = queued_s
         ms.last_ns = now_ns
         ms.timed_out = False
         st.accepted += 1
@@ -316,11 +332,16 @@ class InputParser:
         """Frames missed since the last accepted one by the receive times, when that is more
         than a few (None otherwise, or before the spacing is known).
 
-        Receive times are wall-clock times: a gap that the arrival (monotonic) times do not
-        show, beyond what a socket's queue can hold back, is the wall clock stepping, not
-        frames lost.
+        Only after the frame before the gap waited in our receive queue (we were stalled, so
+        the queue could overflow and drop the newest frames). Receive times are wall-clock
+        times: a gap that the arrival (monotonic) times do not show, beyond what a socket's
+        queue can hold back, is the wall clock stepping, not frames lost.
         """
         if ms.spacing <= 0.0 or not dt > SPACING_OUTLIER * ms.spacing or not math.isfinite(dt):
+            return None
+        if ms.queued_s < SPACING_OUTLIER * ms.spacing:
+            # The frame before the gap did not wait in a backed-up queue: nothing of ours could
+            # overflow, so the sender paused (a late sender keeps its counter in sequence).
             return None
         assert ms.last_ns is not None
         if dt - (now_ns - ms.last_ns) * 1e-9 > MAX_QUEUE_DELAY_S:

@@ -276,22 +276,39 @@ def test_a_slow_sender_drained_in_a_burst_is_judged_on_its_frame_times(feeder: F
 def test_a_burst_lost_beyond_the_counters_range_is_counted_by_the_frames_times(
     feeder: Feeder,
 ) -> None:
-    # 40 frames lost in a row (a full socket queue): the 4-bit counter moves by 41 = 9 mod 16
-    # and alone would take the next frame for a stale one. The receive times, 1 ms apart
-    # until then, say 40 are missing: counted, and the frame is taken.
+    # The loop stalls 50 ms: ten frames wait in the socket's queue, the next 40 find it full
+    # and are dropped (a 4-bit counter moves by 41 = 9 mod 16 and alone would take the next
+    # frame for a stale one). The receive times, 1 ms apart, and the wait of the frames
+    # before the gap say 40 are missing: counted, and the frame is taken.
     p, frames = feeder.p, feeder.frames
-    t0 = 1_700_000_000.0
-    for k in range(20):  # the parser learns the spacing
-        feeder.now += MS
+    t0, base = 1_700_000_000.0, feeder.now
+    for k in range(20):  # read as they come: the parser learns spacing and clock offset
         assert p.feed(
-            frames.frame("WheelSpeedsFront", t0 + k * 1e-3, WheelSpeed_FL=33.0), feeder.now
+            frames.frame("WheelSpeedsFront", t0 + k * 1e-3, WheelSpeed_FL=33.0), base + k * MS
+        )
+    for k in range(20, 30):  # queued, read together after the stall
+        assert p.feed(
+            frames.frame("WheelSpeedsFront", t0 + k * 1e-3, WheelSpeed_FL=33.0), base + 80 * MS
         )
     lost0 = p.stats.lost_frames
     for _ in range(40):
-        frames.frame("WheelSpeedsFront", WheelSpeed_FL=33.0)  # sent, dropped before us
-    feeder.now += 41 * MS
-    assert p.feed(frames.frame("WheelSpeedsFront", t0 + 60e-3, WheelSpeed_FL=33.0), feeder.now)
+        frames.frame("WheelSpeedsFront", WheelSpeed_FL=33.0)  # sent, dropped by the full queue
+    assert p.feed(frames.frame("WheelSpeedsFront", t0 + 70e-3, WheelSpeed_FL=33.0), base + 81 * MS)
     assert p.stats.lost_frames - lost0 == 40 and p.stats.stale_counter == 0
+
+
+def test_a_paused_sender_is_not_taken_for_lost_frames(feeder: Feeder) -> None:
+    # The sender stops for 200 ms and goes on with the next counter; we read every frame as
+    # it comes. Its counter is in sequence and nothing of ours was backed up: nothing lost.
+    p, frames = feeder.p, feeder.frames
+    t0, base = 1_700_000_000.0, feeder.now
+    for k in range(20):
+        assert p.feed(
+            frames.frame("WheelSpeedsFront", t0 + k * 1e-3, WheelSpeed_FL=33.0), base + k * MS
+        )
+    lost0 = p.stats.lost_frames
+    assert p.feed(frames.frame("WheelSpeedsFront", t0 + 0.219, WheelSpeed_FL=33.0), base + 219 * MS)
+    assert p.stats.lost_frames == lost0
 
 
 def test_a_wall_clock_step_in_the_receive_times_is_not_counted_as_lost_frames(
