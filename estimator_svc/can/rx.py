@@ -261,7 +261,11 @@ class InputParser:
                 # full socket queue): count them by time, consistent with the counter.
                 m = 1 << prot.counter_bits
                 residue = (counter - ms.counter - 1) & (m - 1)
-                lost = residue + m * max(0, round((lost_by_time - residue) / m))
+                # A counter in sequence after a long gap is a sender that paused with us (a
+                # stalled machine), not exactly 16k frames lost: only a counter that moved
+                # on is read with the time.
+                wraps = round((lost_by_time - residue) / m) if residue else 0
+                lost = residue + m * max(0, wraps)
                 st.lost_frames += lost
                 advance = lost + 1
             elif fresh_link and ms.counter is not None:

@@ -327,3 +327,18 @@ def test_a_wall_clock_step_in_the_receive_times_is_not_counted_as_lost_frames(
     feeder.now += MS
     assert p.feed(frames.frame("WheelSpeedsFront", t0 + 3600.02, WheelSpeed_FL=33.0), feeder.now)
     assert p.stats.lost_frames == lost0 and p.valid("wheel_speed")
+
+
+def test_a_counter_in_sequence_after_a_stall_of_both_ends_is_not_a_loss(feeder: Feeder) -> None:
+    # The whole machine stalls 200 ms (sender and receiver alike): the frame before the gap
+    # waited for us, the next one carries the next counter. Nothing was lost.
+    p, frames = feeder.p, feeder.frames
+    t0, base = 1_700_000_000.0, feeder.now
+    for k in range(20):
+        assert p.feed(
+            frames.frame("WheelSpeedsFront", t0 + k * 1e-3, WheelSpeed_FL=33.0), base + k * MS
+        )
+    assert p.feed(frames.frame("WheelSpeedsFront", t0 + 20e-3, WheelSpeed_FL=33.0), base + 220 * MS)
+    lost0 = p.stats.lost_frames
+    assert p.feed(frames.frame("WheelSpeedsFront", t0 + 0.220, WheelSpeed_FL=33.0), base + 221 * MS)
+    assert p.stats.lost_frames == lost0
