@@ -25,6 +25,9 @@
 
 PATH=/usr/sbin:/usr/bin:/sbin:/bin
 export PATH
+# Read now: the checkout may lie below /tmp, which a tmpfs covers further down.
+# shellcheck source=uml_modules.sh
+. "${0%/*}/uml_modules.sh"
 
 say() {
     echo "hil-uml: $*"
@@ -136,8 +139,6 @@ mkdir -p "$HIL_RESULTS_HOST" && mount --bind "$HIL_RESULTS" "$HIL_RESULTS_HOST" 
 . "$SYSTEMD_JOB/systemd.sh"
 
 # --- kernel modules (as in uml_init.sh, plus overlay) -----------------------------------------
-# shellcheck source=uml_modules.sh
-. "${0%/*}/uml_modules.sh"
 load_module fs/overlayfs/overlay required
 load_can_modules
 

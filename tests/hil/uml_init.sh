@@ -14,6 +14,9 @@
 
 PATH=/usr/sbin:/usr/bin:/sbin:/bin
 export PATH
+# Read now: the checkout may lie below /tmp, which a tmpfs covers further down.
+# shellcheck source=uml_modules.sh
+. "${0%/*}/uml_modules.sh"
 
 say() {
     echo "hil-uml: $*"
@@ -61,8 +64,6 @@ mkdir -p "$HIL_RESULTS_HOST" && mount --bind "$HIL_RESULTS" "$HIL_RESULTS_HOST" 
     || die "bind mount of results at $HIL_RESULTS_HOST"
 
 # --- CAN modules -----------------------------------------------------------------------------
-# shellcheck source=uml_modules.sh
-. "${0%/*}/uml_modules.sh"
 load_can_modules
 
 # --- networking: loopback (127.0.0.1 is assigned when lo goes up) plus vcan ------------------

@@ -1,13 +1,16 @@
 # shellcheck shell=sh
-# Sourced by the UML guests' PID-1 scripts (uml_init.sh, systemd_init.sh): loads the kernel
-# modules the guest needs from the user-mode-linux package's module tree. Needs die().
-
-read -r KERNEL_RELEASE </proc/sys/kernel/osrelease
-MODDIR="/usr/lib/uml/modules/$KERNEL_RELEASE/kernel"
-[ -d "$MODDIR" ] || die "no module directory $MODDIR"
+# Sourced by the UML guests' PID-1 scripts (uml_init.sh, systemd_init.sh) before they mount
+# anything (the checkout may lie below /tmp, which the guest then covers with a tmpfs):
+# functions that load the kernel modules the guest needs from the user-mode-linux package's
+# module tree. They need die() and a mounted /proc.
 
 load_module() {
     # $1: path below $MODDIR without suffix, $2: "required" or "optional"
+    if [ -z "$MODDIR" ]; then
+        read -r KERNEL_RELEASE </proc/sys/kernel/osrelease
+        MODDIR="/usr/lib/uml/modules/$KERNEL_RELEASE/kernel"
+        [ -d "$MODDIR" ] || die "no module directory $MODDIR"
+    fi
     for ext in ko ko.xz ko.zst ko.gz; do
         if [ -e "$MODDIR/$1.$ext" ]; then
             insmod "$MODDIR/$1.$ext" && return 0
