@@ -29,9 +29,12 @@ def test_bus_run_matches_the_offline_estimate_on_snow() -> None:
             }
         },
     )
-    # One estimate frame per 1 ms period; a loaded CI machine may miss some periods
-    # (counted as overruns), so allow 10% fewer.
-    assert run.estimate_frames >= 0.9 * 2500
+    # One estimate frame per wake-up of the loop: a loaded machine misses periods (counted
+    # as overruns) and never sends a burst for them, so frames and wake-ups match exactly
+    # however loaded the machine is; the missed periods do not stop the run (2500 periods).
+    loop = run.summary["loop"]
+    assert run.estimate_frames == loop["wakeups"]
+    assert loop["wakeups"] + loop["overruns"] >= 2500
     assert run.summary["rx"]["bad_frames"] == 0
     snow_bus = run.metrics().plateaus[0]
     _, off = estimate(sc, truth, spec, EstimatorKind.IMPLICIT_STA, 1000.0)
