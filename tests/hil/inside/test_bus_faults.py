@@ -8,6 +8,7 @@ import contextlib
 import json
 import os
 import re
+import shutil
 import subprocess
 import time
 from pathlib import Path
@@ -27,7 +28,14 @@ def _estimate_message():  # type: ignore[no-untyped-def]
 
 
 def _ip(*args: str) -> None:
-    subprocess.run(["ip", "link", *args], check=True)
+    subprocess.run([_tool("ip"), "link", *args], check=True)
+
+
+def _tool(name: str) -> str:
+    """A system tool, also where the guest's PATH may not look (insmod and tc live in sbin)."""
+    found = shutil.which(name) or shutil.which(name, path="/usr/sbin:/sbin")
+    assert found is not None, f"{name} not found"
+    return found
 
 
 def _plug_queue(seconds: float) -> None:
@@ -35,8 +43,8 @@ def _plug_queue(seconds: float) -> None:
     release = os.uname().release
     module = Path(f"/usr/lib/uml/modules/{release}/kernel/net/sched/sch_plug.ko")
     if module.exists() and not Path("/sys/module/sch_plug").exists():
-        subprocess.run(["insmod", str(module)], check=True)
-    tc = ["tc", "qdisc"]
+        subprocess.run([_tool("insmod"), str(module)], check=True)
+    tc = [_tool("tc"), "qdisc"]
     subprocess.run([*tc, "add", "dev", CHANNEL, "root", "plug", "limit", "4096"], check=True)
     subprocess.run([*tc, "change", "dev", CHANNEL, "root", "plug", "block"], check=True)
     time.sleep(seconds)
