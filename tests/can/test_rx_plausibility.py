@@ -273,6 +273,13 @@ def test_a_slow_sender_drained_in_a_burst_is_judged_on_its_frame_times(feeder: F
     assert p.value("wheel_speed") == 28.0 and p.stats.implausible_gradient == 1
 
 
+def _read_as_they_come(feeder: Feeder, t0: float, base: int, n: int) -> None:
+    """Frames 1 ms apart, each read at once: the parser learns their spacing and clock."""
+    for k in range(n):
+        msg = feeder.frames.frame("WheelSpeedsFront", t0 + k * 1e-3, WheelSpeed_FL=33.0)
+        assert feeder.p.feed(msg, base + k * MS)
+
+
 def test_a_burst_lost_beyond_the_counters_range_is_counted_by_the_frames_times(
     feeder: Feeder,
 ) -> None:
@@ -282,10 +289,7 @@ def test_a_burst_lost_beyond_the_counters_range_is_counted_by_the_frames_times(
     # before the gap say 40 are missing: counted, and the frame is taken.
     p, frames = feeder.p, feeder.frames
     t0, base = 1_700_000_000.0, feeder.now
-    for k in range(20):  # read as they come: the parser learns spacing and clock offset
-        assert p.feed(
-            frames.frame("WheelSpeedsFront", t0 + k * 1e-3, WheelSpeed_FL=33.0), base + k * MS
-        )
+    _read_as_they_come(feeder, t0, base, 20)
     for k in range(20, 30):  # queued, read together after the stall
         assert p.feed(
             frames.frame("WheelSpeedsFront", t0 + k * 1e-3, WheelSpeed_FL=33.0), base + 80 * MS
@@ -302,10 +306,7 @@ def test_a_paused_sender_is_not_taken_for_lost_frames(feeder: Feeder) -> None:
     # it comes. Its counter is in sequence and nothing of ours was backed up: nothing lost.
     p, frames = feeder.p, feeder.frames
     t0, base = 1_700_000_000.0, feeder.now
-    for k in range(20):
-        assert p.feed(
-            frames.frame("WheelSpeedsFront", t0 + k * 1e-3, WheelSpeed_FL=33.0), base + k * MS
-        )
+    _read_as_they_come(feeder, t0, base, 20)
     lost0 = p.stats.lost_frames
     assert p.feed(frames.frame("WheelSpeedsFront", t0 + 0.219, WheelSpeed_FL=33.0), base + 219 * MS)
     assert p.stats.lost_frames == lost0
@@ -334,10 +335,7 @@ def test_a_counter_in_sequence_after_a_stall_of_both_ends_is_not_a_loss(feeder: 
     # waited for us, the next one carries the next counter. Nothing was lost.
     p, frames = feeder.p, feeder.frames
     t0, base = 1_700_000_000.0, feeder.now
-    for k in range(20):
-        assert p.feed(
-            frames.frame("WheelSpeedsFront", t0 + k * 1e-3, WheelSpeed_FL=33.0), base + k * MS
-        )
+    _read_as_they_come(feeder, t0, base, 20)
     assert p.feed(frames.frame("WheelSpeedsFront", t0 + 20e-3, WheelSpeed_FL=33.0), base + 220 * MS)
     lost0 = p.stats.lost_frames
     assert p.feed(frames.frame("WheelSpeedsFront", t0 + 0.220, WheelSpeed_FL=33.0), base + 221 * MS)
