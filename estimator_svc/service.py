@@ -116,23 +116,13 @@ def open_bus(cfg: ServiceConfig, mapping: Mapping) -> can.BusABC:
         "channel": cfg.bus.channel,
         "receive_own_messages": False,
         "fd": cfg.bus.fd,
-        "can_filters": mapping.can_filters() if cfg.bus.kernel_filters else None,
+        # The output IDs too: a frame with one of them comes from another node (our own
+        # frames are not looped back), which `Service` must notice to stop sending it.
+        "can_filters": mapping.can_filters(outputs=True) if cfg.bus.kernel_filters else None,
         "ignore_config": True,
     }
     if cfg.bus.bitrate > 0:
         kwargs["bitrate"] = cfg.bus.bitrate
-    if cfg.bus.kernel_filters:
-        # The output IDs too: a frame with one of them comes from another node (our own
-        # frames are not looped back), which `Service` must notice to stop sending it.
-        kwargs["can_filters"] = kwargs["can_filters"] + [
-            {
-                "can_id": m.frame_id,
-                "can_mask": 0x1FFFFFFF if m.is_extended else 0x7FF,
-                "extended": m.is_extended,
-            }
-            for m in (mapping.estimate, mapping.status)
-            if m is not None
-        ]
     return can.Bus(**kwargs)
 
 
@@ -151,13 +141,12 @@ def _link_up(interface: str, channel: str) -> None:
 
 def _healthy(out: est_mod.EstimatorOutput) -> bool:
     """Whether the observer's state and estimate are finite and within physical bounds."""
-    x = out.x
     e = out.estimate
+    # NaN compares false, so one bound catches non-finite values too.
     return bool(
-        np.isfinite(x).all()
-        and np.abs(x).max() < STATE_LIMIT
-        and math.isfinite(float(out.nu))
-        and (not e.valid or math.isfinite(float(e.xi)))
+        np.abs(out.x).max() < STATE_LIMIT
+        and abs(float(out.nu)) < math.inf
+        and (not e.valid or abs(float(e.xi)) < math.inf)
     )
 
 
@@ -292,11 +281,7 @@ class Service:
         self._reopen_attempt = 0
         self.tx_dropped = 0
         """Frames the kernel refused to queue (ENOBUFS: the transmit queue is full)."""
-        self._own_ids = {
-            (m.frame_id, m.is_extended): m.frame_id
-            for m in (self.mapping.estimate, self.mapping.status)
-            if m is not None
-        }
+        self._own_ids = self.mapping.output_ids()
         self.foreign_ids: dict[int, int] = {}
         """Output IDs another node was seen sending, with the count of its frames: we stop
         sending those."""
@@ -355,8 +340,7 @@ class Service:
                 break
             if mcap is not None:
                 mcap.record(mlog.RX, now_ns, _frame_values(msg))
-            key = (msg.arbitration_id, msg.is_extended_id)
-            if own and key in own and not msg.is_error_frame:
+            if (msg.arbitration_id, msg.is_extended_id) in own and not msg.is_error_frame:
                 self._foreign_sender(now_ns, msg.arbitration_id)
                 continue
             feed(msg, now_ns)
@@ -726,10 +710,10 @@ class Service:
 
     def _healthy_loop(self, tick: Tick) -> bool:
         """Whether the loop may feed systemd's watchdog: it keeps its period (no stall beyond
-        what it catches up) and its receive path works (the bus is open or being re-opened)."""
-        return tick.periods <= self.cfg.loop.max_catch_up + 1 and (
-            self.bus is not None or self._owns_bus
-        )
+        what it catches up). The receive path runs in this same loop, so a receive that hangs
+        stops the pings; a lost bus does not (it is being re-opened, and a restart would not
+        bring the link back sooner)."""
+        return tick.periods <= self.cfg.loop.max_catch_up + 1
 
     def run(self, duration_s: float | None = None) -> dict[str, Any]:
         """Run until `stop` (or SIGTERM/SIGINT when installed) or for ``duration_s``.

@@ -265,3 +265,13 @@ def test_catching_up_after_a_stall_sends_no_burst(ecu: SimulatedEcu) -> None:
     assert [m.arbitration_id for m in bus.sent] == [svc.mapping.estimate.frame_id]  # type: ignore[union-attr]
     assert all(m.dlc == svc.mapping.estimate.length for m in bus.sent)  # type: ignore[union-attr]
     bus.shutdown()
+
+
+def test_kernel_filters_pass_our_output_ids_so_a_foreign_sender_is_seen() -> None:
+    mapping = Service(cfg_mod.load(), bus=(bus := ScriptedBus())).mapping
+    bus.shutdown()
+    assert mapping.estimate is not None and mapping.status is not None
+    inputs = {(f["can_id"], f["extended"]) for f in mapping.can_filters()}
+    both = {(f["can_id"], f["extended"]) for f in mapping.can_filters(outputs=True)}
+    outputs = {(mapping.estimate.frame_id, False), (mapping.status.frame_id, False)}
+    assert inputs == set(mapping.rx) and both == inputs | outputs

@@ -143,15 +143,23 @@ class Mapping:
     status: TxMessage | None
     plausibility: Plausibility
 
-    def can_filters(self) -> list[dict[str, int | bool]]:
-        """Kernel filters that pass exactly the mapped input frames."""
+    def output_ids(self) -> frozenset[tuple[int, bool]]:
+        """(frame ID, extended) of the frames the service sends."""
+        return frozenset(
+            (m.frame_id, m.is_extended) for m in (self.estimate, self.status) if m is not None
+        )
+
+    def can_filters(self, outputs: bool = False) -> list[dict[str, int | bool]]:
+        """Kernel filters that pass exactly the mapped input frames, and with ``outputs`` the
+        service's own output IDs too (sent by anyone else, the service must see them)."""
+        ids = set(self.rx) | (self.output_ids() if outputs else set())
         return [
             {
                 "can_id": fid,
                 "can_mask": 0x1FFFFFFF if ext else 0x7FF,
                 "extended": ext,
             }
-            for (fid, ext) in sorted(self.rx)
+            for (fid, ext) in sorted(ids)
         ]
 
 
