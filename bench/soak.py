@@ -155,12 +155,21 @@ def main() -> int:
         f"({100 * drift:+.2f}%); loop missed {s['loop']['overruns']} of "
         f"{s['loop']['wakeups'] + s['loop']['overruns']}"
     )
+    worker = [(t, w) for t, _, w in g["rss_kb"] if w]
+    w_base = next((w for t, w in worker if t >= 60), worker[0][1] if worker else 0)
+    w_drift = (worker[-1][1] - w_base) / w_base if worker and w_base else float("nan")
+    if worker:
+        print(
+            f"  output worker RSS {w_base / 1024:.1f} MB at 1 min -> "
+            f"{worker[-1][1] / 1024:.1f} MB ({100 * w_drift:+.2f}%)"
+        )
     out = {"args": vars(args) | {"out": str(args.out)}, "guest": g, "stats": s}
     targets = {
         "no_crash": bool(g["service_alive_at_end"]) and g["service_exit"] == 0,
         # The estimator never had to start over (a stall beyond max_catch_up periods).
         "no_observer_restart": s["restarts"] == 0,
         "rss_drift_lt_1pct": abs(drift) < 0.01,
+        "worker_rss_drift_lt_1pct": abs(w_drift) < 0.01,
         "every_input_frame_accounted": accounted == sent,
     }
     return finish(out, args.out, targets)
