@@ -16,7 +16,8 @@ Nothing here waits on the worker:
   whole periods are dropped and counted as lost log or Zenoh records;
 * the worker reports its counters (records written, dropped, write errors,
   files, samples published) every `REPORT_S` on a second pipe, read without
-  blocking;
+  blocking and written without blocking either (a service that stops reading
+  costs reports, never the worker's progress);
 * if the worker dies, the loop counts what it could not hand over and starts a
   new worker every `RESPAWN_S`.
 
@@ -372,7 +373,7 @@ class WorkerZenoh:
 # -- the worker process ----------------------------------------------------------------------
 
 
-def _report(fd: int, logger: mlog.McapLogger | None, zen: ZenohOutput | None) -> None:
+def _counters(logger: mlog.McapLogger | None, zen: ZenohOutput | None) -> dict[str, Any]:
     msg: dict[str, Any] = {}
     if logger is not None:
         msg["log"] = {
@@ -389,7 +390,43 @@ def _report(fd: int, logger: mlog.McapLogger | None, zen: ZenohOutput | None) ->
             "queries": zen.queries,
             "matching": zen.matching,
         }
-    os.write(fd, _frame(msg))
+    return msg
+
+
+class _Reports:
+    """The worker's side of the back pipe: reports that never block the worker.
+
+    A service that stops reading (a loop stuck in a long period, a caller that never
+    polls) fills the pipe; a blocking write would then stall the worker, and with it the
+    log and Zenoh, until the loop's pending buffer overflowed. Here a report that does not
+    fit waits, part-written, for the pipe to drain, and the reports due meanwhile are
+    skipped: each carries all counters, so the next one sent replaces them.
+    """
+
+    def __init__(self, fd: int) -> None:
+        self.fd = fd
+        self._out = b""
+        self.skipped = 0
+        os.set_blocking(fd, False)
+
+    def send(self, msg: dict[str, Any]) -> None:
+        if self._out:
+            self.skipped += 1
+        else:
+            self._out = _frame(msg)
+        self.drain()
+
+    def drain(self) -> None:
+        with contextlib.suppress(BlockingIOError):
+            while self._out:
+                self._out = self._out[os.write(self.fd, self._out) :]
+
+    def last(self, msg: dict[str, Any]) -> None:
+        """The final counters, waiting for the pipe (the service reads it while it waits
+        for this process to end)."""
+        os.set_blocking(self.fd, True)
+        self.drain()
+        os.write(self.fd, _frame(msg))
 
 
 def _read_setup(fd: int) -> dict[str, Any]:
@@ -442,7 +479,8 @@ def worker_main(data_fd: int, back_fd: int) -> int:
             logger.finish()
         return 1
     os.write(back_fd, _frame({"ready": True}))
-    _report(back_fd, logger, zen)
+    reports = _Reports(back_fd)
+    reports.send(_counters(logger, zen))
     buf = bytearray()
     last_report = time.monotonic()
     record = logger.record if logger is not None else None
@@ -472,16 +510,17 @@ def worker_main(data_fd: int, back_fd: int) -> int:
                         else:
                             zen.publish_status(t_ns, values)
         now = time.monotonic()
-        if now - last_report >= REPORT_S:
-            last_report = now
-            with contextlib.suppress(OSError):
-                _report(back_fd, logger, zen)
+        with contextlib.suppress(OSError):  # EPIPE: the service is gone; the data pipe ends next
+            reports.drain()
+            if now - last_report >= REPORT_S:
+                last_report = now
+                reports.send(_counters(logger, zen))
     if zen is not None:
         zen.close()
     if logger is not None:
         logger.finish()
     with contextlib.suppress(OSError):
-        _report(back_fd, logger, zen)
+        reports.last(_counters(logger, zen))
     return 0
 
 

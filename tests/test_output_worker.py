@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import time
@@ -131,3 +132,40 @@ def test_a_dead_worker_is_counted_and_replaced(
     files = sorted(tmp_path.glob("*.mcap"))
     assert len(files) == 2
     assert _messages(svc.mcap.files[-1], "/estimate") >= 200
+
+
+def test_a_service_that_stops_reading_the_reports_never_stalls_the_worker(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    svc, bus = _service(tmp_path, flush_s=0.1)
+    svc.open()
+    worker = svc.worker
+    assert worker is not None and worker._proc is not None and svc.mcap is not None
+    ecu = _ecu()
+    _ticks(svc, bus, ecu, 0, 100)
+    # Fill the report pipe as a service that never polls would (with well-formed empty
+    # reports, so what the service reads afterwards still parses): the worker's end of it
+    # is the descriptor named on its command line.
+    pid = worker._proc.pid
+    back_fd = int(Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")[-2])
+    fill = os.open(f"/proc/{pid}/fd/{back_fd}", os.O_WRONLY | os.O_NONBLOCK)
+    try:
+        with contextlib.suppress(BlockingIOError):
+            while True:
+                os.write(fill, ow._frame({}))
+    finally:
+        os.close(fill)
+    time.sleep(3 * ow.REPORT_S)  # reports fall due into the full pipe
+    (path,) = tmp_path.glob("*.mcap")
+    size = path.stat().st_size
+    with monkeypatch.context() as m:
+        m.setattr(worker, "poll", lambda: None)  # and the service still does not read them
+        _ticks(svc, bus, ecu, 100, 500)
+    # The worker goes on writing: 500 periods reach the file within a few flushes (0.1 s).
+    t_end = time.monotonic() + 5.0
+    while path.stat().st_size == size and time.monotonic() < t_end:
+        time.sleep(0.05)
+    assert path.stat().st_size > size
+    svc.close()
+    assert _messages(path, "/estimate") == 600
+    assert svc.mcap.written >= 600 * 5 and worker.lost_log == 0
