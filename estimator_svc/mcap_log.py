@@ -38,6 +38,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, BinaryIO, Protocol
 
+from mcap.data_stream import RecordBuilder
 from mcap.writer import CompressionType, Writer
 
 WRITE_INTERVAL_S = 0.1
@@ -192,6 +193,40 @@ def _encode(topic: int, values: tuple[Any, ...]) -> dict[str, Any]:
         "file": file,
         "line": line,
     }
+
+
+class _PackedChunkIndexes:
+    """A file's chunk index records, serialised as each chunk closes.
+
+    mcap's `Writer` keeps one ``ChunkIndex`` object per chunk (about 1.1 KB with its dict
+    of per-channel offsets) until ``finish`` writes them to the summary: the worker's memory
+    grew by that much per chunk for the life of a file. The same records serialised take
+    about 155 bytes each. ``finish`` only calls ``write`` on each item of its list, so one
+    of these standing first in the list stands in for every chunk packed so far, and the
+    file comes out byte for byte the same (tests/test_mcap_log.py checks).
+    """
+
+    def __init__(self) -> None:
+        self.data = bytearray()
+
+    def write(self, stream: RecordBuilder) -> None:
+        stream.write(self.data)
+
+
+def _pack_chunk_indexes(writer: Writer) -> None:
+    """Move the chunk indexes the writer holds as objects into its packed record."""
+    indexes = getattr(writer, "_Writer__chunk_indices", None)
+    if not indexes:
+        return  # none yet (or an mcap without that list: it keeps its own)
+    if not isinstance(indexes[0], _PackedChunkIndexes):
+        indexes.insert(0, _PackedChunkIndexes())
+    if len(indexes) == 1:
+        return
+    builder = RecordBuilder()
+    for index in indexes[1:]:
+        index.write(builder)
+    indexes[0].data += builder.end()
+    del indexes[1:]
 
 
 def file_sha256(path: Path) -> str:
@@ -365,6 +400,8 @@ class McapLogger:
             if self._writer is not None and now - self._flushed_at >= self.cfg.flush_s:
                 self._writer.flush()  # closes the chunk: a crash loses at most flush_s
                 self._flushed_at = now
+            if self._writer is not None:
+                _pack_chunk_indexes(self._writer)
             size = self._stream.tell() if self._stream is not None else 0
             if size >= self.cfg.rotate_mib * 2**20 or now - self._opened_at >= self.cfg.rotate_s:
                 self._close_file()

@@ -241,3 +241,85 @@ def test_the_logged_configuration_holds_no_password() -> None:
     )
     tables = run_metadata(cfg)["config"]["toml_tables"]
     assert "s3cret-pw" not in tables and "transport/auth/usrpwd/password" in tables
+
+
+class _Sink(io.RawIOBase):
+    """A write-only file that keeps only its length and a hash (so it holds no memory)."""
+
+    def __init__(self) -> None:
+        import hashlib
+
+        self.size = 0
+        self.sha = hashlib.sha256()
+
+    def writable(self) -> bool:
+        return True
+
+    def write(self, b: bytes) -> int:  # type: ignore[override]
+        self.sha.update(b)
+        self.size += len(b)
+        return len(b)
+
+    def tell(self) -> int:
+        return self.size
+
+
+def _chunked_file(pack: bool, chunks: int) -> tuple[str, int]:
+    """The SHA-256 of a file of ``chunks`` small chunks on every topic's channel, its chunk
+    indexes packed as the logger packs them (after each chunk) or left to mcap; and the
+    bytes the writer still holds (tracemalloc) just before ``finish``."""
+    import tracemalloc
+
+    from mcap.writer import CompressionType, Writer
+
+    out = _Sink()
+    tracemalloc.start()
+    w = Writer(out, chunk_size=1 << 20, compression=CompressionType.ZSTD)
+    w.start(profile="", library="test")
+    ids = [
+        w.register_channel(name, "json", w.register_schema(name, "jsonschema", b"{}"))
+        for name in TOPICS
+    ]
+    held = tracemalloc.get_traced_memory()[0]
+    for c in range(chunks):
+        for k, cid in enumerate(ids):
+            t = (c * len(ids) + k) * 1000
+            w.add_message(cid, log_time=t, data=b'{"x": %d}' % t, publish_time=t)
+        w.flush()  # one chunk, as the logger's flush every flush_s closes one
+        if pack:
+            mlog._pack_chunk_indexes(w)
+    held = tracemalloc.get_traced_memory()[0] - held
+    tracemalloc.stop()
+    w.finish()
+    return out.sha.hexdigest(), held
+
+
+def test_packed_chunk_indexes_write_the_same_file_in_a_fraction_of_the_memory(
+    tmp_path: Path,
+) -> None:
+    plain, held_plain = _chunked_file(False, 2000)
+    packed, held_packed = _chunked_file(True, 2000)
+    assert packed == plain  # byte for byte: the summary's chunk index group is the same
+    # One packed index of 7 channels is 85 + 7 * 10 bytes; mcap's object with its dict
+    # about 1.1 KB. A third is a wide margin for allocator rounding, and still fails if
+    # mcap renames the list the packing reaches into (then nothing is packed).
+    per_chunk_plain, per_chunk_packed = held_plain / 2000, held_packed / 2000
+    assert per_chunk_plain > 800, per_chunk_plain
+    assert per_chunk_packed < per_chunk_plain / 3, (per_chunk_packed, per_chunk_plain)
+
+    # The logger packs as it goes: its many-chunk file reads back through the index.
+    cfg = cfg_mod.load(overrides=_log_cfg(tmp_path, chunk_kib=1)).log
+    logger = mlog.McapLogger(cfg, {}, 0)
+    logger.start()
+    for k in range(3000):
+        logger.record(mlog.LOOP, k * 1_000_000, (k, 1.0, 1, 0))
+        if k % 500 == 0:
+            time.sleep(2 * mlog.WRITE_INTERVAL_S)  # several writer cycles, each packing
+    logger.finish()
+    with logger.files[0].open("rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        assert summary is not None and summary.statistics is not None
+        assert len(summary.chunk_indexes) == summary.statistics.chunk_count > 20
+        loops = [json.loads(m.data)["index"] for _, _, m in reader.iter_messages(["/loop"])]
+    assert loops == list(range(3000))
