@@ -5,12 +5,13 @@
 
 Inside a UML guest (`tests/hil/uml.py`): the service (log and Zenoh on, kernel filters on),
 sim-ecu sending every plant message at ``--cycle-ms`` (the paper scenario repeated) and
-``cangen`` adding ``--unrelated`` frames/s on an ID nobody maps. RSS of the service and of
-its output worker every 10 s; at the end the ECU's sent counts against what the service
-received (every mapped frame received, rejected, or counted missing from the 4-bit counter
-sequence), its exit status, restarts and loop figures. The guest's system calls cost
-43-80 us each (bench/uml_syscalls.py), so the rates it can carry are lower than a real
-kernel's; the table says what it carried.
+``bench/can_traffic.py`` adding ``--unrelated`` frames/s on an ID nobody maps (in 10 ms
+bursts of one system call: ``cangen``'s call per frame starved the guest). RSS of the
+service and of its output worker every 10 s; at the end the ECU's sent counts against what
+the service received (every mapped frame received, rejected, or counted missing from the
+4-bit counter sequence), its exit status, restarts and loop figures. The guest's system
+calls cost 40-300 us each (bench/uml_syscalls.py), so the rates it can carry are lower than
+a real kernel's; the table says what it carried.
 """
 
 from __future__ import annotations
@@ -49,9 +50,9 @@ ecu = subprocess.Popen([py, "-m", "sim_ecu.cli", "run", "--scenario", "paper",
                         "--interface", "socketcan", "--channel", "vcan0",
                         "--all-cycles-ms", str(cycle_ms), "--duration", str(minutes * 60 + 5)],
                        stdout=subprocess.PIPE, stderr=open(res / "ecu.err", "wb"))
-gap_ms = 1000.0 / unrelated if unrelated > 0 else 0
-gen = subprocess.Popen(["cangen", "vcan0", "-g", f"{gap_ms:.3f}", "-I", "555", "-L", "8",
-                        "-D", "i"]) if unrelated > 0 else None
+gen = subprocess.Popen([py, str(Path.cwd() / "bench" / "can_traffic.py"), "vcan0", "--rate",
+                        str(unrelated), "--id", "0x555"],
+                       stdout=subprocess.PIPE) if unrelated > 0 else None
 
 def rss_kb(pid):
     try:
@@ -82,8 +83,10 @@ while time.monotonic() - t0 < minutes * 60:
         break
 ecu.send_signal(signal.SIGINT)
 ecu_out, _ = ecu.communicate(60)
+unrelated_sent = None
 if gen is not None:
-    gen.terminate(); gen.wait(10)
+    gen.terminate()
+    unrelated_sent = json.loads(gen.communicate(10)[0].decode().strip().splitlines()[-1])
 time.sleep(0.5)
 alive = svc.poll() is None
 svc.send_signal(signal.SIGTERM)
@@ -91,7 +94,7 @@ svc.wait(60)
 (res / "soak_guest.json").write_text(json.dumps({
     "service_alive_at_end": alive, "service_exit": svc.returncode,
     "ecu": json.loads(ecu_out.decode().strip().splitlines()[-1]) if ecu_out.strip() else None,
-    "rss_kb": samples,
+    "rss_kb": samples, "unrelated": unrelated_sent,
 }))
 """
 
@@ -146,6 +149,9 @@ def main() -> int:
         f"  service alive at the end: {g['service_alive_at_end']}, exit {g['service_exit']}, "
         f"observer restarts {s['restarts']}, bus lost {s['bus']['lost']}"
     )
+    if g.get("unrelated"):
+        u = g["unrelated"]
+        print(f"  unrelated frames sent {u['sent']} (ENOBUFS {u['enobufs']})")
     print(
         f"  mapped frames sent {sent}, received {rx['frames']}, counted missing "
         f"{rx['lost_frames']}: accounted {accounted} ({accounted - sent:+d})"
