@@ -297,6 +297,11 @@ class McapLogger:
             return
         self._queue.append((topic, t_mono_ns, values))
 
+    @property
+    def queued(self) -> int:
+        """Records waiting for the writer thread."""
+        return len(self._queue)
+
     # -- writer side -------------------------------------------------------------------------
 
     def start(self) -> None:

@@ -55,7 +55,21 @@ PENDING_LIMIT = 8 << 20
 PIPE_BYTES = 1 << 20
 """Pipe capacity asked for (the unprivileged maximum by default)."""
 REPORT_S = 0.5
+READ_BYTES = 64 << 10
+"""The most taken from the pipe at a time (about 100 periods of records)."""
+INTAKE_RECORDS = 4096
+"""Log records the worker takes ahead of its MCAP writer (about 0.6 s at 1 kHz). Beyond it the
+records wait in the pipe and in the service's pending buffer, as bytes: taken in as Python
+objects after a stall, a backlog raised this process's memory for good (the allocator keeps
+what it has once used), to a new high with each longer stall."""
 POLL_S = 0.005
+WORKER_MALLOC = {"MALLOC_MMAP_THRESHOLD_": str(128 << 10)}
+"""glibc's allocator for the worker, unless the environment says otherwise: buffers from 128 KiB
+up (the 1 MiB MCAP chunk, its compressed copy) always mapped on their own and unmapped when
+freed. By default glibc raises that threshold after the first such free, and from then on the
+chunk buffers came from the heap, which kept growing by fragments: the worker's memory crept
+by 0.36 MB a minute in a run at 1 kHz with the worker stopped for up to 2 s every 5 s, and
+showed no trend with this (39.5 MB at 1 min, 39.8 MB at 3 min)."""
 """How often the worker takes what the loop wrote: samples reach Zenoh within about this."""
 RESPAWN_S = 1.0
 START_TIMEOUT_S = 20.0
@@ -146,6 +160,7 @@ class OutputWorker:
                 [sys.executable, "-m", "estimator_svc.output_worker", str(data_r), str(back_w)],
                 pass_fds=(data_r, back_w),
                 stdin=subprocess.DEVNULL,
+                env=WORKER_MALLOC | dict(os.environ),
             )
         finally:
             os.close(data_r)
@@ -373,10 +388,13 @@ class WorkerZenoh:
 # -- the worker process ----------------------------------------------------------------------
 
 
-def _counters(logger: mlog.McapLogger | None, zen: ZenohOutput | None) -> dict[str, Any]:
+def _counters(
+    logger: mlog.McapLogger | None, zen: ZenohOutput | None, queue_peak: int = 0
+) -> dict[str, Any]:
     msg: dict[str, Any] = {}
     if logger is not None:
         msg["log"] = {
+            "queue_peak": queue_peak,
             "written": logger.written,
             "dropped": logger.dropped,
             "write_errors": logger.write_errors,
@@ -481,6 +499,7 @@ def worker_main(data_fd: int, back_fd: int) -> int:
     os.write(back_fd, _frame({"ready": True}))
     reports = _Reports(back_fd)
     reports.send(_counters(logger, zen))
+    queue_peak = 0
     buf = bytearray()
     last_report = time.monotonic()
     record = logger.record if logger is not None else None
@@ -490,9 +509,9 @@ def worker_main(data_fd: int, back_fd: int) -> int:
         # Polled, not waited on: a write into a pipe nobody sleeps on wakes no one, which
         # keeps the loop's hand-over at a couple of microseconds.
         time.sleep(POLL_S)
-        while True:
+        while logger is None or logger.queued < INTAKE_RECORDS:
             try:
-                chunk = os.read(data_fd, 1 << 20)
+                chunk = os.read(data_fd, READ_BYTES)
             except BlockingIOError:
                 break
             if not chunk:
@@ -509,18 +528,20 @@ def worker_main(data_fd: int, back_fd: int) -> int:
                             zen.publish_estimate(t_ns, values)
                         else:
                             zen.publish_status(t_ns, values)
+        if logger is not None:
+            queue_peak = max(queue_peak, logger.queued)
         now = time.monotonic()
         with contextlib.suppress(OSError):  # EPIPE: the service is gone; the data pipe ends next
             reports.drain()
             if now - last_report >= REPORT_S:
                 last_report = now
-                reports.send(_counters(logger, zen))
+                reports.send(_counters(logger, zen, queue_peak))
     if zen is not None:
         zen.close()
     if logger is not None:
         logger.finish()
     with contextlib.suppress(OSError):
-        reports.last(_counters(logger, zen))
+        reports.last(_counters(logger, zen, queue_peak))
     return 0
 
 

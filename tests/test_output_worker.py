@@ -169,3 +169,26 @@ def test_a_service_that_stops_reading_the_reports_never_stalls_the_worker(
     svc.close()
     assert _messages(path, "/estimate") == 600
     assert svc.mcap.written >= 600 * 5 and worker.lost_log == 0
+
+
+def test_after_a_stall_the_backlog_waits_in_the_pipe_not_in_the_workers_memory(
+    tmp_path: Path,
+) -> None:
+    svc, bus = _service(tmp_path)
+    svc.open()
+    worker = svc.worker
+    assert worker is not None and worker._proc is not None and svc.mcap is not None
+    ecu = _ecu()
+    os.kill(worker._proc.pid, signal.SIGSTOP)
+    try:
+        _ticks(svc, bus, ecu, 0, 1500)  # ~0.7 MB: fits in the pipe and the pending buffer
+    finally:
+        os.kill(worker._proc.pid, signal.SIGCONT)
+    svc.close()
+    (path,) = svc.mcap.files
+    assert _messages(path, "/estimate") == 1500 and worker.lost_log == 0
+    # 1500 periods are 10,500 log records; taken in as they come, 10,452 of them queued at
+    # once (measured with the limit lifted). The worker takes them as its writer drains
+    # them: at most the intake limit plus one read of READ_BYTES (5281 measured).
+    peak = worker.counter("log", "queue_peak")
+    assert 0 < peak <= 7000, peak
