@@ -9,9 +9,11 @@ sim-ecu sending every plant message at ``--cycle-ms`` (the paper scenario repeat
 bursts of one system call: ``cangen``'s call per frame starved the guest). RSS of the
 service and of its output worker every 10 s; at the end the ECU's sent counts against what
 the service received (every mapped frame received, rejected, or counted missing from the
-4-bit counter sequence), its exit status, restarts and loop figures. The guest's system
-calls cost 40-300 us each (bench/uml_syscalls.py), so the rates it can carry are lower than
-a real kernel's; the table says what it carried.
+4-bit counter sequence), its exit status, restarts and loop figures. Memory drift is taken
+over the last 10 minutes, never from before the first minute: a soak longer than 11
+minutes leaves the start-up's warm-up out. The guest's system calls cost 40-300 us each
+(bench/uml_syscalls.py), so the rates it can carry are lower than a real kernel's; the
+table says what it carried.
 """
 
 from __future__ import annotations
@@ -139,7 +141,10 @@ def main() -> int:
     rx = s["rx"]
     accounted = rx["frames"] + rx["lost_frames"]
     rss = [(t, a) for t, a, _ in g["rss_kb"] if a]
-    base = next((a for t, a in rss if t >= 60), rss[0][1] if rss else 0)
+    # Drift over the last 10 minutes, after the first minute at the least (a longer soak
+    # leaves the start-up's warm-up out of it).
+    t_base = max(60.0, (rss[-1][0] if rss else 0.0) - 600.0)
+    base = next((a for t, a in rss if t >= t_base), rss[0][1] if rss else 0)
     drift = (rss[-1][1] - base) / base if rss and base else float("nan")
     print(
         f"soak {args.minutes:g} min in UML: inputs every {args.cycle_ms:g} ms, loop "
@@ -157,16 +162,16 @@ def main() -> int:
         f"{rx['lost_frames']}: accounted {accounted} ({accounted - sent:+d})"
     )
     print(
-        f"  RSS {base / 1024:.1f} MB at 1 min -> {rss[-1][1] / 1024:.1f} MB "
+        f"  RSS {base / 1024:.1f} MB at {t_base / 60:.1f} min -> {rss[-1][1] / 1024:.1f} MB "
         f"({100 * drift:+.2f}%); loop missed {s['loop']['overruns']} of "
         f"{s['loop']['wakeups'] + s['loop']['overruns']}"
     )
     worker = [(t, w) for t, _, w in g["rss_kb"] if w]
-    w_base = next((w for t, w in worker if t >= 60), worker[0][1] if worker else 0)
+    w_base = next((w for t, w in worker if t >= t_base), worker[0][1] if worker else 0)
     w_drift = (worker[-1][1] - w_base) / w_base if worker and w_base else float("nan")
     if worker:
         print(
-            f"  output worker RSS {w_base / 1024:.1f} MB at 1 min -> "
+            f"  output worker RSS {w_base / 1024:.1f} MB at {t_base / 60:.1f} min -> "
             f"{worker[-1][1] / 1024:.1f} MB ({100 * w_drift:+.2f}%)"
         )
     out = {"args": vars(args) | {"out": str(args.out)}, "guest": g, "stats": s}

@@ -63,6 +63,7 @@ records wait in the pipe and in the service's pending buffer, as bytes: taken in
 objects after a stall, a backlog raised this process's memory for good (the allocator keeps
 what it has once used), to a new high with each longer stall."""
 POLL_S = 0.005
+"""How often the worker takes what the loop wrote: samples reach Zenoh within about this."""
 WORKER_MALLOC = {"MALLOC_MMAP_THRESHOLD_": str(128 << 10)}
 """glibc's allocator for the worker, unless the environment says otherwise: buffers from 128 KiB
 up (the 1 MiB MCAP chunk, its compressed copy) always mapped on their own and unmapped when
@@ -70,7 +71,6 @@ freed. By default glibc raises that threshold after the first such free, and fro
 chunk buffers came from the heap, which kept growing by fragments: the worker's memory crept
 by 0.36 MB a minute in a run at 1 kHz with the worker stopped for up to 2 s every 5 s, and
 showed no trend with this (39.5 MB at 1 min, 39.8 MB at 3 min)."""
-"""How often the worker takes what the loop wrote: samples reach Zenoh within about this."""
 RESPAWN_S = 1.0
 START_TIMEOUT_S = 20.0
 _F_SETPIPE_SZ = 1031
@@ -424,13 +424,10 @@ class _Reports:
     def __init__(self, fd: int) -> None:
         self.fd = fd
         self._out = b""
-        self.skipped = 0
         os.set_blocking(fd, False)
 
     def send(self, msg: dict[str, Any]) -> None:
-        if self._out:
-            self.skipped += 1
-        else:
+        if not self._out:  # else this one is skipped
             self._out = _frame(msg)
         self.drain()
 
