@@ -121,6 +121,7 @@ def run_on_virtual_bus(
     on_tick: Callable[[TickRecord], None] | None = None,
     service_ready: Callable[[Service], None] | None = None,
     stop: threading.Event | None = None,
+    cycle_s: dict[str, float] | None = None,
 ) -> BusRun:
     """Run the ECU and the service on a private virtual channel.
 
@@ -132,12 +133,15 @@ def run_on_virtual_bus(
     on_tick : called by the service every period (from its thread).
     service_ready : called with the service before its loop starts.
     stop : set to end the run early.
+    cycle_s : the ECU's cycle-time overrides by message name [s].
     """
     channel = f"friction-demo-{next(_channels)}"
     tables = cfg_mod.merge(overrides or {}, {"bus": {"interface": "virtual", "channel": channel}})
     cfg = cfg_mod.load(overrides=tables)
     truth = truth if truth is not None else cached_truth(scenario)
-    ecu = SimulatedEcu(EcuConfig(scenario, sensors, duration_s=seconds), truth)
+    ecu = SimulatedEcu(
+        EcuConfig(scenario, sensors, duration_s=seconds, cycle_s=dict(cycle_s or {})), truth
+    )
     duration = ecu.duration_s
     mk = {"interface": "virtual", "channel": channel, "ignore_config": True}
     svc_bus = can.Bus(receive_own_messages=False, **mk)
