@@ -198,7 +198,7 @@ def _encode(topic: int, values: tuple[Any, ...]) -> dict[str, Any]:
 class _PackedChunkIndexes:
     """A file's chunk index records, serialised as each chunk closes.
 
-    mcap's `Writer` keeps one ``ChunkIndex`` object per chunk (about 1.1 KB with its dict
+    mcap's `Writer` keeps one ``ChunkIndex`` object per chunk (856 B with its dict
     of per-channel offsets) until ``finish`` writes them to the summary: the worker's memory
     grew by that much per chunk for the life of a file. The same records serialised take
     about 155 bytes each. ``finish`` only calls ``write`` on each item of its list, so one

@@ -301,8 +301,8 @@ def test_packed_chunk_indexes_write_the_same_file_in_a_fraction_of_the_memory(
     packed, held_packed = _chunked_file(True, 2000)
     assert packed == plain  # byte for byte: the summary's chunk index group is the same
     # One packed index of 7 channels is 85 + 7 * 10 bytes; mcap's object with its dict
-    # about 1.1 KB. A third is a wide margin for allocator rounding, and still fails if
-    # mcap renames the list the packing reaches into (then nothing is packed).
+    # 856 bytes (measured: 155 and 856). A third is a wide margin for allocator rounding,
+    # and still fails if mcap renames the list the packing reaches into (nothing packed).
     per_chunk_plain, per_chunk_packed = held_plain / 2000, held_packed / 2000
     assert per_chunk_plain > 800, per_chunk_plain
     assert per_chunk_packed < per_chunk_plain / 3, (per_chunk_packed, per_chunk_plain)
