@@ -9,7 +9,7 @@ from estimator_svc.bus_run import run_on_scheduled_bus, run_on_virtual_bus
 from estimator_svc.core.estimator import EstimatorKind
 from estimator_svc.simulate import declared_noise, estimate, metrics_of
 from sim_ecu.ecu import PLANT_MESSAGES
-from sim_ecu.scenarios import NoiseModel, default_sensors, get_scenario
+from sim_ecu.scenarios import NoiseModel, SensorSpec, default_sensors, get_scenario
 
 from .conftest import truth_of
 
@@ -21,8 +21,8 @@ from .conftest import truth_of
 PERIOD_MS = 2.0
 
 
-def _overrides(spec: object, period_ms: float) -> dict[str, dict[str, float]]:
-    noise = declared_noise(get_scenario("paper"), spec)  # type: ignore[arg-type]
+def _overrides(spec: SensorSpec, period_ms: float) -> dict[str, dict[str, float]]:
+    noise = declared_noise(get_scenario("paper"), spec)
     return {
         "loop": {"period_ms": period_ms},
         "estimator": {
