@@ -63,7 +63,11 @@ records wait in the pipe and in the service's pending buffer, as bytes: taken in
 objects after a stall, a backlog raised this process's memory for good (the allocator keeps
 what it has once used), to a new high with each longer stall."""
 POLL_S = 0.005
-"""How often the worker takes what the loop wrote: samples reach Zenoh within about this."""
+"""How often the worker takes what the loop wrote, at the fastest: samples reach Zenoh within
+about this. A loop slower than this writes once a period, and the worker polls once a period
+(`OutputWorker`'s ``poll_s``): the polls in between found nothing, and on a system where a
+system call is dear (user-mode-linux: ~265 us on a slow host) their 200 wake-ups a second
+took a fifth of the CPU."""
 WORKER_MALLOC = {"MALLOC_MMAP_THRESHOLD_": str(128 << 10)}
 """glibc's allocator for the worker, unless the environment says otherwise: buffers from 128 KiB
 up (the 1 MiB MCAP chunk, its compressed copy) always mapped on their own and unmapped when
@@ -107,6 +111,11 @@ class OutputWorker:
         As for `McapLogger` (``log_cfg`` None: no log).
     zenoh_cfg, corner, effective_config
         As for `ZenohOutput` (``zenoh_cfg`` None: no Zenoh).
+    loop_cpus
+        The control loop's CPUs, which the worker leaves alone.
+    poll_s
+        How often the worker takes what the loop wrote [s]: the loop's period, never below
+        `POLL_S`.
     """
 
     def __init__(
@@ -118,10 +127,12 @@ class OutputWorker:
         corner: str,
         effective_config: dict[str, Any],
         loop_cpus: tuple[int, ...] = (),
+        poll_s: float = POLL_S,
     ) -> None:
         self._setup = pickle.dumps(
             {
                 "loop_cpus": loop_cpus,
+                "poll_s": max(POLL_S, poll_s),
                 "log": log_cfg,
                 "metadata": metadata,
                 "offset_ns": clock_offset_ns,
@@ -502,10 +513,11 @@ def worker_main(data_fd: int, back_fd: int) -> int:
     record = logger.record if logger is not None else None
     os.set_blocking(data_fd, False)
     ended = False
+    poll_s = setup["poll_s"]
     while not ended:
         # Polled, not waited on: a write into a pipe nobody sleeps on wakes no one, which
         # keeps the loop's hand-over at a couple of microseconds.
-        time.sleep(POLL_S)
+        time.sleep(poll_s)
         while logger is None or logger.queued < INTAKE_RECORDS:
             try:
                 chunk = os.read(data_fd, READ_BYTES)

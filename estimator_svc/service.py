@@ -308,6 +308,7 @@ class Service:
                 cfg.estimator.corner,
                 cfg.raw,
                 cfg.loop.cpu_affinity,
+                poll_s=cfg.loop.period_s,
             )
             self.zenoh = WorkerZenoh(self.worker) if cfg.zenoh.enabled else None
             self.mcap = WorkerLog(self.worker) if cfg.log.enabled else None

@@ -192,3 +192,38 @@ def test_after_a_stall_the_backlog_waits_in_the_pipe_not_in_the_workers_memory(
     # them: at most the intake limit plus one read of READ_BYTES (5281 measured).
     peak = worker.counter("log", "queue_peak")
     assert 0 < peak <= 7000, peak
+
+
+def _wakeups(pid: int) -> int:
+    """Voluntary context switches of a process's main thread: one per sleep it wakes from."""
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("voluntary_ctxt_switches:"):
+            return int(line.split()[1])
+    raise AssertionError("no voluntary_ctxt_switches in /proc status")
+
+
+def test_the_worker_polls_once_a_period_of_a_slow_loop(tmp_path: Path) -> None:
+    # A 50 ms loop writes once every 50 ms; polling every 5 ms (POLL_S) would wake the worker
+    # 200 times a second for nothing.
+    cfg = cfg_mod.load(
+        overrides={
+            "log": {"enabled": True, "directory": str(tmp_path)},
+            "loop": {"output_worker": "process", "period_ms": 50},
+        }
+    )
+    svc = Service(cfg, bus=ScriptedBus())
+    svc.open()
+    try:
+        assert svc.worker is not None and svc.worker._proc is not None
+        pid = svc.worker._proc.pid
+        time.sleep(0.5)  # past its start-up
+        n0, t0 = _wakeups(pid), time.monotonic()
+        time.sleep(2.0)
+        n, dt = _wakeups(pid) - n0, time.monotonic() - t0
+    finally:
+        svc.close()
+    # About dt / 50 ms = 40 sleeps, plus the odd wait for the writer's lock. At 5 ms it would
+    # be ~400 (fewer only on a machine too slow to wake it that often). The bound allows
+    # twice the expected number.
+    assert n <= 2 * dt / 0.05, n
+    assert n >= 0.25 * dt / 0.05, n  # and it does poll (a quarter: a slow host wakes it late)
