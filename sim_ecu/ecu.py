@@ -339,6 +339,9 @@ class SimulatedEcu:
                 t_s, _, name = nominal[i]
                 i += 1
                 msg = self.frame(name, t_s)
+                # Its nominal time, until the bus stamps it (python-can's virtual bus does;
+                # SocketCAN ignores it on send): what a capture checks the schedule against.
+                msg.timestamp = self.t0_wall_ns * 1e-9 + t_s
                 if any(w.contains(t_s) for w in faults.pauses):
                     self.stats.paused += 1
                     continue

@@ -89,7 +89,15 @@ def test_demo_writes_summary_and_plot(tmp_path: Path) -> None:
     res = _run("demo", "--seconds", "1.5", "--no-live", "--out", str(out))
     assert res.returncode == 0, res.stderr
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["scenario"] == "paper" and summary["estimate_frames"] > 1000
+    assert summary["scenario"] == "paper"
+    # One estimate frame per wake-up, and every 1 ms period of the 1.5 s run is either a
+    # wake-up or a counted overrun (a slow host misses many; none may go unaccounted).
+    # Slack: the listener may miss the last frame or two as the run stops. The service runs
+    # a little longer than the ECU's 1.5 s, and not longer than the demo took.
+    loop = summary["service"]["loop"]
+    assert abs(summary["estimate_frames"] - loop["wakeups"]) <= 2
+    assert 1500 <= loop["wakeups"] + loop["overruns"] <= 1000 * summary["wall_s"]
+    assert summary["estimate_frames"] > 150
     assert summary["plateaus"][0]["surface"] == "snow"
     assert (out / "xi.png").stat().st_size > 10_000
     assert "median err" in res.stdout

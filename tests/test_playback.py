@@ -72,7 +72,15 @@ def test_the_service_mcap_replays_bit_for_bit(tmp_path: Path) -> None:
     assert svc.mcap is not None and svc.mcap.dropped == 0
     (path,) = svc.mcap.files
     records = replay(cfg, periods_of(path, cfg.loop.period_s))
-    assert len(records) > 1800
+    # One record per wake-up; every period of the 2 s is either one or counted as missed
+    # (a slow host misses many: the check is that none goes unaccounted). The run ends at
+    # the first wake-up at or past period 2000, so it may overshoot by the longest late
+    # wake-up, in periods.
+    loop = svc.summary()["loop"]
+    assert len(records) == loop["wakeups"]
+    overshoot = loop["lateness_max_us"] / 1000.0 + 1
+    assert 2000 <= loop["wakeups"] + loop["overruns"] <= 2000 + overshoot
+    assert len(records) > 200  # enough periods to compare (a tenth of them)
     assert compare_with_log(path, records) == 0
     assert abs(records[-1].xi - 4.0) < 0.05
 

@@ -76,9 +76,11 @@ def test_pause_and_drops_in_real_time() -> None:
     stats = ecu.run(bus)
     t0 = ecu.t0_mono_ns * 1e-9
     times = np.array([t - t0 for t, _ in bus.sent])
-    # Nothing leaves during the pause (frames due in it are skipped, not delayed); allow the
-    # 2 ms a frame due just before the window may be late on a loaded machine.
-    assert not np.any((times > 0.102) & (times < 0.2))
+    due = np.array([m.timestamp - ecu.t0_wall_ns * 1e-9 for _, m in bus.sent])
+    # Frames due in the pause are skipped, not delayed: none is sent, however late the ECU
+    # runs (a slow host sends the frames due before the pause inside it, late).
+    assert not np.any((due >= 0.1) & (due < 0.2))
+    assert np.all(times >= due - 1e-6)  # never early
     total = sum(1 for _ in ecu.schedule())
     assert stats.paused > 0 and sum(stats.sent.values()) + stats.dropped + stats.paused == total
     # Drops are Bernoulli(0.25) over the frames outside the pause: within 5 sigma.
