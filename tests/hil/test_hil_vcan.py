@@ -21,6 +21,10 @@ from .uml import GUEST_RESULTS_DIR, run_in_uml, uml_available
 
 REPO = Path(__file__).resolve().parents[2]
 INSIDE = "tests/hil/inside"
+UML_PERIOD_MS = 10
+UML_CYCLE_MS = 20
+"""The suite's loop period and sim-ecu's input cycle inside UML (see
+tests/hil/inside/conftest.py)."""
 EXPECTED_TESTS = 5
 
 
@@ -82,7 +86,8 @@ def test_hil_suite_on_vcan(tmp_path: Path) -> None:
             cwd=REPO,
             env={
                 "HIL_INSIDE": "1",
-                "HIL_PERIOD_MS": "10",
+                "HIL_PERIOD_MS": os.environ.get("HIL_PERIOD_MS", str(UML_PERIOD_MS)),
+                "HIL_CYCLE_MS": os.environ.get("HIL_CYCLE_MS", str(UML_CYCLE_MS)),
                 "FRICTION_CACHE_DIR": f"{GUEST_RESULTS_DIR}/cache",
                 "PYTHONPATH": str(REPO),
             },

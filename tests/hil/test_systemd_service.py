@@ -24,8 +24,9 @@ out; the tests below check:
    (RestartPreventExitStatus=2).
 
 The unit is used as shipped, with one test-only drop-in (:func:`drop_in`).  The guest's
-configuration is deploy/estimator.toml with the bus on ``vcan0`` and a 10 ms loop: every
-system call in UML is a ptrace round trip, so the 1 ms loop of a real kernel cannot keep up
+configuration is deploy/estimator.toml with the bus on ``vcan0``, a 10 ms loop and the inputs
+every 20 ms: every system call in UML is a ptrace round trip, so the 1 ms loop of a real kernel
+cannot keep up, and on a loaded host neither can a 10 ms loop with its inputs at the same rate
 (see tests/hil/inside/conftest.py).
 
 Like the other UML tests this does not skip when UML is missing: it fails with the reason.
@@ -61,11 +62,18 @@ LOG_DIR = "/var/log/estimator-svc"
 SCENARIO = "ice"
 PERIOD_MS = 10
 """Loop period in the guest (the gateway's is 1 ms; see the module docstring)."""
-INPUT_TIMEOUT_MS = 10 * PERIOD_MS
+CYCLE_MS = 20
+"""sim-ecu's input cycle in the guest: the service holds each input between frames.  With the
+inputs every 10 ms too, on the loaded host of 2026-12-17 (~265 us a guest system call), the
+loop lagged for seconds at a time, stopped its watchdog pings as it should, and systemd killed
+it twice before the test's STOP."""
+INPUT_TIMEOUT_MS = 10 * CYCLE_MS
 BAD_KEY = "loop.perod_ms"
 
-TIMEOUT_S = 150.0
-"""Host-side limit of the boot (the whole run takes 35-55 s on a 2-CPU machine)."""
+TIMEOUT_S = 360.0
+"""Host-side limit of the boot.  The whole run took 35-55 s on a 2-CPU machine at ~50 us a
+guest system call; on a loaded host (~265 us) the service alone takes ~22 s to start (its
+imports), and it starts twice."""
 
 STOP_LIMIT_S = 2.0
 """Issue 5: `systemctl stop` ends the service within 2 s."""
@@ -187,7 +195,7 @@ TEST_SCRIPT = textwrap.dedent(
 
     # --- the simulated ECU on vcan0, for the whole run ---------------------------------------
     python -m sim_ecu.cli run --scenario "$HIL_SCENARIO" --interface socketcan \
-        --channel vcan0 --all-cycles-ms "$HIL_PERIOD_MS" --duration 300 --quiet \
+        --channel vcan0 --all-cycles-ms "$HIL_CYCLE_MS" --duration 300 --quiet \
         >"$R/ecu.txt" 2>&1 &
     ECU=$!
 
@@ -350,7 +358,7 @@ def run(tmp_path_factory: pytest.TempPathFactory) -> Run:
         "HIL_REPO": str(REPO),
         "HIL_VENV": sys.prefix,
         "HIL_SCENARIO": SCENARIO,
-        "HIL_PERIOD_MS": str(PERIOD_MS),
+        "HIL_CYCLE_MS": str(CYCLE_MS),
         "HIL_NO_RESTART_WAIT": str(NO_RESTART_WAIT_S),
         "LOGS": LOG_DIR,
     }

@@ -24,11 +24,18 @@ REPO = Path(__file__).resolve().parents[3]
 DBC = REPO / "dbc" / "friction_estimator.dbc"
 CHANNEL = os.environ.get("HIL_CHANNEL", "vcan0")
 PERIOD_MS = float(os.environ.get("HIL_PERIOD_MS", "1"))
-"""Loop period and input cycle time of the suite. 1 ms (the DBC's) on a real kernel; the
-UML runner sets 10 ms, because every guest system call there is a ptrace round trip of
-43-80 us (bench/uml_syscalls.py: a receive 152-320 us, a send 270-480 us), which a 1 kHz
-loop cannot afford."""
-TIMEOUT_MS = 10.0 * PERIOD_MS
+"""Loop period of the suite. 1 ms (the DBC's) on a real kernel; the UML runner sets 10 ms.
+Every guest system call there is a ptrace round trip through the host, and its cost follows
+the host's load: 43-80 us in earlier sessions (bench/uml_syscalls.py: a receive 152-320 us, a
+send 270-480 us), 123-265 us on the loaded host of 2026-12-17 (a receive 1.2 ms, a send
+1.5 ms). Not slower than 10 ms: the estimator is specified down to 100 Hz, and at 50 Hz it
+lost validity in these tests (ice never valid within 30 s)."""
+CYCLE_MS = float(os.environ.get("HIL_CYCLE_MS", str(PERIOD_MS)))
+"""sim-ecu's cycle time for every input frame: the loop's period, or slower (the service holds
+each input between its frames). The UML runner sets 20 ms: on the loaded host, in 10 s runs
+with the log on, a 10 ms loop with its inputs every 10 ms missed 34-46% of its periods, and a
+20 ms loop with 20 ms inputs 0.2%."""
+TIMEOUT_MS = 10.0 * CYCLE_MS
 
 
 def pytest_configure(config: pytest.Config) -> None:
@@ -93,7 +100,7 @@ class Processes:
         )
 
     def ecu(self, *args: str) -> Proc:
-        """sim-ecu with every plant frame at the suite's period."""
+        """sim-ecu with every plant frame at the suite's input cycle."""
         return self.start(
             "ecu",
             [
@@ -106,7 +113,7 @@ class Processes:
                 "--channel",
                 CHANNEL,
                 "--all-cycles-ms",
-                str(PERIOD_MS),
+                str(CYCLE_MS),
                 *args,
             ],
         )

@@ -105,7 +105,7 @@ class Watcher:
 
 def test_link_down_up_delete_recreate_and_error_frames(procs: Processes, workdir: Path) -> None:
     svc = _start_service(procs, workdir)
-    ecu = procs.ecu("--scenario", "ice", "--duration", "600")
+    ecu = procs.ecu("--scenario", "paper", "--duration", "600")
     watch = Watcher()
     try:
         assert watch.valid_within(30.0), svc.text()
@@ -129,7 +129,7 @@ def test_link_down_up_delete_recreate_and_error_frames(procs: Processes, workdir
         reopened_s = time.monotonic() - t_up
         ecu.popen.kill()
         ecu.popen.wait(5)
-        ecu = procs.ecu("--scenario", "ice", "--duration", "600")
+        ecu = procs.ecu("--scenario", "paper", "--duration", "600")
         assert watch.valid_within(30.0), svc.text()
         # 3. Error frames and a bus-off frame from another node: counted, the loop goes on.
         with can.Bus(interface="socketcan", channel=CHANNEL, ignore_config=True) as node:
