@@ -103,12 +103,20 @@ class Watcher:
             self.bus.shutdown()
 
 
+ECU_START_S = 60.0
+"""Waits for a valid estimate after sim-ecu (re)starts: its start-up (imports, the plant's cached
+truth) takes 10-25 s in UML on a loaded host, then ~0.6 s of settling on snow."""
+SETTLE_S = 40.0
+"""Waits for a valid estimate again after a fault, with the ECU running: the observer restarts
+after an outage longer than max_catch_up and settles; the rest is the guest's slowness."""
+
+
 def test_link_down_up_delete_recreate_and_error_frames(procs: Processes, workdir: Path) -> None:
     svc = _start_service(procs, workdir)
     ecu = procs.ecu("--scenario", "paper", "--duration", "600")
     watch = Watcher()
     try:
-        assert watch.valid_within(30.0), svc.text()
+        assert watch.valid_within(ECU_START_S), svc.text()
         # 1. Down for 2 s, then up: estimates resume within 1 s, valid again after
         #    the observer restarted (the outage is longer than max_catch_up).
         _ip("set", "down", CHANNEL)
@@ -117,7 +125,7 @@ def test_link_down_up_delete_recreate_and_error_frames(procs: Processes, workdir
         t_up = time.monotonic()
         assert watch.next_estimate(1.0) is not None, svc.text()
         resumed_s = time.monotonic() - t_up
-        assert watch.valid_within(20.0), svc.text()
+        assert watch.valid_within(SETTLE_S), svc.text()
         # 2. The interface deleted for 2 s and re-created: the service re-opens it with
         #    backoff; the ECU (another node) is restarted on the new link.
         _ip("delete", CHANNEL)
@@ -130,18 +138,18 @@ def test_link_down_up_delete_recreate_and_error_frames(procs: Processes, workdir
         ecu.popen.kill()
         ecu.popen.wait(5)
         ecu = procs.ecu("--scenario", "paper", "--duration", "600")
-        assert watch.valid_within(30.0), svc.text()
+        assert watch.valid_within(ECU_START_S), svc.text()
         # 3. Error frames and a bus-off frame from another node: counted, the loop goes on.
         with can.Bus(interface="socketcan", channel=CHANNEL, ignore_config=True) as node:
             for _ in range(20):
                 node.send(can.Message(arbitration_id=0x004, is_error_frame=True, dlc=8))
             node.send(can.Message(arbitration_id=0x040, is_error_frame=True, dlc=8))
-        assert watch.valid_within(20.0), svc.text()
+        assert watch.valid_within(SETTLE_S), svc.text()
         # 4. The transmit queue full: a plug qdisc holds vcan0's frames, so sends end in
         #    ENOBUFS once its 4 KiB are queued (what a CAN controller with a full queue
         #    answers). Counted as dropped frames; the bus is not taken as lost.
         _plug_queue(1.5)
-        assert watch.valid_within(20.0), svc.text()
+        assert watch.valid_within(SETTLE_S), svc.text()
         assert svc.popen.poll() is None, svc.text()
     finally:
         watch.close()

@@ -81,11 +81,21 @@ def test_estimates_at_rate_protected_converging_and_clean_shutdown(
     in_run = [(m, v) for m, v in est if t_w0 <= m.timestamp <= t_w1]
     rate = len(in_run) / (t_w1 - t_w0)
     # One frame per wake-up (candump listens from before the start to after the stop; the
-    # status frames have their own ID); periods lost to overruns are counted by the service.
-    # On a loaded host the guest misses 0.2-10% of its 20 ms periods: the rate must be within
-    # 30% of the configured one.
-    assert abs(len(est) - stats["loop"]["wakeups"]) <= 2, (len(est), stats["loop"])
-    assert RATE_HZ * 0.7 < rate < RATE_HZ * 1.05, rate
+    # status frames have their own ID), and every period of the service's run either a wake-up
+    # or a counted overrun. How many the guest misses follows the host's load: 0-25% of the
+    # 10 ms periods on the loaded host of 2026-12-17 (the rate here 56-100 Hz). The rate must
+    # stay above a third of the configured one (a loop that runs at all in real time) and never
+    # above it.
+    loop = stats["loop"]
+    assert abs(len(est) - loop["wakeups"]) <= 2, (len(est), loop)
+    run_s = est[-1][0].timestamp - est[0][0].timestamp
+    periods = loop["wakeups"] + loop["overruns"]
+    assert (
+        run_s / PERIOD_S - 2
+        <= periods
+        <= run_s / PERIOD_S + loop["lateness_max_us"] * 1e-6 / PERIOD_S + 2
+    )
+    assert RATE_HZ / 3 < rate < RATE_HZ * 1.05, rate
     assert stats["tx"]["sent"] >= len(est) - 1 and stats["tx"]["errors"] == 0
     counters = np.array([int(v["FrictionEstimate_Counter"]) for _, v in est])
     assert np.all(np.diff(counters) % 16 == 1)  # every frame, in order, none lost on vcan
