@@ -101,6 +101,15 @@ svc.wait(60)
 """
 
 
+def _drift(samples: list[tuple[float, int]], t_base: float) -> tuple[float, float, float]:
+    """RSS [kB] at the first sample from ``t_base`` on, at the last, and the relative drift."""
+    if not samples:
+        return 0.0, 0.0, float("nan")
+    base = next((v for t, v in samples if t >= t_base), samples[0][1])
+    last = samples[-1][1]
+    return base, last, (last - base) / base if base else float("nan")
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--minutes", type=float, default=10.0)
@@ -140,12 +149,13 @@ def main() -> int:
     sent = sum(int(g["ecu"]["sent"].get(n, 0)) for n in mapped) if g["ecu"] else 0
     rx = s["rx"]
     accounted = rx["frames"] + rx["lost_frames"]
-    rss = [(t, a) for t, a, _ in g["rss_kb"] if a]
+    service = [(t, a) for t, a, _ in g["rss_kb"] if a]
+    worker = [(t, w) for t, _, w in g["rss_kb"] if w]
     # Drift over the last 10 minutes, after the first minute at the least (a longer soak
     # leaves the start-up's warm-up out of it).
-    t_base = max(60.0, (rss[-1][0] if rss else 0.0) - 600.0)
-    base = next((a for t, a in rss if t >= t_base), rss[0][1] if rss else 0)
-    drift = (rss[-1][1] - base) / base if rss and base else float("nan")
+    t_base = max(60.0, (service[-1][0] if service else 0.0) - 600.0)
+    base, last, drift = _drift(service, t_base)
+    w_base, w_last, w_drift = _drift(worker, t_base)
     print(
         f"soak {args.minutes:g} min in UML: inputs every {args.cycle_ms:g} ms, loop "
         f"{args.period_ms:g} ms, {args.unrelated:g} unrelated frames/s"
@@ -161,18 +171,20 @@ def main() -> int:
         f"  mapped frames sent {sent}, received {rx['frames']}, counted missing "
         f"{rx['lost_frames']}: accounted {accounted} ({accounted - sent:+d})"
     )
+    loop = s["loop"]
     print(
-        f"  RSS {base / 1024:.1f} MB at {t_base / 60:.1f} min -> {rss[-1][1] / 1024:.1f} MB "
-        f"({100 * drift:+.2f}%); loop missed {s['loop']['overruns']} of "
-        f"{s['loop']['wakeups'] + s['loop']['overruns']}"
+        f"  loop missed {loop['overruns']:.0f} of {loop['wakeups'] + loop['overruns']:.0f} "
+        f"periods, latest wake-up {loop['lateness_max_us'] / 1000:.0f} ms late; input "
+        f"timeouts {rx['timeouts']}"
     )
-    worker = [(t, w) for t, _, w in g["rss_kb"] if w]
-    w_base = next((w for t, w in worker if t >= t_base), worker[0][1] if worker else 0)
-    w_drift = (worker[-1][1] - w_base) / w_base if worker and w_base else float("nan")
+    print(
+        f"  RSS {base / 1024:.1f} MB at {t_base / 60:.1f} min -> {last / 1024:.1f} MB "
+        f"({100 * drift:+.2f}%)"
+    )
     if worker:
         print(
             f"  output worker RSS {w_base / 1024:.1f} MB at {t_base / 60:.1f} min -> "
-            f"{worker[-1][1] / 1024:.1f} MB ({100 * w_drift:+.2f}%)"
+            f"{w_last / 1024:.1f} MB ({100 * w_drift:+.2f}%)"
         )
     out = {"args": vars(args) | {"out": str(args.out)}, "guest": g, "stats": s}
     targets = {

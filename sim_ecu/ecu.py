@@ -339,9 +339,6 @@ class SimulatedEcu:
                 t_s, _, name = nominal[i]
                 i += 1
                 msg = self.frame(name, t_s)
-                # Its nominal time, until the bus stamps it (python-can's virtual bus does;
-                # SocketCAN ignores it on send): what a capture checks the schedule against.
-                msg.timestamp = self.t0_wall_ns * 1e-9 + t_s
                 if any(w.contains(t_s) for w in faults.pauses):
                     self.stats.paused += 1
                     continue
@@ -349,6 +346,9 @@ class SimulatedEcu:
                     self.stats.dropped += 1
                     continue
                 delay = self._rng.uniform(0.0, faults.jitter_s) if faults.jitter_s else 0.0
+                # Its nominal time, until the bus stamps it (python-can's virtual bus does;
+                # SocketCAN ignores it on send): what a capture checks the schedule against.
+                msg.timestamp = self.t0_wall_ns * 1e-9 + t_s
                 heapq.heappush(queue, (t_s + delay, seq, msg, name))
                 seq += 1
             while queue and queue[0][0] <= now:
