@@ -65,9 +65,9 @@ what it has once used), to a new high with each longer stall."""
 POLL_S = 0.005
 """How often the worker takes what the loop wrote, at the fastest: samples reach Zenoh within
 about this. A loop slower than this writes once a period, and the worker polls once a period
-(`OutputWorker`'s ``poll_s``): the polls in between found nothing, and on a system where a
-system call is dear (user-mode-linux: ~265 us on a slow host) their 200 wake-ups a second
-took a fifth of the CPU."""
+(`OutputWorker`'s ``poll_s``): the polls in between find nothing. Where a system call is dear
+(user-mode-linux: 265 us on a loaded host, bench/uml_syscalls.py) 200 wake-ups a second of
+about four calls each would take a fifth of the CPU."""
 WORKER_MALLOC = {"MALLOC_MMAP_THRESHOLD_": str(128 << 10)}
 """glibc's allocator for the worker, unless the environment says otherwise: buffers from 128 KiB
 up (the 1 MiB MCAP chunk, its compressed copy) always mapped on their own and unmapped when

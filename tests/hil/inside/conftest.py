@@ -26,15 +26,17 @@ CHANNEL = os.environ.get("HIL_CHANNEL", "vcan0")
 PERIOD_MS = float(os.environ.get("HIL_PERIOD_MS", "1"))
 """Loop period of the suite. 1 ms (the DBC's) on a real kernel; the UML runner sets 10 ms.
 Every guest system call there is a ptrace round trip through the host, and its cost follows
-the host's load: 43-80 us in earlier sessions (bench/uml_syscalls.py: a receive 152-320 us, a
-send 270-480 us), 123-265 us on the loaded host of 2026-12-17 (a receive 1.2 ms, a send
-1.5 ms). Not slower than 10 ms: the estimator is specified down to 100 Hz, and at 50 Hz it
-lost validity in these tests (ice never valid within 30 s)."""
+the host's load (``python bench/uml_syscalls.py``: 43-80 us a call in earlier sessions, 265 us
+on the loaded host of 2026-12-17). Not slower than 10 ms: the estimator is specified down to
+100 Hz, and with ``HIL_PERIOD_MS=20`` this suite's ice estimate was never valid within 30 s
+(offline, ``estimator-svc simulate --scenario paper --rate-hz 50`` still settles on snow)."""
 CYCLE_MS = float(os.environ.get("HIL_CYCLE_MS", str(PERIOD_MS)))
 """sim-ecu's cycle time for every input frame: the loop's period, or slower (the service holds
-each input between its frames). The UML runner sets 20 ms: on the loaded host, in 10 s runs
-with the log on, a 10 ms loop with its inputs every 10 ms missed 34-46% of its periods, and a
-20 ms loop with 20 ms inputs 0.2%."""
+each input between its frames). The UML runner sets 20 ms, which halves the guest's receive and
+send calls: ``python bench/soak.py --minutes 1 --period-ms 10 --unrelated 0`` missed 32 of 6402
+periods with ``--cycle-ms 10`` and 3 of 6384 with ``--cycle-ms 20`` on an unloaded host; on the
+loaded host of 2026-12-17 the systemd test's 10 ms loop with 10 ms inputs lagged until its
+watchdog fired (tests/hil/test_systemd_service.py)."""
 TIMEOUT_MS = 10.0 * CYCLE_MS
 
 
