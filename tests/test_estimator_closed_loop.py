@@ -53,6 +53,29 @@ def test_hard_braking_converges_on_every_surface() -> None:
     assert m.coverage is not None and m.coverage >= 0.85
 
 
+@pytest.mark.parametrize("rate_hz", [1000.0, 100.0])
+def test_band_holds_the_truth_after_a_release_under_5pct_noise(rate_hz: float) -> None:
+    """Hard braking under the paper's 5% noise publishes little, and what it publishes is
+    inside its band: right after each release the lag of the 0.1 s smoothing and the
+    regressor's noise bias xi by 6-15%, which the band must carry."""
+    sc = get_scenario("hard-braking")
+    truth = truth_of("hard-braking", rate_hz)
+    inside = []
+    for seed in range(5):
+        spec = sc.with_sensors(model=NoiseModel.PAPER, level=0.05, seed=seed).sensors
+        _, run = estimate(sc, truth, spec, EstimatorKind.IMPLICIT_STA, rate_hz)
+        v = run.valid
+        inside.append((run.xi_lo[v] <= truth.xi[v]) & (truth.xi[v] <= run.xi_hi[v]))
+    pooled = np.concatenate(inside)
+    # The issue's calibration target (a 90% band holding >= 85% of the valid samples),
+    # pooled over five seeds: measured 100% of 81 samples at 1 kHz and 87% of 31 at
+    # 100 Hz (the misses sit at the band's edge); without the two band terms 52% of 447
+    # and 47% of 101. The run is deterministic, so the slim margin at 100 Hz does not
+    # make the test flaky. Publishing nothing would pass vacuously: some samples must be.
+    assert pooled.size >= 10
+    assert pooled.mean() >= 0.85
+
+
 def test_batch_equals_scalar(paper_truth_1khz) -> None:
     """The same step run on arrays of N identical traces gives the scalar results."""
     sc = get_scenario("paper")

@@ -39,7 +39,15 @@ two-state Kalman filter over blocks of ``block_steps`` observer steps.
   passed in by the estimator, through d xi / d v = xi (1 / (sigma0 f3) - 1 / vr):
   the slip is read against that estimate) and a relative floor for model
   error. The same slow-error term weighs the filter's process noise, so
-  low-slip data, whose xi is most sensitive to it, count for less.
+  low-slip data, whose xi is most sensitive to it, count for less. Two
+  terms that the filter averages away but which act as biases are added
+  to the band only: the regressor's relative error from the slip and z
+  noise (the regressor is nonlinear in them), and the relative lag of a
+  fast slip change (the once- minus the twice-smoothed slip, its noise share
+  removed). Without them, right after a brake release under 5% noise (where
+  the smoothing is 0.1 s) the published relative standard deviation was
+  6-9% against errors of 8-15%; on noise-free data with the same design the
+  lag alone biased xi by 6-15%.
 * Surface changes restart the filter (T at the measurement, the xi covariance
   re-opened). A step detector compares a 2-block mean of the block ratio
   dI / dPsi with a 10-block mean in units of its measured scatter (a slow bias
@@ -607,7 +615,17 @@ def step(
     if blk_n >= ctx.block_steps:
         new = _kf_block(new, settled, rel_reg2, slow_rel * slow_rel, rw_var, cfg, ctx)
     f3_pub = nu_f / ctx.e1
-    return new, _publish(new, h_vr, f3_pub, observable, settled, cfg, slow_rel * slow_rel)
+    # Two errors that averaging over blocks does not remove widen the published band:
+    # the regressor's own relative error (its products and the Stribeck level are
+    # nonlinear in the noisy slip, so part of it is a bias), and the lag of a fast slip
+    # change, measured as the gap between the once- and twice-smoothed slip less the
+    # share of it that is noise.
+    lag2 = (
+        _num.maximum((vr_f - vr_ff) ** 2 - var_vr * a * 0.5, 0.0)
+        / _num.maximum(vr_abs, cfg.min_slip_mps) ** 2
+    )
+    extra = slow_rel * slow_rel + rel_reg2 + lag2
+    return new, _publish(new, h_vr, f3_pub, observable, settled, cfg, extra)
 
 
 def _publish(
