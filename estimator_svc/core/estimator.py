@@ -161,6 +161,11 @@ class Estimator:
 
     1 when sliding on the wheel speed (the other output is v), r when sliding on v."""
     lpf_sos: np.ndarray | None = field(default=None)
+    substeps: int = field(init=False)
+    """``config.substeps``, computed once (it is read every period)."""
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "substeps", self.config.substeps)
 
 
 class EstimatorState(NamedTuple):
@@ -400,7 +405,7 @@ def _period(
     state: EstimatorState, meas: obs.Measurement, est: Estimator
 ) -> tuple[EstimatorState, EstimatorOutput]:
     """One period: its sub-steps on measurements interpolated from the previous period's."""
-    n = est.config.substeps
+    n = est.substeps
     if n == 1:
         return _substep(state, meas, est)
     prev = state.obs.last

@@ -63,7 +63,7 @@ from __future__ import annotations
 
 import enum
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import NamedTuple
 
 import numpy as np
@@ -386,6 +386,23 @@ class RecoveryContext:
     """Design variance of one block mean of the integrated injection [m^2]."""
     block_steps: int
     """Observer steps per Kalman update."""
+    smooth_gain: float = field(init=False)
+    """Gain per step of the first-order smoothing of vr, z and the regressor [-]."""
+    correction_gain: float = field(init=False)
+    """Gain per step of the smoother of s in the correction term [-]."""
+    noise_gain: float = field(init=False)
+    """Gain per step of the running noise moments [-]."""
+    hp_gain: float = field(init=False)
+    """`_hp_gain` of ``smooth_gain``: white noise's variance per unit of its high-passed part."""
+
+    def __post_init__(self) -> None:
+        # Constants of every step, computed once (the single-corner step is timed in us).
+        h = self.period_s
+        a = h / (self.smoothing_s + h)
+        object.__setattr__(self, "smooth_gain", a)
+        object.__setattr__(self, "correction_gain", h / (self.correction_smoothing_s + h))
+        object.__setattr__(self, "noise_gain", h / (NOISE_ESTIMATE_TIME_S + h))
+        object.__setattr__(self, "hp_gain", _hp_gain(a))
 
 
 def _hp_gain(a: float) -> float:
@@ -459,7 +476,7 @@ def step(
     """
     p = ctx.params
     h = ctx.period_s
-    a = h / (ctx.smoothing_s + h)
+    a = ctx.smooth_gain
     # The smoothers start at the first sample of a settled observer (and follow the
     # estimate without memory until then), so they carry no start-up transient.
     first = (st.primed <= 0.0) | _num.logical_not(settled)
@@ -476,7 +493,7 @@ def step(
     vr_ff = vr00 + a * (vr_f - vr00)
     z_f = z0 + a * (z - z0)
     z_ff = z00 + a * (z_f - z00)
-    a_c = h / (ctx.correction_smoothing_s + h)
+    a_c = ctx.correction_gain
     s_f = st.s_f + a_c * (s_hat - st.s_f)
     s_ff = st.s_ff + a_c * (s_f - st.s_ff)
     s_fff = st.s_fff + a_c * (s_ff - st.s_fff)
@@ -485,7 +502,7 @@ def step(
 
     # White-noise variance from second differences: var(s_k - 2 s_k-1 + s_k-2) = 6 var(n).
     d2 = s_meas - 2.0 * st.s_prev1 + st.s_prev2
-    b = h / (NOISE_ESTIMATE_TIME_S + h)
+    b = ctx.noise_gain
     s_noise_var = _num.where(
         fresh, st.s_noise_var + b * (d2 * d2 / 6.0 - st.s_noise_var), st.s_noise_var
     )
@@ -494,7 +511,7 @@ def step(
     # Noise that vr_hat and z_hat share (both follow s in the sliding mode), measured as
     # running moments of their high-passed parts x - (2 F - F^2)(x), which carry no ramp;
     # `_hp_gain` restores white noise's variance from the residual's.
-    hp_gain = _hp_gain(a)
+    hp_gain = ctx.hp_gain
     dvr = vr - (2.0 * vr_f - vr_ff)
     dzz = z - (2.0 * z_f - z_ff)
     var_vr = st.var_vr + b * (dvr * dvr * hp_gain - st.var_vr)
