@@ -827,13 +827,16 @@ RATIO_VAR = 0.05
 """Gains per block of the ratio's 2-block mean, 10-block mean and 20-block variance."""
 RATIO_DIFF_GAIN = RATIO_FAST / (2.0 - RATIO_FAST) + RATIO_SLOW / (2.0 - RATIO_SLOW)
 """Variance of (fast mean - slow mean) per unit variance of a white ratio series."""
-RATIO_JUMP_SIGMAS = 8.0
+RATIO_JUMP_SIGMAS = 7.0
 RATIO_JUMP_MIN_REL = 0.1
 RATIO_JUMP_BLOCKS = 1
 RATIO_MIN_BLOCKS = 5
 RATIO_FLOOR_REL = 0.01
-"""A step counts when the two means differ by 6 scatters and by 10% of xi, on two blocks
-in a row, after five blocks of history; the scatter is at least 1% of xi."""
+"""A step counts when the two means differ by 7 scatters and by 10% of xi, on one block,
+after five blocks of history; the scatter is at least 1% of xi. (With 8 scatters the
+estimate crossed half way 70 ms after the paper's snow -> wet switch under realistic noise,
+with 7 after 40 ms; 6 and 5 restarted the filter 4 and 8 times instead of once on hard
+braking under realistic noise.)"""
 
 SUSPECT_FRACTION = 0.5
 """Fraction of the CUSUM threshold above which a published estimate is not valid."""
