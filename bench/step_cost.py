@@ -7,6 +7,8 @@
   wheel speed arriving at 100 Hz (a prediction per period, a re-run of the ten
   periods at each sample). Best and median of several repetitions: the
   machine is shared and the best is the least disturbed.
+* A host reference (one million pure-Python additions, best of the repetitions),
+  printed first: the machines are shared and their speed moves between sessions.
 * A batch of N independent traces stepped together on arrays (playback, a
   four-corner gateway): trace-steps per second for N = 1, 64 and 4096.
 
@@ -88,12 +90,30 @@ def time_batch(kind: EstimatorKind, batch: int, steps: int, reps: int) -> dict[s
     return {"best_steps_per_s": max(samples), "median_steps_per_s": statistics.median(samples)}
 
 
+def host_reference_ms(reps: int) -> float:
+    """Best time of a fixed pure-Python loop (one million additions) [ms].
+
+    The machines are shared and their speed moves by 2x between sessions; printed next to
+    the step cost, this says how fast the host was in the same run.
+    """
+    samples = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        total = 0
+        for i in range(1_000_000):
+            total += i
+        samples.append((time.perf_counter() - t0) * 1e3)
+    return min(samples)
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, default=Path("bench/results/step_cost.json"))
     parser.add_argument("--quick", action="store_true", help="fewer steps and repetitions")
     args = parser.parse_args()
     steps, reps = (600, 2) if args.quick else (5000, 7)
+    reference_ms = host_reference_ms(reps)
+    print(f"host reference: one million pure-Python additions in {reference_ms:.1f} ms (best)\n")
     single = []
     print(f"{'estimator':13s} {'case':28s} {'best us':>9s} {'median us':>10s}")
     for kind in EstimatorKind:
@@ -140,7 +160,15 @@ def main() -> int:
         print(f"[{'met' if t['met'] else 'NOT MET'}] {t['target']}: {t['detail']}")
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(
-        json.dumps({"single": single, "batch": batch_rows, "targets": targets}, indent=1)
+        json.dumps(
+            {
+                "host_reference_ms": reference_ms,
+                "single": single,
+                "batch": batch_rows,
+                "targets": targets,
+            },
+            indent=1,
+        )
     )
     print(f"wrote {args.out}", file=sys.stderr)
     return 0

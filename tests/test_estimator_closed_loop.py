@@ -68,10 +68,11 @@ def test_band_holds_the_truth_after_a_release_under_5pct_noise(rate_hz: float) -
         inside.append((run.xi_lo[v] <= truth.xi[v]) & (truth.xi[v] <= run.xi_hi[v]))
     pooled = np.concatenate(inside)
     # The calibration target (a 90% band holding >= 85% of the valid samples),
-    # pooled over five seeds: measured 100% of 81 samples at 1 kHz and 87% of 31 at
+    # pooled over five seeds: measured 100% of 83 samples at 1 kHz and 94% of 31 at
     # 100 Hz (the misses sit at the band's edge); without the two band terms 52% of 447
-    # and 47% of 101. The run is deterministic, so the slim margin at 100 Hz does not
-    # make the test flaky. Publishing nothing would pass vacuously: some samples must be.
+    # and 47% of 101. The run is deterministic, so the margin at 100 Hz (two samples)
+    # does not make the test flaky. Publishing nothing would pass vacuously: some samples
+    # must be.
     assert pooled.size >= 10
     assert pooled.mean() >= 0.85
 
