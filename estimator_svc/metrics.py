@@ -11,9 +11,12 @@ scenario). Per plateau:
 * ``median_err_valid``: the same over the samples published as valid;
 * ``observable_fraction``, ``valid_fraction``: of the plateau's samples;
 * ``settling_s``: from the reference time (the later of the plateau start
-  and its first observable sample) until the estimate stays within
+  and its first observable sample, counting only samples at which the
+  observer is settled where that is given) until the estimate stays within
   `SETTLE_BAND` for the rest of the plateau's observable samples; None if it
-  never does;
+  never does. (At start-up, before the brake is applied, noise on the slip
+  estimate can flag a sample observable while the observer has not converged:
+  the clock does not start there.)
 * ``delay_s``: after a surface change, the time until xi_hat (through a
   centred running median of `DELAY_MEDIAN_S`, which removes chattering spikes
   and adds no lag to a monotone step) first crosses half way from the old to
@@ -107,8 +110,10 @@ def plateau_metrics(
     end_s: float,
     label: str,
     previous_xi: float | None,
+    settled: np.ndarray | None = None,
 ) -> PlateauMetrics:
-    """Metrics of one plateau [start_s, end_s)."""
+    """Metrics of one plateau [start_s, end_s); ``settled`` (optional) gates the
+    settling clock's start."""
     m = (t_s >= start_s) & (t_s < end_s)
     idx = np.flatnonzero(m)
     xi = float(np.median(xi_true[m]))
@@ -119,16 +124,18 @@ def plateau_metrics(
     settling: float | None = None
     settled_from: float | None = None
     chatter_from = start_s + 0.5 * (end_s - start_s)
-    if obs_idx.size:
-        t_ref = max(start_s, float(t_s[obs_idx[0]]))
+    ref_idx = obs_idx if settled is None else np.flatnonzero(obs & settled)
+    if ref_idx.size:
+        t_ref = max(start_s, float(t_s[ref_idx[0]]))
         bad = obs_idx[err[obs_idx] > SETTLE_BAND]
         if bad.size == 0:
             settling = 0.0
             chatter_from = t_ref
             settled_from = t_ref
         elif bad[-1] != obs_idx[-1]:
-            settling = float(t_s[bad[-1]] - t_ref)
-            chatter_from = float(t_s[bad[-1]])
+            # Errors before the reference (an observer still converging) cost no time.
+            settling = max(float(t_s[bad[-1]]) - t_ref, 0.0)
+            chatter_from = max(float(t_s[bad[-1]]), t_ref)
             settled_from = chatter_from
     delay: float | None = None
     if previous_xi is not None and previous_xi != xi and idx.size > 1:
@@ -178,13 +185,26 @@ def run_metrics(
     valid: np.ndarray,
     segments: list[tuple[float, float, str]],
     extra_non_finite: int = 0,
+    settled: np.ndarray | None = None,
 ) -> RunMetrics:
-    """Metrics of a run over its road segments [(start, end, label), ...]."""
+    """Metrics of a run over its road segments [(start, end, label), ...]; ``settled``
+    (the observer's convergence flag, optional) gates the settling clock's start."""
     plateaus = []
     previous: float | None = None
     for start, end, label in segments:
         pm = plateau_metrics(
-            t_s, xi_true, xi_hat, xi_lo, xi_hi, observable, valid, start, end, label, previous
+            t_s,
+            xi_true,
+            xi_hat,
+            xi_lo,
+            xi_hi,
+            observable,
+            valid,
+            start,
+            end,
+            label,
+            previous,
+            settled,
         )
         plateaus.append(pm)
         previous = pm.xi

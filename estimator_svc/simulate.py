@@ -150,6 +150,7 @@ def metrics_of(scenario: Scenario, truth: Truth, run: EstimatorRun) -> met.RunMe
         run.valid,
         segments(scenario),
         non_finite,
+        settled=run.settled,
     )
 
 

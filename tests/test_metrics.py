@@ -30,6 +30,25 @@ def test_settling_delay_and_chattering() -> None:
     assert m.chattering_per_s == pytest.approx((0.1 + 0.05 + 5.0) / 0.66, rel=0.02)
 
 
+def test_the_settling_clock_starts_once_the_observer_is_settled() -> None:
+    t, truth, est = _signals()
+    obs = np.ones_like(t, dtype=bool)
+    # The observer converges at 1.2 s: the estimate's approach (0.340 s from the switch,
+    # see above) then has 0.140 s left; without the flag the clock runs from the switch.
+    settled = t >= 1.2
+    m = plateau_metrics(
+        t, truth, est, est - 0.1, est + 0.1, obs, obs, 1.0, 2.0, "dry", 4.0, settled
+    )
+    assert m.settling_s == pytest.approx(0.1 * np.log(30.0) - 0.2, abs=2e-3)
+    # Settled only after the estimate is already within the band: no time at all.
+    late = t >= 1.5
+    m = plateau_metrics(t, truth, est, est - 0.1, est + 0.1, obs, obs, 1.0, 2.0, "dry", 4.0, late)
+    assert m.settling_s == 0.0
+    # The medians and the observable fraction do not depend on the flag.
+    m0 = plateau_metrics(t, truth, est, est - 0.1, est + 0.1, obs, obs, 1.0, 2.0, "dry", 4.0)
+    assert m.median_err == m0.median_err and m.observable_fraction == m0.observable_fraction
+
+
 def test_errors_and_coverage() -> None:
     t = np.arange(0.0, 1.0, 1e-3)
     truth = np.full_like(t, 2.0)
