@@ -355,7 +355,8 @@ def summary(result: dict[str, object]) -> str:
         )
     lines.append(
         f"observable {100 * metrics['observable_fraction']:.1f}% of the time, "
-        f"band coverage of valid samples {pct(metrics['coverage'])}"
+        f"band coverage of valid samples {pct(metrics['coverage'])}, "
+        f"observer settled at {sec(metrics.get('observer_settled_s'))} s"
     )
     return "\n".join(lines)
 

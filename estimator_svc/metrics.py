@@ -82,6 +82,9 @@ class RunMetrics:
     valid_fraction: float
     coverage: float | None
     non_finite: int
+    observer_settled_s: float | None = None
+    """Time of the first observable sample of a settled observer [s]: where the first
+    plateau's settling clock starts (None without the settled flag, or if never)."""
 
     def as_dict(self) -> dict[str, object]:
         """JSON-ready form."""
@@ -91,6 +94,7 @@ class RunMetrics:
             "valid_fraction": self.valid_fraction,
             "coverage": self.coverage,
             "non_finite": self.non_finite,
+            "observer_settled_s": self.observer_settled_s,
         }
 
 
@@ -214,6 +218,14 @@ def run_metrics(
             np.mean((xi_lo[valid] <= xi_true[valid]) & (xi_true[valid] <= xi_hi[valid]))
         )
     non_finite = int(np.count_nonzero(~np.isfinite(xi_hat[1:]))) + extra_non_finite
+    settled_at = None
+    if settled is not None and (observable & settled).any():
+        settled_at = float(t_s[np.argmax(observable & settled)])
     return RunMetrics(
-        tuple(plateaus), float(np.mean(observable)), float(np.mean(valid)), coverage, non_finite
+        tuple(plateaus),
+        float(np.mean(observable)),
+        float(np.mean(valid)),
+        coverage,
+        non_finite,
+        settled_at,
     )

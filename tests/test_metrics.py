@@ -44,6 +44,15 @@ def test_the_settling_clock_starts_once_the_observer_is_settled() -> None:
     late = t >= 1.5
     m = plateau_metrics(t, truth, est, est - 0.1, est + 0.1, obs, obs, 1.0, 2.0, "dry", 4.0, late)
     assert m.settling_s == 0.0
+    # The run reports where the clock started.
+    run = run_metrics(
+        t, truth, est, est - 0.1, est + 0.1, obs, obs, [(1.0, 2.0, "dry")], settled=settled
+    )
+    assert run.observer_settled_s == pytest.approx(1.2, abs=1e-9)
+    assert (
+        run_metrics(t, truth, est, est, est, obs, obs, [(1.0, 2.0, "dry")]).observer_settled_s
+        is None
+    )
     # The medians and the observable fraction do not depend on the flag.
     m0 = plateau_metrics(t, truth, est, est - 0.1, est + 0.1, obs, obs, 1.0, 2.0, "dry", 4.0)
     assert m.median_err == m0.median_err and m.observable_fraction == m0.observable_fraction
