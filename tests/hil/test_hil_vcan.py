@@ -17,14 +17,10 @@ from pathlib import Path
 from sim_ecu.ecu import cached_truth
 from sim_ecu.scenarios import get_scenario
 
-from .uml import GUEST_RESULTS_DIR, run_in_uml, uml_available
+from .uml import GUEST_RESULTS_DIR, UML_CYCLE_MS, UML_PERIOD_MS, run_in_uml, uml_available
 
 REPO = Path(__file__).resolve().parents[2]
 INSIDE = "tests/hil/inside"
-UML_PERIOD_MS = 10
-UML_CYCLE_MS = 20
-"""The suite's loop period and sim-ecu's input cycle inside UML (see
-tests/hil/inside/conftest.py)."""
 EXPECTED_TESTS = 5
 
 

@@ -49,7 +49,7 @@ from mcap.summary import Summary
 from sim_ecu.ecu import cached_truth
 from sim_ecu.scenarios import get_scenario
 from tests.hil.systemd_uml import SystemdUmlResult, run_systemd_in_uml, systemd_available
-from tests.hil.uml import GUEST_RESULTS_DIR, default_guest_env
+from tests.hil.uml import GUEST_RESULTS_DIR, UML_CYCLE_MS, UML_PERIOD_MS, default_guest_env
 
 REPO = Path(__file__).resolve().parents[2]
 UNIT_NAME = "estimator-svc.service"
@@ -60,13 +60,8 @@ GUEST_CONFIG_PATH = "/etc/hil-estimator/vcan0.toml"
 BROKEN_CONFIG_PATH = "/etc/hil-estimator/broken.toml"
 LOG_DIR = "/var/log/estimator-svc"
 SCENARIO = "ice"
-PERIOD_MS = 10
-"""Loop period in the guest (the gateway's is 1 ms; see the module docstring)."""
-CYCLE_MS = 20
-"""sim-ecu's input cycle in the guest: the service holds each input between frames.  With the
-inputs every 10 ms too, on the loaded host of 2026-12-17 (~265 us a guest system call), the
-loop lagged for seconds at a time, stopped its watchdog pings as it should, and systemd killed
-it twice before the test's STOP."""
+PERIOD_MS = UML_PERIOD_MS
+CYCLE_MS = UML_CYCLE_MS
 INPUT_TIMEOUT_MS = 10 * CYCLE_MS
 BAD_KEY = "loop.perod_ms"
 

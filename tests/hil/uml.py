@@ -100,6 +100,14 @@ MODULE_SUFFIXES = (".ko", ".ko.xz", ".ko.zst", ".ko.gz")
 GUEST_TOOLS = ("insmod", "ip", "mount")
 SYSTEM_PATH = "/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin"
 
+UML_PERIOD_MS = 10
+"""The service's loop period in the guest (a gateway's is 1 ms): every guest system call is a
+ptrace round trip through the host (see tests/hil/inside/conftest.py)."""
+UML_CYCLE_MS = 20
+"""sim-ecu's input cycle in the guest; the service holds each input between its frames. With the
+inputs every 10 ms too, on the loaded host of 2026-12-17 (~265 us a guest system call), the loop
+lagged for seconds at a time, and under systemd its watchdog fired twice before the test's STOP."""
+
 #: Where the results directory appears inside the guest (also exported as ``HIL_RESULTS``).
 GUEST_RESULTS_DIR = "/run/hil/results"
 GUEST_HOME = "/run/hil/home"
