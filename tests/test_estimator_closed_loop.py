@@ -9,6 +9,7 @@ from hypothesis import strategies as st
 
 from estimator_svc.core import estimator as est_mod
 from estimator_svc.core import observer as obs
+from estimator_svc.core.design import default_noise_spec
 from estimator_svc.core.estimator import EstimatorKind
 from estimator_svc.core.params import paper_parameters
 from estimator_svc.offline import build
@@ -185,3 +186,58 @@ def test_no_nan_or_inf_on_random_scenarios(case) -> None:
     assert np.all(run.xi[v] > 0.0) and np.all(
         (run.xi_lo[v] <= run.xi[v]) & (run.xi[v] <= run.xi_hi[v])
     )
+
+
+def _slow_noise_factors(
+    sigma_mps: float, every: int, steps: int = 3000, seed: int = 3
+) -> np.ndarray:
+    """`slow_noise_factor` per period on a braking car whose vehicle speed carries white
+    noise of sigma_mps, sampled every `every` periods and held in between (1 kHz)."""
+    est = build(EstimatorKind.IMPLICIT_STA, 1000.0, default_noise_spec(), paper_parameters())
+    rng = np.random.default_rng(seed)
+    noise = rng.normal(0.0, sigma_mps, steps)
+    ms = []
+    for k in range(steps):
+        kv = k - k % every
+        v = 28.0 - 0.9 * kv * 1e-3 + noise[kv]
+        w = (28.0 - 0.9 * k * 1e-3 - 0.3) / 0.3
+        ms.append(obs.Measurement(v, w, 150.0, True))
+    st = est_mod.initial_state(est, ms[0])
+    out = []
+    for m in ms[1:]:
+        st, _ = est_mod.step(st, m, est)
+        out.append(st.slow_noise_factor)
+    return np.array(out)
+
+
+def test_measured_noise_shrinks_the_slow_error_only_well_below_the_declared() -> None:
+    declared = default_noise_spec().speed_sigma_mps
+    # Noise-free speed: after the minimum sample count the factor sits at its floor (the
+    # drift of 0.9 m/s^2 over 1 ms is 1e-5 of the declared variance).
+    exact = _slow_noise_factors(0.0, 1)
+    n_min = est_mod.OTHER_NOISE_MIN_SAMPLES
+    assert np.all(exact[: n_min - 1] == 1.0)
+    assert np.all(exact[n_min + 5 :] == est_mod.SLOW_SCALE_FLOOR)
+    # The declared noise itself: the margin keeps the declared slow error. The running
+    # estimate over ~1000 samples has a relative spread of a few percent, so it never comes
+    # near the 1/4 at which the factor would drop; without the margin it would sit below 1
+    # about half the time.
+    assert np.all(_slow_noise_factors(declared, 1) == 1.0)
+    # The same noise held for ten periods between samples: held values are not samples
+    # (counting their zero differences would read the noise as ten times smaller).
+    assert np.all(_slow_noise_factors(declared, 10) == 1.0)
+    # A quarter of the declared deviation (1/16 of its variance): shrunk by 4 x 1/16.
+    quarter = _slow_noise_factors(0.25 * declared, 1)
+    assert abs(float(np.median(quarter[1000:])) - 0.25) < 0.05
+
+
+def test_noise_free_dry_road_is_published_once_the_noise_is_measured(paper_truth_1khz) -> None:
+    # On noise-free data the declared slow speed error (0.0076 m/s at 1 kHz) alone made
+    # the dry plateau's relative std exceed the 10% validity limit: it was never published.
+    # With the measured noise the slow error shrinks to its floor; the plateau's median
+    # error is ~0.1%, so most of it is published and the band still holds the truth.
+    sc = get_scenario("paper")
+    _, run = estimate(sc, paper_truth_1khz, sc.sensors, EstimatorKind.IMPLICIT_STA, 1000.0)
+    dry = metrics_of(sc, paper_truth_1khz, run).plateaus[2]
+    assert dry.label == "dry" and dry.valid_fraction > 0.8
+    assert dry.coverage is not None and dry.coverage >= 0.9

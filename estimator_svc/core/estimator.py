@@ -137,6 +137,13 @@ SETTLED_SLIDING_MPS = 2e-3
 """Mean |sliding error| below which the sliding mode counts as established [m/s],
 or SETTLED_SLIDING_SIGMAS times the sliding output's noise if that is larger."""
 SETTLED_SLIDING_SIGMAS = 3.0
+OTHER_NOISE_MIN_SAMPLES = 10
+"""Samples of the other output before its measured noise may shrink the slow error."""
+OTHER_NOISE_MARGIN = 4.0
+"""The slow error shrinks only where the measured noise variance is below 1 / 4 of the
+declared (its standard deviation below half), and then in proportion to 4 times it."""
+SLOW_SCALE_FLOOR = 0.05
+"""Smallest factor on the declared slow-error variance (model error remains)."""
 
 
 @dataclass(frozen=True)
@@ -161,11 +168,15 @@ class Estimator:
 
     1 when sliding on the wheel speed (the other output is v), r when sliding on v."""
     lpf_sos: np.ndarray | None = field(default=None)
+    other_noise_gain: float = field(init=False)
+    """Gain per period of the running noise estimate of the other output [-]."""
     substeps: int = field(init=False)
     """``config.substeps``, computed once (it is read every period)."""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "substeps", self.config.substeps)
+        h = self.config.period_s
+        object.__setattr__(self, "other_noise_gain", h / (rec.NOISE_ESTIMATE_TIME_S + h))
 
 
 class EstimatorState(NamedTuple):
@@ -185,6 +196,12 @@ class EstimatorState(NamedTuple):
     slow_var: _num.FloatOrArray
     """Variance of the reduced-order estimate's error (the other output's units): from its
     start-up or re-acquisition value it decays to the design's steady value."""
+    other_noise_var: _num.FloatOrArray
+    """Running estimate of the other output's noise variance, from its new samples."""
+    other_noise_n: _num.FloatOrArray
+    """New samples of the other output seen so far."""
+    slow_noise_factor: _num.FloatOrArray
+    """Factor on `slow_var` from the measured noise (see `_track_other_noise`)."""
     anchor: EstimatorState | None = None
     pending: tuple[obs.Measurement, ...] = ()
 
@@ -313,6 +330,9 @@ def initial_state(
         zero,
         zero + WARMUP_TIME_CONSTANTS * est.ctx.smoothing_s,
         zero + est.design.other_error_var + start_var,
+        zero + est.innovation_sigma**2,
+        zero,
+        zero + 1.0,
     )
 
 
@@ -405,6 +425,7 @@ def _period(
     state: EstimatorState, meas: obs.Measurement, est: Estimator
 ) -> tuple[EstimatorState, EstimatorOutput]:
     """One period: its sub-steps on measurements interpolated from the previous period's."""
+    state = _track_other_noise(state, meas, est)
     n = est.substeps
     if n == 1:
         return _substep(state, meas, est)
@@ -421,6 +442,40 @@ def _period(
         state, out = _substep(state, m, est)
     assert out is not None
     return state, out
+
+
+def _track_other_noise(
+    state: EstimatorState, meas: obs.Measurement, est: Estimator
+) -> EstimatorState:
+    """Update the measured noise of the other output and the slow error's scale from it.
+
+    The variance is half the mean square of the other output's first differences between
+    new samples (a difference of exactly zero is a held value, not a sample; the drift of
+    a braking car over one period is negligible against the noise). Its cumulative mean
+    becomes a running mean of `rec.NOISE_ESTIMATE_TIME_S` once that many samples are in.
+    The slow error's variance scales with the noise that drives it, but the declared noise
+    is a design bound, and multiplicative or speed-dependent noise wanders below it by a
+    factor of two or so: the declared slow error is kept (scale 1) unless the measured
+    variance, times `OTHER_NOISE_MARGIN`, is smaller, and not before
+    `OTHER_NOISE_MIN_SAMPLES` samples; it never goes below `SLOW_SCALE_FLOOR`, which leaves
+    room for model error.
+    """
+    prev = state.obs.last
+    if est.design.sliding is SlidingOutput.WHEEL_SPEED:
+        d = meas.v_mps - prev.v_mps
+    else:
+        d = meas.wr_radps - prev.wr_radps
+    new_sample = d != 0.0
+    n = state.other_noise_n + _num.where(new_sample, 1.0, 0.0)
+    gain = _num.maximum(1.0 / _num.maximum(n, 1.0), est.other_noise_gain)
+    var = state.other_noise_var + _num.where(
+        new_sample, gain * (0.5 * d * d - state.other_noise_var), 0.0
+    )
+    ratio = OTHER_NOISE_MARGIN * var / est.innovation_sigma**2
+    scale = _num.where(
+        n >= OTHER_NOISE_MIN_SAMPLES, _num.minimum(_num.maximum(ratio, SLOW_SCALE_FLOOR), 1.0), 1.0
+    )
+    return state._replace(other_noise_var=var, other_noise_n=n, slow_noise_factor=scale)
 
 
 def _substep(
@@ -495,9 +550,21 @@ def _substep(
         settled,
         est.recovery,
         est.ctx,
-        _num.sqrt(slow_var) * est.slow_scale,
+        _num.sqrt(slow_var * state.slow_noise_factor) * est.slow_scale,
     )
-    new = EstimatorState(ost, rst, lpf, innov_mean, sliding_mean, acquisitions, warmup, slow_var)
+    new = EstimatorState(
+        ost,
+        rst,
+        lpf,
+        innov_mean,
+        sliding_mean,
+        acquisitions,
+        warmup,
+        slow_var,
+        state.other_noise_var,
+        state.other_noise_n,
+        state.slow_noise_factor,
+    )
     return new, EstimatorOutput(estimate, x, res.nu, res.e_sliding, res.in_sliding_set, settled)
 
 
