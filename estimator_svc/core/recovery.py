@@ -788,6 +788,18 @@ def _kf_block(
     # A detected change restarts the filter from this block: T at the measurement, xi
     # uncertain again, so the innovation built up under the old xi does not leak in.
     px = _num.where(alarm, px + cfg.xi_jump_std**2, px)
+    # A step seen on a block whose ratio is as precise as a published estimate (its measured
+    # scatter within the validity limit of both the old and the new level) and physically
+    # plausible starts the new level at that ratio, one block earlier than the re-opened
+    # filter would reach it. Elsewhere (5% noise) the next blocks find the level: the filter
+    # weighs its data by errors relative to xi, so a wild start would lock it out.
+    precise = (
+        step_alarm
+        & (ratio >= XI_PLAUSIBLE[0])
+        & (ratio <= XI_PLAUSIBLE[1])
+        & (st.r_var <= (cfg.valid_relative_std * _num.minimum(_num.absolute(r_slow0), ratio)) ** 2)
+    )
+    xi_new = _num.where(precise, ratio, xi_new)
     t_new = _num.where(alarm, i_mean, t_new)
     pt = _num.where(alarm, r_meas, pt)
     ptx = _num.where(alarm, 0.0 * ptx, ptx)
@@ -837,6 +849,10 @@ after five blocks of history; the scatter is at least 1% of xi. (With 8 scatters
 estimate crossed half way 70 ms after the paper's snow -> wet switch under realistic noise,
 with 7 after 40 ms; 6 and 5 restarted the filter 4 and 8 times instead of once on hard
 braking under realistic noise.)"""
+
+XI_PLAUSIBLE = (0.5, 16.0)
+"""Range of xi a detected step may start at: half the dry reference (1) to twice the ice
+reference (8) [-]."""
 
 SUSPECT_FRACTION = 0.5
 """Fraction of the CUSUM threshold above which a published estimate is not valid."""

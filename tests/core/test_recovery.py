@@ -115,3 +115,34 @@ def test_config_validation_names_the_field() -> None:
     with pytest.raises(ValueError, match="smoothing_s"):
         rec.RecoveryConfig(**{**cfg.__dict__, "smoothing_s": -1.0})
     assert np.isfinite(cfg.cusum_threshold)
+
+
+def _run_states(xi_of, steps: int, vr: float = 0.5, z: float = 9e-4):
+    """(changes detected so far, xi_hat) per step on exact synthetic data."""
+    cfg = rec.default_recovery_config()
+    ctx = _ctx()
+    st = rec.initial_recovery_state(cfg, 0.0, ctx)
+    p = paper_parameters()
+    changes, xi_hat = [], []
+    for k in range(steps):
+        nu = E1 * xi_of(k * H) * abs(vr) * z / stribeck(vr, p)
+        st, e = rec.step(st, nu, vr, z, 0.0, 0.0, 80.0, True, True, cfg, ctx)
+        changes.append(st.changes)
+        xi_hat.append(e.xi)
+    return np.array(changes), np.array(xi_hat)
+
+
+@pytest.mark.parametrize(("new", "jumps"), [(1.0, True), (400.0, False)])
+def test_a_detected_step_starts_at_the_blocks_ratio_when_plausible(new: float, jumps: bool) -> None:
+    changes, xi_hat = _run_states(lambda t: 4.0 if t < 1.0 else new, 1100)
+    alarm = int(np.argmax(changes > changes[999]))
+    assert alarm > 1000  # the step is detected after it happens
+    moved = (xi_hat[alarm] - xi_hat[alarm - 1]) / (new - 4.0)
+    if jumps:
+        # The alarm block's ratio lies 40% of the way to the new level (its smoothed
+        # injection is still turning); without the jump the estimate moves ~1% there.
+        assert moved > 0.25
+    else:
+        # A tenfold step puts the alarm block's ratio near 40, outside the plausible range
+        # (0.5-16): the re-opened filter finds the level from the next blocks instead.
+        assert moved < 0.05
