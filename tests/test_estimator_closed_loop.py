@@ -13,7 +13,7 @@ from estimator_svc.core.design import default_noise_spec
 from estimator_svc.core.estimator import EstimatorKind
 from estimator_svc.core.params import paper_parameters
 from estimator_svc.offline import build
-from estimator_svc.simulate import declared_noise, estimate, metrics_of
+from estimator_svc.simulate import declared_noise, estimate, metrics_of, sensor_spec
 from sim_ecu.scenarios import (
     NoiseModel,
     RoadSegment,
@@ -241,3 +241,18 @@ def test_noise_free_dry_road_is_published_once_the_noise_is_measured(paper_truth
     dry = metrics_of(sc, paper_truth_1khz, run).plateaus[2]
     assert dry.label == "dry" and dry.valid_fraction > 0.8
     assert dry.coverage is not None and dry.coverage >= 0.9
+
+
+def test_a_step_whose_scatter_test_leads_by_a_block_is_detected(paper_truth_1khz) -> None:
+    # Paper at 100 Hz with realistic noise, seed 4: at the snow -> wet switch the ratio's gap
+    # passed the scatter test one block before it passed the 10%-of-xi test. Requiring both
+    # on one block missed the step; the CUSUM restarted the filter 0.9 s later, and in
+    # between the wet plateau was published around the snow level (band coverage 1.35% of
+    # its valid samples). Coverage must now meet the 85% calibration target there.
+    sc = get_scenario("paper")
+    truth = paper_truth_1khz.decimate(10)
+    spec = sensor_spec(sc, NoiseModel.REALISTIC, 0.0, 4)
+    _, run = estimate(sc, truth, spec, EstimatorKind.IMPLICIT_STA, 100.0)
+    wet = metrics_of(sc, truth, run).plateaus[1]
+    assert wet.label == "wet" and wet.delay_s is not None and wet.delay_s <= 0.1
+    assert wet.coverage is None or wet.coverage >= 0.85

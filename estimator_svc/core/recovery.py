@@ -272,6 +272,7 @@ class RecoveryState(NamedTuple):
     r_var: _num.FloatOrArray
     r_count: _num.FloatOrArray
     jump_run: _num.FloatOrArray
+    ratio_wide_prev: _num.FloatOrArray
 
 
 class Estimate(NamedTuple):
@@ -356,6 +357,7 @@ def initial_recovery_state(
         r_var=zero,
         r_count=zero,
         jump_run=zero,
+        ratio_wide_prev=zero,
     )
 
 
@@ -611,6 +613,7 @@ def step(
         r_var=st.r_var,
         r_count=st.r_count,
         jump_run=st.jump_run,
+        ratio_wide_prev=st.ratio_wide_prev,
         primed=0.0 * st.primed + 1.0,
     )
     # Relative error of the smoothed regressor, from the measured noise of vr and z.
@@ -766,10 +769,14 @@ def _kf_block(
     floor2 = (RATIO_FLOOR_REL * st.xi) ** 2
     spread = _num.sqrt((floor2 + _num.maximum(st.r_var - floor2, 0.0)) * RATIO_DIFF_GAIN)
     gap = _num.absolute(r_fast - r_slow0)
+    # The scatter test may have held on the previous block: once a step begins, the 10-block
+    # mean and the scatter take part of it in, and the gap in scatters can fall below the
+    # threshold on the very block where it first exceeds 10% of xi.
+    wide = gap > RATIO_JUMP_SIGMAS * spread
     jump = (
         usable
         & (st.r_count >= RATIO_MIN_BLOCKS)
-        & (gap > RATIO_JUMP_SIGMAS * spread)
+        & (wide | (st.ratio_wide_prev > 0.0))
         & (gap > RATIO_JUMP_MIN_REL * _num.absolute(st.xi))
     )
     jump_run = _num.where(jump, st.jump_run + 1.0, 0.0 * st.jump_run)
@@ -830,6 +837,9 @@ def _kf_block(
         r_var=r_var,
         r_count=r_count,
         jump_run=jump_run,
+        ratio_wide_prev=_num.where(
+            usable, _num.where(wide & _num.logical_not(alarm), 1.0, 0.0), st.ratio_wide_prev
+        ),
     )
 
 
@@ -844,11 +854,14 @@ RATIO_JUMP_MIN_REL = 0.1
 RATIO_JUMP_BLOCKS = 1
 RATIO_MIN_BLOCKS = 5
 RATIO_FLOOR_REL = 0.01
-"""A step counts when the two means differ by 7 scatters and by 10% of xi, on one block,
-after five blocks of history; the scatter is at least 1% of xi. (With 8 scatters the
-estimate crossed half way 70 ms after the paper's snow -> wet switch under realistic noise,
-with 7 after 40 ms; 6 and 5 restarted the filter 4 and 8 times instead of once on hard
-braking under realistic noise.)"""
+"""A step counts when the two means differ by 10% of xi on a block and by 7 scatters on that
+block or the one before, after five blocks of history; the scatter is at least 1% of xi.
+(With 8 scatters the estimate crossed half way 70 ms after the paper's snow -> wet switch
+under realistic noise, with 7 after 40 ms; 6 and 5 restarted the filter 4 and 8 times
+instead of once on hard braking under realistic noise. Requiring both on the same block
+missed that switch at 100 Hz with noise seed 4: 10.95 scatters at a gap of 9.95% of xi,
+then 6.8 scatters at 18%; the CUSUM caught it 0.9 s later, after the band had been
+published around the old level.)"""
 
 XI_PLAUSIBLE = (0.5, 16.0)
 """Range of xi a detected step may start at: half the dry reference (1) to twice the ice
