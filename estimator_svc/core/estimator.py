@@ -451,8 +451,9 @@ def _track_other_noise(
 
     The variance is half the mean square of the other output's first differences between
     new samples (a difference of exactly zero is a held value, not a sample; the drift of
-    a braking car over one period is negligible against the noise). Its cumulative mean
-    becomes a running mean of `rec.NOISE_ESTIMATE_TIME_S` once that many samples are in.
+    a braking car over one period is negligible against the noise). It is the cumulative
+    mean until its gain 1 / n falls to that of a running mean over
+    `rec.NOISE_ESTIMATE_TIME_S`, and that running mean from then on.
     The slow error's variance scales with the noise that drives it, but the declared noise
     is a design bound, and multiplicative or speed-dependent noise wanders below it by a
     factor of two or so: the declared slow error is kept (scale 1) unless the measured

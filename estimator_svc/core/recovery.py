@@ -49,7 +49,8 @@ two-state Kalman filter over blocks of ``block_steps`` observer steps.
   6-9% against errors of 8-15%; on noise-free data with the same design the
   lag alone biased xi by 6-15%.
 * Surface changes restart the filter (T at the measurement, the xi covariance
-  re-opened). A step detector compares a 2-block mean of the block ratio
+  re-opened; after a step seen on a block whose ratio is precise and plausible, xi
+  at that ratio). A step detector compares a 2-block mean of the block ratio
   dI / dPsi with a 10-block mean in units of its measured scatter (a slow bias
   moves both alike); a two-sided CUSUM on the normalised innovations catches
   slower changes. While either is half way to an alarm the estimate is not
