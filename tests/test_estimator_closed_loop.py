@@ -78,10 +78,14 @@ def test_band_holds_the_truth_after_a_release_under_5pct_noise(rate_hz: float) -
     assert pooled.mean() >= 0.85
 
 
-def test_batch_equals_scalar(paper_truth_1khz) -> None:
-    """The same step run on arrays of N identical traces gives the scalar results."""
+@pytest.mark.parametrize("noise", [NoiseModel.REALISTIC, NoiseModel.NONE])
+def test_batch_equals_scalar(paper_truth_1khz, noise: NoiseModel) -> None:
+    """The same step run on arrays of N identical traces gives the scalar results.
+
+    Noise-free data also run the measured-noise paths (the slow error's factor below 1 and
+    the extra gain of `_measured_noise_gain`, from the first 5 m/s start offset on)."""
     sc = get_scenario("paper")
-    spec = sc.with_sensors(model=NoiseModel.REALISTIC).sensors
+    spec = sc.with_sensors(model=noise).sensors
     meas = measure(paper_truth_1khz, spec, 1000.0)
     est = build(EstimatorKind.IMPLICIT_STA, 1000.0, declared_noise(sc, spec), paper_parameters())
     n_steps = 1500
@@ -256,3 +260,16 @@ def test_a_step_whose_scatter_test_leads_by_a_block_is_detected(paper_truth_1khz
     wet = metrics_of(sc, truth, run).plateaus[1]
     assert wet.label == "wet" and wet.delay_s is not None and wet.delay_s <= 0.1
     assert wet.coverage is None or wet.coverage >= 0.85
+
+
+def test_clean_data_converge_at_the_gain_of_the_measured_noise(paper_truth_1khz) -> None:
+    # Paper at 100 Hz, noise-free: after the 5 m/s start offset is re-acquired, the fixed
+    # design gain (tuned for the declared 0.1 m/s) leaves the residual speed error to a
+    # 0.54 s time constant, and the snow plateau's median error was 1.41%. With the gain of
+    # the measured noise it is corrected within a few samples: measured 0.10%. Realistic
+    # noise is unaffected (its factor stays 1: see the test above).
+    sc = get_scenario("paper")
+    truth = paper_truth_1khz.decimate(10)
+    _, run = estimate(sc, truth, sc.sensors, EstimatorKind.IMPLICIT_STA, 100.0)
+    snow = metrics_of(sc, truth, run).plateaus[0]
+    assert snow.label == "snow" and snow.median_err is not None and snow.median_err < 0.005

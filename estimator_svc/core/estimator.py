@@ -202,6 +202,8 @@ class EstimatorState(NamedTuple):
     """New samples of the other output seen so far."""
     slow_noise_factor: _num.FloatOrArray
     """Factor on `slow_var` from the measured noise (see `_track_other_noise`)."""
+    other_fresh: bool | np.ndarray
+    """Whether this period brought a new sample of the other output."""
     anchor: EstimatorState | None = None
     pending: tuple[obs.Measurement, ...] = ()
 
@@ -333,6 +335,7 @@ def initial_state(
         zero + est.innovation_sigma**2,
         zero,
         zero + 1.0,
+        False if batch is None else np.zeros(batch, dtype=bool),
     )
 
 
@@ -439,7 +442,7 @@ def _period(
             tb_nm=prev.tb_nm + f * (meas.tb_nm - prev.tb_nm),
             fresh_sliding=meas.fresh_sliding,
         )
-        state, out = _substep(state, m, est)
+        state, out = _substep(state, m, est, sample_end=j == n)
     assert out is not None
     return state, out
 
@@ -476,13 +479,53 @@ def _track_other_noise(
     scale = _num.where(
         n >= OTHER_NOISE_MIN_SAMPLES, _num.minimum(_num.maximum(ratio, SLOW_SCALE_FLOOR), 1.0), 1.0
     )
-    return state._replace(other_noise_var=var, other_noise_n=n, slow_noise_factor=scale)
+    return state._replace(
+        other_noise_var=var, other_noise_n=n, slow_noise_factor=scale, other_fresh=new_sample
+    )
+
+
+def _measured_noise_gain(
+    state: EstimatorState,
+    x: np.ndarray,
+    slow_var: _num.FloatOrArray,
+    innov: _num.FloatOrArray,
+    acquire: bool | np.ndarray,
+    est: Estimator,
+) -> tuple[np.ndarray, _num.FloatOrArray]:
+    """Extra correction of the reduced-order estimate where the noise is below the declared.
+
+    The design's gain L is the steady Kalman gain for the declared noise: per sample it
+    removes the fraction g = p_ss / sigma_o^2 of the slow error (the slow mode is a scalar
+    filter with that gain). Where `_track_other_noise` has measured the noise well below
+    the declared (factor f < 1), a scalar Kalman filter on the slow error, with every
+    variance scaled by f, has gain k = P / (P + f sigma_o^2) >= g, and the state is moved
+    by the difference along the re-acquisition direction. The process noise is scaled
+    alike, so k falls back to g at the steady state: this only speeds up the convergence
+    after start-up or a re-acquisition (the paper's 5 m/s start offset), which the fixed
+    gain leaves to its 0.17 s (1 kHz) or 0.54 s (100 Hz) time constant. At f = 1 (noise as
+    declared, the realistic and 5% cases) nothing changes.
+    """
+    f = state.slow_noise_factor
+    use = state.other_fresh & (f < 1.0) & _num.logical_not(acquire)
+    if use is False:
+        return x, slow_var
+    r_decl = est.innovation_sigma**2
+    g = est.design.other_error_var / r_decl
+    p_pred = (state.slow_var + g * g * r_decl / (1.0 - g)) * f
+    k = p_pred / (p_pred + f * r_decl)
+    extra = _num.where(use, _num.maximum(k - g, 0.0) / (1.0 - g) * innov, 0.0)
+    dir_ = est.design.reacquire_dir
+    x = x + (dir_ * extra if x.ndim == 1 else np.asarray(extra)[:, None] * dir_[None, :])
+    return x, _num.where(use, (1.0 - k) * p_pred / f, slow_var)
 
 
 def _substep(
-    state: EstimatorState, meas: obs.Measurement, est: Estimator
+    state: EstimatorState, meas: obs.Measurement, est: Estimator, sample_end: bool = True
 ) -> tuple[EstimatorState, EstimatorOutput]:
-    """One internal step of the observer, the monitors and the recovery."""
+    """One internal step of the observer, the monitors and the recovery.
+
+    ``sample_end``: the last sub-step of a period, where its measurement is the sample's own.
+    """
     design = est.design
     ost, res = obs.step(state.obs, meas, design, FRONT_END[est.config.kind])
     x = ost.x
@@ -517,6 +560,9 @@ def _substep(
         p_ss + (ACQUIRE_SIGMAS * se) ** 2,
         p_ss + (state.slow_var - p_ss) * est.slow_decay,
     )
+    if sample_end:
+        x, slow_var = _measured_noise_gain(state, x, slow_var, innov, acquire, est)
+        ost = ost._replace(x=x)
     settled = (
         (abs(innov_mean) < SETTLED_SIGMAS * se)
         & (sliding_mean < est.sliding_settle_mps)
@@ -565,6 +611,7 @@ def _substep(
         state.other_noise_var,
         state.other_noise_n,
         state.slow_noise_factor,
+        state.other_fresh,
     )
     return new, EstimatorOutput(estimate, x, res.nu, res.e_sliding, res.in_sliding_set, settled)
 
