@@ -428,10 +428,10 @@ def _period(
     state: EstimatorState, meas: obs.Measurement, est: Estimator
 ) -> tuple[EstimatorState, EstimatorOutput]:
     """One period: its sub-steps on measurements interpolated from the previous period's."""
-    state = _track_other_noise(state, meas, est)
+    noise = _track_other_noise(state, meas, est)
     n = est.substeps
     if n == 1:
-        return _substep(state, meas, est)
+        return _substep(state, meas, est, noise)
     prev = state.obs.last
     out: EstimatorOutput | None = None
     for j in range(1, n + 1):
@@ -442,14 +442,21 @@ def _period(
             tb_nm=prev.tb_nm + f * (meas.tb_nm - prev.tb_nm),
             fresh_sliding=meas.fresh_sliding,
         )
-        state, out = _substep(state, m, est, sample_end=j == n)
+        state, out = _substep(state, m, est, noise, sample_end=j == n)
     assert out is not None
     return state, out
 
 
-def _track_other_noise(
-    state: EstimatorState, meas: obs.Measurement, est: Estimator
-) -> EstimatorState:
+class _OtherNoise(NamedTuple):
+    """The other output's measured noise after a period (see `_track_other_noise`)."""
+
+    var: _num.FloatOrArray
+    n: _num.FloatOrArray
+    factor: _num.FloatOrArray
+    fresh: bool | np.ndarray
+
+
+def _track_other_noise(state: EstimatorState, meas: obs.Measurement, est: Estimator) -> _OtherNoise:
     """Update the measured noise of the other output and the slow error's scale from it.
 
     The variance is half the mean square of the other output's first differences between
@@ -469,23 +476,20 @@ def _track_other_noise(
         d = meas.v_mps - prev.v_mps
     else:
         d = meas.wr_radps - prev.wr_radps
+    # Selections by multiplying with the flags (a bool or a bool array): this runs every
+    # period, and the single-corner step is timed in microseconds.
     new_sample = d != 0.0
-    n = state.other_noise_n + _num.where(new_sample, 1.0, 0.0)
-    gain = _num.maximum(1.0 / _num.maximum(n, 1.0), est.other_noise_gain)
-    var = state.other_noise_var + _num.where(
-        new_sample, gain * (0.5 * d * d - state.other_noise_var), 0.0
-    )
+    n = state.other_noise_n + new_sample * 1.0
+    gain = _num.maximum(1.0 / (n + (n == 0.0)), est.other_noise_gain)
+    var = state.other_noise_var + new_sample * gain * (0.5 * d * d - state.other_noise_var)
     ratio = OTHER_NOISE_MARGIN * var / est.innovation_sigma**2
-    scale = _num.where(
-        n >= OTHER_NOISE_MIN_SAMPLES, _num.minimum(_num.maximum(ratio, SLOW_SCALE_FLOOR), 1.0), 1.0
-    )
-    return state._replace(
-        other_noise_var=var, other_noise_n=n, slow_noise_factor=scale, other_fresh=new_sample
-    )
+    clipped = _num.minimum(_num.maximum(ratio, SLOW_SCALE_FLOOR), 1.0)
+    return _OtherNoise(var, n, _num.where(n >= OTHER_NOISE_MIN_SAMPLES, clipped, 1.0), new_sample)
 
 
 def _measured_noise_gain(
     state: EstimatorState,
+    noise: _OtherNoise,
     x: np.ndarray,
     slow_var: _num.FloatOrArray,
     innov: _num.FloatOrArray,
@@ -505,8 +509,10 @@ def _measured_noise_gain(
     gain leaves to its 0.17 s (1 kHz) or 0.54 s (100 Hz) time constant. At f = 1 (noise as
     declared, the realistic and 5% cases) nothing changes.
     """
-    f = state.slow_noise_factor
-    use = state.other_fresh & (f < 1.0) & _num.logical_not(acquire)
+    f = noise.factor
+    if not isinstance(f, np.ndarray) and f >= 1.0:
+        return x, slow_var  # one trace, noise as declared: the common case, at no cost
+    use = noise.fresh & (f < 1.0) & _num.logical_not(acquire)
     if use is False:
         return x, slow_var
     r_decl = est.innovation_sigma**2
@@ -520,11 +526,16 @@ def _measured_noise_gain(
 
 
 def _substep(
-    state: EstimatorState, meas: obs.Measurement, est: Estimator, sample_end: bool = True
+    state: EstimatorState,
+    meas: obs.Measurement,
+    est: Estimator,
+    noise: _OtherNoise,
+    sample_end: bool = True,
 ) -> tuple[EstimatorState, EstimatorOutput]:
     """One internal step of the observer, the monitors and the recovery.
 
-    ``sample_end``: the last sub-step of a period, where its measurement is the sample's own.
+    ``noise`` is the period's `_track_other_noise`; ``sample_end`` marks the last sub-step of
+    a period, where its measurement is the sample's own.
     """
     design = est.design
     ost, res = obs.step(state.obs, meas, design, FRONT_END[est.config.kind])
@@ -561,8 +572,10 @@ def _substep(
         p_ss + (state.slow_var - p_ss) * est.slow_decay,
     )
     if sample_end:
-        x, slow_var = _measured_noise_gain(state, x, slow_var, innov, acquire, est)
-        ost = ost._replace(x=x)
+        x_new, slow_var = _measured_noise_gain(state, noise, x, slow_var, innov, acquire, est)
+        if x_new is not x:
+            x = x_new
+            ost = ost._replace(x=x)
     settled = (
         (abs(innov_mean) < SETTLED_SIGMAS * se)
         & (sliding_mean < est.sliding_settle_mps)
@@ -597,7 +610,7 @@ def _substep(
         settled,
         est.recovery,
         est.ctx,
-        _num.sqrt(slow_var * state.slow_noise_factor) * est.slow_scale,
+        _num.sqrt(slow_var * noise.factor) * est.slow_scale,
     )
     new = EstimatorState(
         ost,
@@ -608,10 +621,10 @@ def _substep(
         acquisitions,
         warmup,
         slow_var,
-        state.other_noise_var,
-        state.other_noise_n,
-        state.slow_noise_factor,
-        state.other_fresh,
+        noise.var,
+        noise.n,
+        noise.factor,
+        noise.fresh,
     )
     return new, EstimatorOutput(estimate, x, res.nu, res.e_sliding, res.in_sliding_set, settled)
 
