@@ -210,7 +210,7 @@ def _slow_noise_factors(
     out = []
     for m in ms[1:]:
         st, _ = est_mod.step(st, m, est)
-        out.append(st.slow_noise_factor)
+        out.append(est_mod.slow_noise_factor(st, est))
     return np.array(out)
 
 

@@ -170,6 +170,10 @@ class Estimator:
     lpf_sos: np.ndarray | None = field(default=None)
     other_noise_gain: float = field(init=False)
     """Gain per period of the running noise estimate of the other output [-]."""
+    slow_gain: float = field(init=False)
+    """g = p_ss / sigma_o^2: the fraction of the slow error L removes per sample [-]."""
+    slow_process_var: float = field(init=False)
+    """Process variance per sample of the scalar slow-error filter whose steady gain is g."""
     substeps: int = field(init=False)
     """``config.substeps``, computed once (it is read every period)."""
 
@@ -177,6 +181,10 @@ class Estimator:
         object.__setattr__(self, "substeps", self.config.substeps)
         h = self.config.period_s
         object.__setattr__(self, "other_noise_gain", h / (rec.NOISE_ESTIMATE_TIME_S + h))
+        r = self.innovation_sigma**2
+        g = self.design.other_error_var / r
+        object.__setattr__(self, "slow_gain", g)
+        object.__setattr__(self, "slow_process_var", g * g * r / (1.0 - g))
 
 
 class EstimatorState(NamedTuple):
@@ -200,10 +208,6 @@ class EstimatorState(NamedTuple):
     """Running estimate of the other output's noise variance, from its new samples."""
     other_noise_n: _num.FloatOrArray
     """New samples of the other output seen so far."""
-    slow_noise_factor: _num.FloatOrArray
-    """Factor on `slow_var` from the measured noise (see `_track_other_noise`)."""
-    other_fresh: bool | np.ndarray
-    """Whether this period brought a new sample of the other output."""
     anchor: EstimatorState | None = None
     pending: tuple[obs.Measurement, ...] = ()
 
@@ -334,8 +338,6 @@ def initial_state(
         zero + est.design.other_error_var + start_var,
         zero + est.innovation_sigma**2,
         zero,
-        zero + 1.0,
-        False if batch is None else np.zeros(batch, dtype=bool),
     )
 
 
@@ -482,9 +484,21 @@ def _track_other_noise(state: EstimatorState, meas: obs.Measurement, est: Estima
     n = state.other_noise_n + new_sample * 1.0
     gain = _num.maximum(1.0 / (n + (n == 0.0)), est.other_noise_gain)
     var = state.other_noise_var + new_sample * gain * (0.5 * d * d - state.other_noise_var)
+    return _OtherNoise(var, n, _noise_factor(var, n, est), new_sample)
+
+
+def _noise_factor(
+    var: _num.FloatOrArray, n: _num.FloatOrArray, est: Estimator
+) -> _num.FloatOrArray:
+    """The factor on the declared slow error from the measured noise (`_track_other_noise`)."""
     ratio = OTHER_NOISE_MARGIN * var / est.innovation_sigma**2
     clipped = _num.minimum(_num.maximum(ratio, SLOW_SCALE_FLOOR), 1.0)
-    return _OtherNoise(var, n, _num.where(n >= OTHER_NOISE_MIN_SAMPLES, clipped, 1.0), new_sample)
+    return _num.where(n >= OTHER_NOISE_MIN_SAMPLES, clipped, 1.0)
+
+
+def slow_noise_factor(state: EstimatorState, est: Estimator) -> _num.FloatOrArray:
+    """The factor on the declared slow speed error that the measured noise gives in ``state``."""
+    return _noise_factor(state.other_noise_var, state.other_noise_n, est)
 
 
 def _measured_noise_gain(
@@ -515,10 +529,9 @@ def _measured_noise_gain(
     use = noise.fresh & (f < 1.0) & _num.logical_not(acquire)
     if use is False:
         return x, slow_var
-    r_decl = est.innovation_sigma**2
-    g = est.design.other_error_var / r_decl
-    p_pred = (state.slow_var + g * g * r_decl / (1.0 - g)) * f
-    k = p_pred / (p_pred + f * r_decl)
+    g = est.slow_gain
+    p_pred = (state.slow_var + est.slow_process_var) * f
+    k = p_pred / (p_pred + f * est.innovation_sigma**2)
     extra = _num.where(use, _num.maximum(k - g, 0.0) / (1.0 - g) * innov, 0.0)
     dir_ = est.design.reacquire_dir
     x = x + (dir_ * extra if x.ndim == 1 else np.asarray(extra)[:, None] * dir_[None, :])
@@ -623,8 +636,6 @@ def _substep(
         slow_var,
         noise.var,
         noise.n,
-        noise.factor,
-        noise.fresh,
     )
     return new, EstimatorOutput(estimate, x, res.nu, res.e_sliding, res.in_sliding_set, settled)
 
