@@ -340,6 +340,13 @@ class ObserverDesign:
                 f"period {self.period_s * 1e3:.4g} ms",
                 f"L (per unit of o_bar innovation): {np.array2string(self.l_gain, precision=4)}",
                 f"closed-loop eigenvalues of A22 - H22: {eig}",
+                "steady error of the other output's estimate: "
+                + (
+                    f"{math.sqrt(self.other_error_var):.3g} m/s (vehicle speed)"
+                    if self.sliding is SlidingOutput.WHEEL_SPEED
+                    else f"{math.sqrt(self.other_error_var):.3g} rad/s (wheel speed)"
+                )
+                + f" std, correlation time {self.other_error_time_s:.3g} s",
                 f"condition (21): l2 = {c.lipschitz:.4g}, max eig of (21) = {c.max_eig_lhs:.4g}, "
                 f"min sigma_min(A22 - H22 - jwI) = {c.min_singular_distance:.4g}: "
                 f"{'holds' if c.holds else 'FAILS'}",
