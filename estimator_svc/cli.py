@@ -113,6 +113,7 @@ def _add_service_parsers(sub: argparse._SubParsersAction) -> None:  # type: igno
     )
     rec.add_argument("file", type=Path, help="the truncated MCAP")
     rec.add_argument("--out", type=Path, help="where to write (default: FILE.recovered.mcap)")
+    rec.add_argument("--force", action="store_true", help="replace --out if it exists")
     chk = sub.add_parser("check-config", help="validate a configuration file and its mapping")
     chk.add_argument("config", type=Path, help="TOML configuration file")
     demo = sub.add_parser(
@@ -229,7 +230,14 @@ def _run_playback(args: argparse.Namespace) -> int:
     import os
 
     from .config import ConfigError
-    from .playback import merge_summaries, play_many
+    from .playback import (
+        OutputError,
+        atomic_path,
+        check_outputs,
+        claim_out_dir,
+        merge_summaries,
+        play_many,
+    )
     from .progress import Progress
 
     try:
@@ -240,6 +248,12 @@ def _run_playback(args: argparse.Namespace) -> int:
     missing = [str(p) for p in args.inputs if not p.is_file()]
     if missing:
         print(f"estimator-svc: no such input: {', '.join(missing)}", file=sys.stderr)
+        return 2
+    try:
+        check_outputs(args.inputs, args.out)
+        claim_out_dir(args.out)
+    except OutputError as exc:
+        print(f"estimator-svc: {exc}", file=sys.stderr)
         return 2
     jobs = args.jobs or min(len(args.inputs), os.cpu_count() or 1)
     bar = Progress(len(args.inputs), True, "inputs")
@@ -255,8 +269,8 @@ def _run_playback(args: argparse.Namespace) -> int:
     finally:
         bar.close()
     merged = merge_summaries(summaries)
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "summary.json").write_text(json.dumps(merged, indent=2) + "\n")
+    with atomic_path(args.out / "summary.json") as tmp:
+        tmp.write_text(json.dumps(merged, indent=2) + "\n")
     print(f"{'input':40s} {'duration':>9s} {'valid':>6s}  surfaces (median xi)")
     for row in merged["per_input"]:
         surf = ", ".join(f"{k} {v:.2f}" for k, v in row["surfaces"].items()) or "-"
@@ -271,14 +285,35 @@ def _run_playback(args: argparse.Namespace) -> int:
     return 0
 
 
+def _same_file(a: Path, b: Path) -> bool:
+    """Whether two paths name one file (links and relative spellings included)."""
+    try:
+        return a.resolve() == b.resolve() or (b.exists() and a.samefile(b))
+    except OSError:
+        return False
+
+
 def _run_mcap_recover(args: argparse.Namespace) -> int:
-    from .mcap_log import recover
+    from .mcap_log import RecoverError, recover
 
     if not args.file.is_file():
         print(f"estimator-svc: no such file: {args.file}", file=sys.stderr)
         return 2
     out = args.out or args.file.with_suffix(".recovered.mcap")
-    counts = recover(args.file, out)
+    if _same_file(args.file, out):
+        print(f"estimator-svc: --out {out} is the input file; choose another", file=sys.stderr)
+        return 2
+    if out.exists() and not args.force:
+        print(
+            f"estimator-svc: {out} exists; choose another --out, or --force to replace it",
+            file=sys.stderr,
+        )
+        return 2
+    try:
+        counts = recover(args.file, out)
+    except RecoverError as exc:
+        print(f"estimator-svc: {exc}", file=sys.stderr)
+        return 1
     print(
         f"wrote {out}: {counts['messages']} messages on {counts['channels']} channels, "
         f"{counts['metadata']} metadata records"

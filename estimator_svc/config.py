@@ -15,6 +15,7 @@ import copy
 import json
 import math
 import re
+import shutil
 import sys
 import tomllib
 from dataclasses import dataclass, field, fields
@@ -454,6 +455,37 @@ def _vehicle(t: _Table) -> QuarterVehicleParams:
         raise ConfigError(t.path, str(exc)) from None
 
 
+LOG_PREFIX = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}")
+"""A log file prefix: one plain file-name part (no folder, no wildcard, not hidden)."""
+
+
+def _check_log(lc: LogConfig) -> None:
+    """The ``[log]`` keys that need more than a range: the prefix is a plain name (the service
+    writes and deletes only ``directory/PREFIX-<time>-NNN.mcap``), and the free-space floor
+    fits in the file system that holds the directory."""
+    if not LOG_PREFIX.fullmatch(lc.prefix):
+        raise ConfigError(
+            "log.prefix",
+            f"must be a plain file name part (letters, digits, '.', '_', '-'; no '/' or "
+            f"wildcards), got {lc.prefix!r}",
+        )
+    if not lc.enabled or lc.min_free_mib <= 0:
+        return
+    where = lc.directory.resolve()
+    while not where.exists() and where != where.parent:
+        where = where.parent
+    try:
+        total_mib = shutil.disk_usage(where).total / 2**20
+    except OSError:
+        return  # an unreadable place: opening the log says why
+    if lc.min_free_mib >= total_mib:
+        raise ConfigError(
+            "log.min_free_mib",
+            f"{lc.min_free_mib:g} MiB cannot be kept free on the file system of {where} "
+            f"({total_mib:.0f} MiB in all)",
+        )
+
+
 def _plausibility(t: _Table) -> PlausibilityConfig:
     pc = PlausibilityConfig(
         max_wheel_accel_radps2=t.number("max_wheel_accel_radps2", lo=100.0, hi=1e6),
@@ -561,6 +593,7 @@ def from_tables(tables: dict[str, Any], base_dir: Path, source: str = "<tables>"
         min_free_mib=lg.number("min_free_mib", lo=0.0, hi=1e7),
     )
     lg.done()
+    _check_log(log_cfg)
     plausibility = _plausibility(top.table("plausibility"))
     top.done()
     return ServiceConfig(

@@ -31,6 +31,8 @@ import contextlib
 import hashlib
 import json
 import logging
+import os
+import re
 import shutil
 import threading
 import time
@@ -46,6 +48,8 @@ WRITE_SLICE = 64
 """Records written between yields of the interpreter to the loop."""
 RETRY_S = 1.0
 """After a write error, how often a new file is tried [s]."""
+log = logging.getLogger("estimator_svc.log")
+
 QUEUE_LIMIT = 200_000
 """Records buffered at most (a few seconds at 1 kHz) before the loop drops them."""
 
@@ -229,6 +233,47 @@ def _pack_chunk_indexes(writer: Writer) -> None:
     del indexes[1:]
 
 
+LIBRARY = "estimator-svc"
+"""The MCAP header's library field of the service's own logs."""
+_STAMP = r"\d{8}T\d{6}-\d{3,}"
+"""The part of a log's name after ``PREFIX-``: UTC time and a sequence number."""
+
+
+def log_name(prefix: str, stamp: str, n: int) -> str:
+    """The name of the service's n-th log file opened at ``stamp`` (``%Y%m%dT%H%M%S``)."""
+    return f"{prefix}-{stamp}-{n:03d}.mcap"
+
+
+def mcap_library(path: Path) -> str | None:
+    """The library named in an MCAP file's header, or None if it does not start as an MCAP."""
+    from mcap.records import Header
+    from mcap.stream_reader import StreamReader
+
+    try:
+        with path.open("rb") as f:
+            first = next(iter(StreamReader(f, skip_magic=False).records), None)
+    except Exception:  # anything that does not parse as an MCAP header is not ours
+        return None
+    return first.library if isinstance(first, Header) else None
+
+
+def own_logs(directory: Path, prefix: str) -> list[Path]:
+    """The service's own logs in ``directory``: named ``PREFIX-<UTC time>-NNN.mcap`` and
+    headed as written by `McapLogger`. Files a user put there (another name, a recovered or
+    played-back MCAP, a file that is not an MCAP) never qualify."""
+    pattern = re.compile(re.escape(prefix) + "-" + _STAMP + r"\.mcap")
+    out = []
+    for p in directory.iterdir():
+        named = pattern.fullmatch(p.name) and p.is_file() and not p.is_symlink()
+        if named and mcap_library(p) == LIBRARY:
+            out.append(p)
+    return out
+
+
+def _mtime(p: Path) -> float:
+    return p.stat().st_mtime
+
+
 def file_sha256(path: Path) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
@@ -277,6 +322,8 @@ class McapLogger:
         self.files: list[Path] = []
         self.deleted: list[Path] = []
         """Old logs deleted to keep the free-space floor."""
+        self.floor_unmet = 0
+        """Times the floor could not be met by deleting our own old logs (nothing deleted)."""
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._stream: BinaryIO | None = None
@@ -285,7 +332,7 @@ class McapLogger:
         self._flushed_at = 0.0
         self._channel_ids: list[int] = []
         self._failed_at = -RETRY_S
-        self.opener: Any = lambda path: path.open("wb")
+        self.opener: Any = lambda path: path.open("xb")  # never over an existing file
         """How a file is opened (a test swaps in a file that fills up)."""
 
     # -- loop side ---------------------------------------------------------------------------
@@ -313,19 +360,43 @@ class McapLogger:
         self._thread.start()
 
     def _keep_free_space(self) -> None:
-        """Delete the oldest of our logs until the free-space floor holds (never the open one)."""
+        """Delete the oldest of our own logs until the free-space floor holds.
+
+        Only files this service wrote are candidates (`own_logs`: our name pattern and our
+        MCAP header), never the open one. When deleting all of them would still not reach the
+        floor, nothing is deleted: the floor cannot be met by us, and a user's disk is theirs.
+        """
         floor = self.cfg.min_free_mib * 2**20
         if floor <= 0:
             return
         try:
-            old = sorted(
-                self.cfg.directory.glob(f"{self.cfg.prefix}-*.mcap"),
-                key=lambda p: p.stat().st_mtime,
-            )
+            free = shutil.disk_usage(self.cfg.directory).free
+            if free >= floor:
+                return
+            old = sorted(own_logs(self.cfg.directory, self.cfg.prefix), key=_mtime)
+            reclaimable = sum(p.stat().st_size for p in old)
+            if free + reclaimable < floor:
+                self.floor_unmet += 1
+                log.warning(
+                    "cannot keep %g MiB free in %s (%.1f MiB free, %.1f MiB in our old logs):"
+                    " nothing deleted",
+                    self.cfg.min_free_mib,
+                    self.cfg.directory,
+                    free / 2**20,
+                    reclaimable / 2**20,
+                )
+                return
             while old and shutil.disk_usage(self.cfg.directory).free < floor:
                 victim = old.pop(0)
+                size = victim.stat().st_size
                 victim.unlink()
                 self.deleted.append(victim)
+                log.warning(
+                    "deleted the old log %s (%.1f MiB) to keep %g MiB free",
+                    victim,
+                    size / 2**20,
+                    self.cfg.min_free_mib,
+                )
         except OSError:
             self.write_errors += 1
 
@@ -333,15 +404,15 @@ class McapLogger:
         self._keep_free_space()
         stamp = time.strftime("%Y%m%dT%H%M%S", time.gmtime())
         n = len(self.files)
-        path = self.cfg.directory / f"{self.cfg.prefix}-{stamp}-{n:03d}.mcap"
+        path = self.cfg.directory / log_name(self.cfg.prefix, stamp, n)
         while path.exists():  # a restarted service or worker, within the same second
             n += 1
-            path = self.cfg.directory / f"{self.cfg.prefix}-{stamp}-{n:03d}.mcap"
+            path = self.cfg.directory / log_name(self.cfg.prefix, stamp, n)
         self._stream = self.opener(path)
         w = Writer(
             self._stream, chunk_size=self.cfg.chunk_kib * 1024, compression=CompressionType.ZSTD
         )
-        w.start(profile="", library="estimator-svc")
+        w.start(profile="", library=LIBRARY)
         self._channel_ids = []
         for name, schema in TOPICS.items():
             sid = w.register_schema(schema["title"], "jsonschema", json.dumps(schema).encode())
@@ -463,49 +534,72 @@ class McapLogHandler(logging.Handler):
         )
 
 
+class RecoverError(ValueError):
+    """A file `recover` cannot rebuild anything from (not an MCAP, or nothing readable)."""
+
+
 def recover(src: Path, dst: Path) -> dict[str, int]:
     """Rebuild a valid, indexed MCAP from a truncated one (what was fully written survives).
 
+    The result is written to a temporary file beside ``dst`` and renamed to ``dst`` only when
+    complete; ``dst`` must not be ``src`` (the caller checks, since both may be links).
     Returns counts of the messages, channels and metadata records copied.
+
+    Raises
+    ------
+    RecoverError
+        If ``src`` does not start as an MCAP, or holds no message that can be read.
     """
-    from mcap.records import Channel, Message, Metadata, Schema
+    from mcap.records import Channel, Header, Message, Metadata, Schema
     from mcap.stream_reader import StreamReader
 
+    if mcap_library(src) is None:
+        raise RecoverError(f"{src} is not an MCAP file (no MCAP header)")
     schemas: dict[int, Schema] = {}
     channels: dict[int, Channel] = {}
     out_channel: dict[int, int] = {}
     counts = {"messages": 0, "channels": 0, "metadata": 0}
-    with src.open("rb") as f_in, dst.open("wb") as f_out:
-        w = Writer(f_out, compression=CompressionType.ZSTD)
-        w.start(profile="", library="estimator-svc mcap-recover")
-        out_schema: dict[int, int] = {}
-        try:
-            for rec in StreamReader(f_in, skip_magic=False).records:
-                if isinstance(rec, Schema):
-                    schemas[rec.id] = rec
-                    out_schema[rec.id] = w.register_schema(rec.name, rec.encoding, rec.data)
-                elif isinstance(rec, Channel) and rec.id not in out_channel:
-                    channels[rec.id] = rec
-                    out_channel[rec.id] = w.register_channel(
-                        rec.topic,
-                        rec.message_encoding,
-                        out_schema.get(rec.schema_id, 0),
-                        rec.metadata,
-                    )
-                    counts["channels"] += 1
-                elif isinstance(rec, Message) and rec.channel_id in out_channel:
-                    w.add_message(
-                        out_channel[rec.channel_id],
-                        rec.log_time,
-                        rec.data,
-                        rec.publish_time,
-                        rec.sequence,
-                    )
-                    counts["messages"] += 1
-                elif isinstance(rec, Metadata):
-                    w.add_metadata(rec.name, rec.metadata)
-                    counts["metadata"] += 1
-        except Exception:  # the truncated tail: everything before it is kept
-            pass
-        w.finish()
+    tmp = dst.with_name(f".{dst.name}.{os.getpid()}.part")
+    try:
+        with src.open("rb") as f_in, tmp.open("xb") as f_out:
+            w = Writer(f_out, compression=CompressionType.ZSTD)
+            w.start(profile="", library=f"{LIBRARY} mcap-recover")
+            out_schema: dict[int, int] = {}
+            try:
+                for rec in StreamReader(f_in, skip_magic=False).records:
+                    if isinstance(rec, Header):
+                        continue
+                    if isinstance(rec, Schema):
+                        schemas[rec.id] = rec
+                        out_schema[rec.id] = w.register_schema(rec.name, rec.encoding, rec.data)
+                    elif isinstance(rec, Channel) and rec.id not in out_channel:
+                        channels[rec.id] = rec
+                        out_channel[rec.id] = w.register_channel(
+                            rec.topic,
+                            rec.message_encoding,
+                            out_schema.get(rec.schema_id, 0),
+                            rec.metadata,
+                        )
+                        counts["channels"] += 1
+                    elif isinstance(rec, Message) and rec.channel_id in out_channel:
+                        w.add_message(
+                            out_channel[rec.channel_id],
+                            rec.log_time,
+                            rec.data,
+                            rec.publish_time,
+                            rec.sequence,
+                        )
+                        counts["messages"] += 1
+                    elif isinstance(rec, Metadata):
+                        w.add_metadata(rec.name, rec.metadata)
+                        counts["metadata"] += 1
+            except Exception:  # the truncated or corrupt tail: everything before it is kept
+                pass
+            w.finish()
+        if counts["messages"] == 0:
+            raise RecoverError(f"{src} holds no readable message: nothing to recover")
+        os.replace(tmp, dst)
+    finally:
+        with contextlib.suppress(FileNotFoundError):
+            tmp.unlink()
     return counts

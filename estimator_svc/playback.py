@@ -16,7 +16,9 @@ from __future__ import annotations
 
 import base64
 import collections
+import contextlib
 import json
+import os
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -454,15 +456,19 @@ def play_one(
         records = replay(cfg, periods_of(path, cfg.loop.period_s), times_ns, bar.update)
     finally:
         bar.close()
-    out.mkdir(parents=True, exist_ok=True)
-    write_estimates_csv(out / "estimates.csv", records)
-    write_results_mcap(out / "results.mcap", path, records, times_ns)
+    claim_result_dir(out)
+    with atomic_path(out / "estimates.csv") as tmp:
+        write_estimates_csv(tmp, records)
+    with atomic_path(out / "results.mcap") as tmp:
+        write_results_mcap(tmp, path, records, times_ns)
     summary = summarise(path, cfg, records)
     truth = truth_of(path)
     if truth is not None and records:
         summary["accuracy"] = truth_metrics(truth, records, times_ns)
-    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-    plot_report(out / "report.png", records)
+    with atomic_path(out / "summary.json") as tmp:
+        tmp.write_text(json.dumps(summary, indent=2) + "\n")
+    with atomic_path(out / "report.png") as tmp:
+        plot_report(tmp, records)
     return summary
 
 
@@ -475,14 +481,97 @@ def _play_in_worker(
     return play_one(path, cfg_mod.load(cfg_path, overrides), out, bar_position)
 
 
+MARKER = ".estimator-svc-playback"
+"""A file playback leaves in every folder it writes results into: only such a folder (or a new
+or empty one) is written into, so a rerun replaces its own results and nothing else."""
+
+
+class OutputError(ValueError):
+    """An output place that playback refuses (it would overwrite an input or a user's files)."""
+
+
+def _check_result_dir(d: Path) -> None:
+    """Refuse a result folder that is a file, or holds files playback did not write."""
+    if d.exists() and not d.is_dir():
+        raise OutputError(f"{d} exists and is not a folder; choose another --out")
+    if d.is_dir() and not (d / MARKER).exists() and any(d.iterdir()):
+        raise OutputError(f"{d} holds files playback did not write; choose another --out")
+
+
+def claim_result_dir(d: Path) -> None:
+    """Make ``d`` a result folder: create it, or accept it if empty or written by playback."""
+    _check_result_dir(d)
+    d.mkdir(parents=True, exist_ok=True)
+    (d / MARKER).touch()
+
+
+def claim_out_dir(d: Path) -> None:
+    """Make ``d`` the output folder: it may hold anything, but a ``summary.json`` that
+    playback did not write there is not replaced."""
+    if d.exists() and not d.is_dir():
+        raise OutputError(f"--out {d} exists and is not a folder")
+    if (d / "summary.json").exists() and not (d / MARKER).exists():
+        raise OutputError(f"{d / 'summary.json'} was not written by playback; choose another --out")
+    d.mkdir(parents=True, exist_ok=True)
+    (d / MARKER).touch()
+
+
+@contextlib.contextmanager
+def atomic_path(dst: Path) -> Iterator[Path]:
+    """A temporary path beside ``dst`` to write to; renamed to ``dst`` only on success.
+
+    An interrupted or failed write leaves ``dst`` as it was (the partial file is removed).
+    The temporary name keeps ``dst``'s suffix, for writers that choose a format by it.
+    """
+    tmp = dst.with_name(f".{dst.stem}.{os.getpid()}.part{dst.suffix}")
+    try:
+        yield tmp
+        os.replace(tmp, dst)
+    finally:
+        with contextlib.suppress(FileNotFoundError):
+            tmp.unlink()
+
+
 def output_dirs(paths: list[Path], out_dir: Path) -> list[Path]:
-    """One folder per input, named by its stem (numbered where stems repeat)."""
-    seen: dict[str, int] = {}
+    """One folder per input, named by its stem; inputs whose stems repeat are told apart by
+    their parent folder's name, then by a number."""
+    stems: dict[str, int] = {}
+    for p in paths:
+        stems[p.stem] = stems.get(p.stem, 0) + 1
+    used: set[str] = set()
     dirs = []
     for p in paths:
-        n = seen.get(p.stem, 0)
-        seen[p.stem] = n + 1
-        dirs.append(out_dir / (p.stem if n == 0 else f"{p.stem}-{n}"))
+        name = p.stem
+        if stems[p.stem] > 1 and p.resolve().parent.name:
+            name = f"{p.resolve().parent.name}-{p.stem}"
+        base, n = name, 1
+        while name in used:
+            name = f"{base}-{n}"
+            n += 1
+        used.add(name)
+        dirs.append(out_dir / name)
+    return dirs
+
+
+def check_outputs(paths: list[Path], out_dir: Path) -> list[Path]:
+    """The result folders of ``paths`` under ``out_dir``; raises `OutputError` if writing them
+    (or the merged summary) could touch an input: an input inside a result folder, or the
+    output folder itself an input."""
+    dirs = output_dirs(paths, out_dir)
+    out_r = out_dir.resolve()
+    for p in paths:
+        pr = p.resolve()
+        if pr == out_r:
+            raise OutputError(f"--out {out_dir} is the input {p}")
+        if pr == out_r / "summary.json":
+            raise OutputError(f"the input {p} would be replaced by the merged summary.json")
+        for d in dirs:
+            if pr.is_relative_to(d.resolve()):
+                raise OutputError(
+                    f"the input {p} lies in its result folder {d}; choose another --out"
+                )
+    for d in dirs:
+        _check_result_dir(d)
     return dirs
 
 
@@ -503,7 +592,7 @@ def play_many(
     slots = max(1, jobs)
     work = [
         (p, cfg_path, overrides or {}, d, None if scheduler else 1 + i % slots)
-        for i, (p, d) in enumerate(zip(paths, output_dirs(paths, out_dir), strict=True))
+        for i, (p, d) in enumerate(zip(paths, check_outputs(paths, out_dir), strict=True))
     ]
     if scheduler is not None:
         from distributed import Client, as_completed

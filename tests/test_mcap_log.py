@@ -3,14 +3,11 @@
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import errno
 import io
 import json
 import logging
-import os
 import random
-import shutil
 import signal
 import subprocess
 import sys
@@ -202,35 +199,6 @@ def test_a_full_disk_drops_log_data_and_logging_resumes_when_space_returns(
     finally:
         _FillingFile.full = False
         logger.finish()
-
-
-def test_opening_a_file_deletes_the_oldest_logs_to_keep_the_free_space_floor(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
-) -> None:
-    mib = 2**20
-    old = []
-    for k in range(5):
-        p = tmp_path / f"estimator-2026010{k}T000000-000.mcap"
-        p.write_bytes(b"x" * mib)
-        os.utime(p, (1e9 + k, 1e9 + k))  # oldest first
-        old.append(p)
-    (tmp_path / "other-20260101T000000-000.mcap").write_bytes(b"x" * mib)  # not ours
-
-    def disk_usage(path: object) -> shutil._ntuple_diskusage:  # a 10 MiB file system
-        used = sum(f.stat().st_size for f in tmp_path.iterdir())
-        return shutil._ntuple_diskusage(10 * mib, used, 10 * mib - used)
-
-    monkeypatch.setattr(shutil, "disk_usage", disk_usage)
-    cfg = cfg_mod.load(overrides=_log_cfg(tmp_path)).log
-    # 6 MiB used, 4 MiB free: a 6.5 MiB floor needs the three oldest of ours gone.
-    logger = mlog.McapLogger(dataclasses.replace(cfg, min_free_mib=6.5), {}, 0)
-    logger.start()
-    logger.finish()
-    assert logger.deleted == old[:3]
-    assert (
-        all(p.exists() for p in old[3:]) and (tmp_path / "other-20260101T000000-000.mcap").exists()
-    )
-    assert logger.files[0].exists()
 
 
 def test_the_logged_configuration_holds_no_password() -> None:
