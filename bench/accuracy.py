@@ -8,7 +8,7 @@ the fractions of time observable and published as valid, the settling time
 after the surface change (to within 10%), the delay against the truth, the
 chattering index (total variation of xi_hat per second once settled), and the
 coverage of the published 90% band over the valid samples. For the noisy
-cases it adds the Cramer-Rao bounds of `estimator_svc.crlb` (state at the
+cases it adds the Cramer-Rao bounds of `estimator_svc.analysis.crlb` (state at the
 plateau start known, as the issue asks, and with the initial speed and
 bristle state unknown) and each error as a multiple of them. The targets of
 the issue are then checked one by one and printed with the figures that
@@ -30,10 +30,10 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from estimator_svc import metrics as met  # noqa: E402
+from estimator_svc.analysis import metrics as met  # noqa: E402
+from estimator_svc.analysis.crlb import bounds_from, plateau_sensitivities  # noqa: E402
+from estimator_svc.apps.simulate import estimate, jsonable, metrics_of, sensor_spec  # noqa: E402
 from estimator_svc.core.estimator import EstimatorKind  # noqa: E402
-from estimator_svc.crlb import bounds_from, plateau_sensitivities  # noqa: E402
-from estimator_svc.simulate import estimate, jsonable, metrics_of, sensor_spec  # noqa: E402
 from sim_ecu.scenarios import CORE_SCENARIOS, NoiseModel, get_scenario, run_plant  # noqa: E402
 
 RATES_HZ = (1000.0, 100.0)

@@ -29,9 +29,9 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from bench._report import finish  # noqa: E402
-from estimator_svc.bus_run import run_on_scheduled_bus, run_on_virtual_bus  # noqa: E402
+from estimator_svc.apps.bus_run import run_on_scheduled_bus, run_on_virtual_bus  # noqa: E402
+from estimator_svc.apps.simulate import declared_noise, estimate, metrics_of  # noqa: E402
 from estimator_svc.core.estimator import EstimatorKind  # noqa: E402
-from estimator_svc.simulate import declared_noise, estimate, metrics_of  # noqa: E402
 from sim_ecu.ecu import cached_truth  # noqa: E402
 from sim_ecu.scenarios import CORE_SCENARIOS, NoiseModel, default_sensors, get_scenario  # noqa: E402
 

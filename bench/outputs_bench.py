@@ -37,9 +37,9 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from bench._report import finish  # noqa: E402
-from estimator_svc import config as cfg_mod  # noqa: E402
-from estimator_svc.service import Service  # noqa: E402
-from estimator_svc.zenoh_out import ZenohOutput  # noqa: E402
+from estimator_svc.adapters.zenoh_out import ZenohOutput  # noqa: E402
+from estimator_svc.runtime import config as cfg_mod  # noqa: E402
+from estimator_svc.runtime.service import Service  # noqa: E402
 from sim_ecu.ecu import EcuConfig, SimulatedEcu, cached_truth  # noqa: E402
 from sim_ecu.scenarios import NoiseModel, default_sensors, get_scenario  # noqa: E402
 
@@ -171,9 +171,9 @@ def handover(log_dir: Path, n: int = 20000) -> dict[str, dict[str, float]]:
     alone (best of 5), without the worker's CPU competing on this 2-core machine."""
     import timeit
 
-    from estimator_svc import mcap_log as mlog
+    from estimator_svc.adapters import mcap_log as mlog
     from estimator_svc.core import estimator as est_mod
-    from estimator_svc.service import _frame_values
+    from estimator_svc.runtime.service import _frame_values
 
     sc = get_scenario("paper")
     ecu = SimulatedEcu(EcuConfig(sc, default_sensors(NoiseModel.REALISTIC)), cached_truth(sc))
@@ -261,8 +261,8 @@ def zenoh_real_time(seconds: float) -> dict[str, Any]:
 RT_WORKER = """
 import json, resource, sys, tempfile, time
 from pathlib import Path
-from estimator_svc import config as cfg_mod
-from estimator_svc.service import Service, apply_realtime
+from estimator_svc.runtime import config as cfg_mod
+from estimator_svc.runtime.service import Service, apply_realtime
 from sim_ecu.scheduled_bus import FrameTable, ScheduledBus
 mode, table, seconds = sys.argv[1], Path(sys.argv[2]), float(sys.argv[3])
 # The loop on core 0, as `loop.cpu_affinity = [0]` does; a worker process moves off it.

@@ -29,8 +29,8 @@ import can  # noqa: E402
 import cantools  # noqa: E402
 
 from bench._report import finish  # noqa: E402
-from estimator_svc import config as cfg_mod  # noqa: E402
-from estimator_svc.playback import periods_of, play_many, replay  # noqa: E402
+from estimator_svc.apps.playback import periods_of, play_many, replay  # noqa: E402
+from estimator_svc.runtime import config as cfg_mod  # noqa: E402
 from sim_ecu.ecu import PLANT_MESSAGES, EcuConfig, SimulatedEcu, cached_truth  # noqa: E402
 from sim_ecu.scenarios import NoiseModel, default_sensors, get_scenario  # noqa: E402
 from sim_ecu.scheduled_bus import frame_table  # noqa: E402

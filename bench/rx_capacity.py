@@ -34,9 +34,9 @@ TARGET_RATIO = 1.0
 
 WORKER = """
 import json, sys, time
-from estimator_svc import config as cfg_mod
-from estimator_svc.can.mapping import resolve
-from estimator_svc.service import Service, apply_realtime
+from estimator_svc.runtime import config as cfg_mod
+from estimator_svc.adapters.can.mapping import resolve
+from estimator_svc.runtime.service import Service, apply_realtime
 from sim_ecu.ecu import PLANT_MESSAGES, EcuConfig, SimulatedEcu, cached_truth
 from sim_ecu.scenarios import NoiseModel, default_sensors, get_scenario
 from sim_ecu.scheduled_bus import ScheduledBus, frame_table

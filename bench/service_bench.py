@@ -70,8 +70,8 @@ def _rss_mb() -> float:
 def make_table(path: Path, extra_frames_per_s: float = 0.0) -> None:
     """Encode the simulated ECU's frames (all six plant messages at 1 kHz) for the workers,
     filtered like the service's kernel filters."""
-    from estimator_svc import config as cfg_mod
-    from estimator_svc.can.mapping import resolve
+    from estimator_svc.adapters.can.mapping import resolve
+    from estimator_svc.runtime import config as cfg_mod
     from sim_ecu.ecu import PLANT_MESSAGES, EcuConfig, SimulatedEcu, cached_truth
     from sim_ecu.scenarios import NoiseModel, default_sensors, get_scenario
     from sim_ecu.scheduled_bus import frame_table
@@ -89,9 +89,9 @@ def make_table(path: Path, extra_frames_per_s: float = 0.0) -> None:
 
 def worker(table_path: Path, seconds: float, fifo: bool, cpu: int | None) -> dict[str, Any]:
     """Run the service alone on the scheduled frames and report its own figures."""
-    from estimator_svc import config as cfg_mod
-    from estimator_svc.ratekeeper import set_realtime
-    from estimator_svc.service import Service
+    from estimator_svc.runtime import config as cfg_mod
+    from estimator_svc.runtime.ratekeeper import set_realtime
+    from estimator_svc.runtime.service import Service
     from sim_ecu.scheduled_bus import FrameTable, ScheduledBus
 
     problems = set_realtime(50 if fifo else 0, (cpu,) if cpu is not None else ())
@@ -135,7 +135,7 @@ def worker(table_path: Path, seconds: float, fifo: bool, cpu: int | None) -> dic
 
 def bare_worker(seconds: float, fifo: bool, cpu: int | None) -> dict[str, Any]:
     """The same 1 kHz deadlines with no work at all: what the platform gives."""
-    from estimator_svc.ratekeeper import Ratekeeper, set_realtime, set_timer_slack_ns
+    from estimator_svc.runtime.ratekeeper import Ratekeeper, set_realtime, set_timer_slack_ns
 
     problems = set_realtime(50 if fifo else 0, (cpu,) if cpu is not None else ())
     set_timer_slack_ns(1)
@@ -185,7 +185,7 @@ def _spawn_worker(table: Path | None, seconds: float, fifo: bool, busy: bool) ->
 
 def in_process_ecu(seconds: float) -> dict[str, Any]:
     """The demo's set-up: ECU thread and service thread on python-can's virtual bus."""
-    from estimator_svc.bus_run import run_on_virtual_bus
+    from estimator_svc.apps.bus_run import run_on_virtual_bus
     from sim_ecu.scenarios import NoiseModel, default_sensors, get_scenario
 
     run = run_on_virtual_bus(get_scenario("paper"), default_sensors(NoiseModel.REALISTIC), seconds)
@@ -201,10 +201,10 @@ def in_uml(seconds: float) -> dict[str, Any]:
     cfg = results / "svc.toml"
     cfg.write_text('[bus]\ninterface = "socketcan"\nchannel = "vcan0"\n')
     script = (
-        f"cd {ROOT} && (python -m estimator_svc.cli run --config {GUEST_RESULTS_DIR}/svc.toml "
+        f"cd {ROOT} && (python -m estimator_svc run --config {GUEST_RESULTS_DIR}/svc.toml "
         f"--stats-out {GUEST_RESULTS_DIR}/stats.json --log-level WARNING &) && sleep 3 && "
         f"python -m sim_ecu.cli run --scenario paper --duration {seconds} --quiet && "
-        "sleep 0.5 && pkill -TERM -f 'estimator_svc.cli run' && sleep 2"
+        "sleep 0.5 && pkill -TERM -f 'estimator_svc run' && sleep 2"
     )
     res = run_in_uml(["sh", "-c", script], results_dir=results, cwd=ROOT, timeout_s=300)
     stats_path = results / "stats.json"

@@ -45,7 +45,7 @@ cfg.write_text("\n".join([
 ]) + "\n")
 py = sys.executable
 svc_log = open(res / "service.log", "wb")
-svc = subprocess.Popen([py, "-m", "estimator_svc.cli", "run", "--config", str(cfg),
+svc = subprocess.Popen([py, "-m", "estimator_svc", "run", "--config", str(cfg),
                         "--stats-out", str(res / "stats.json")], stdout=svc_log, stderr=svc_log)
 time.sleep(8)
 ecu = subprocess.Popen([py, "-m", "sim_ecu.cli", "run", "--scenario", "paper",
@@ -68,7 +68,8 @@ def worker_pid():
     for p in os.listdir("/proc"):
         if p.isdigit():
             try:
-                if b"estimator_svc.output_worker" in open(f"/proc/{p}/cmdline", "rb").read():
+                cmdline = open(f"/proc/{p}/cmdline", "rb").read()
+                if b"estimator_svc.adapters.output_worker" in cmdline:
                     return int(p)
             except OSError:
                 pass

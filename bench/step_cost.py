@@ -29,12 +29,12 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from estimator_svc.analysis.offline import build  # noqa: E402
 from estimator_svc.core import estimator as est_mod  # noqa: E402
 from estimator_svc.core import observer as obs  # noqa: E402
 from estimator_svc.core.design import default_noise_spec  # noqa: E402
 from estimator_svc.core.estimator import EstimatorKind  # noqa: E402
 from estimator_svc.core.params import paper_parameters  # noqa: E402
-from estimator_svc.offline import build  # noqa: E402
 
 TARGET_SINGLE_US = 30.0
 TARGET_BATCH_STEPS_PER_S = 1e6

@@ -35,7 +35,7 @@ from pathlib import Path
 import can
 import numpy as np
 
-from estimator_svc.can.mapping import (
+from estimator_svc.adapters.can.mapping import (
     INVALID_VALUE_ATTRIBUTE,
     TxMessage,
     attribute,
@@ -43,9 +43,9 @@ from estimator_svc.can.mapping import (
     load_databases,
     tx_message,
 )
-from estimator_svc.can.tx import FrameEncoder
-from estimator_svc.config import CORNERS, E2EConfig, builtin_dbc_dir
-from estimator_svc.ratekeeper import set_timer_slack_ns
+from estimator_svc.adapters.can.tx import FrameEncoder
+from estimator_svc.runtime.config import CORNERS, E2EConfig, builtin_dbc_dir
+from estimator_svc.runtime.ratekeeper import set_timer_slack_ns
 
 from . import plant as plant_mod
 from . import scenarios as sc_mod

@@ -5,9 +5,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from estimator_svc.bus_run import run_on_scheduled_bus, run_on_virtual_bus
+from estimator_svc.apps.bus_run import run_on_scheduled_bus, run_on_virtual_bus
+from estimator_svc.apps.simulate import declared_noise, estimate, metrics_of
 from estimator_svc.core.estimator import EstimatorKind
-from estimator_svc.simulate import declared_noise, estimate, metrics_of
 from sim_ecu.ecu import PLANT_MESSAGES
 from sim_ecu.scenarios import NoiseModel, SensorSpec, default_sensors, get_scenario
 

@@ -6,12 +6,12 @@ import subprocess
 import sys
 from pathlib import Path
 
-from estimator_svc.simulate import TRACE_COLUMNS
+from estimator_svc.apps.simulate import TRACE_COLUMNS
 
 
 def _run(*args: str) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
-        [sys.executable, "-m", "estimator_svc.cli", *args],
+        [sys.executable, "-m", "estimator_svc", *args],
         capture_output=True,
         text=True,
         timeout=600,

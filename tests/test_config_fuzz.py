@@ -42,10 +42,10 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from estimator_svc import cli
-from estimator_svc import config as cfg_mod
-from estimator_svc.config import ConfigError
+from estimator_svc.apps import cli
 from estimator_svc.core.params import paper_parameters
+from estimator_svc.runtime import config as cfg_mod
+from estimator_svc.runtime.config import ConfigError
 
 from .can.test_config_mapping import OTHER_DBC
 
@@ -548,7 +548,7 @@ def _virtual(case: Case) -> Case:
 def test_check_config_and_run_exit_2_with_one_line_before_opening_anything(
     folder: Path, cases: list[Case], capsys: pytest.CaptureFixture[str], monkeypatch: Any
 ) -> None:
-    from estimator_svc import service
+    from estimator_svc.runtime import service
 
     opened: list[str] = []
     monkeypatch.setattr(service, "open_bus", lambda *a, **k: opened.append("bus"))
@@ -577,7 +577,7 @@ def test_the_real_commands_exit_2_with_one_line(folder: Path, cases: list[Case])
         path = write_case(_virtual(case), folder, f"proc{i}")
         run = ["run", "--config", str(path), "--duration", "0.1"]
         for args in (["check-config", str(path)], run):
-            cmd = [sys.executable, "-m", "estimator_svc.cli", *args]
+            cmd = [sys.executable, "-m", "estimator_svc", *args]
             pipe = subprocess.PIPE
             procs.append((case, subprocess.Popen(cmd, text=True, stdout=pipe, stderr=pipe)))
     for case, p in procs:

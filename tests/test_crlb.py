@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from estimator_svc.crlb import plateau_bounds
+from estimator_svc.analysis.crlb import plateau_bounds
 from sim_ecu.scenarios import NoiseModel, RoadSegment, Scenario, default_sensors, run_plant
 
 

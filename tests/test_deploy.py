@@ -31,8 +31,8 @@ from pathlib import Path
 
 import pytest
 
-from estimator_svc.cli import main as cli_main
-from estimator_svc.config import load
+from estimator_svc.apps.cli import main as cli_main
+from estimator_svc.runtime.config import load
 
 REPO = Path(__file__).resolve().parents[1]
 DEPLOY = REPO / "deploy"

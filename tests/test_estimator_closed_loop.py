@@ -7,13 +7,13 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from estimator_svc.analysis.offline import build
+from estimator_svc.apps.simulate import declared_noise, estimate, metrics_of, sensor_spec
 from estimator_svc.core import estimator as est_mod
 from estimator_svc.core import observer as obs
 from estimator_svc.core.design import default_noise_spec
 from estimator_svc.core.estimator import EstimatorKind
 from estimator_svc.core.params import paper_parameters
-from estimator_svc.offline import build
-from estimator_svc.simulate import declared_noise, estimate, metrics_of, sensor_spec
 from sim_ecu.scenarios import (
     NoiseModel,
     RoadSegment,

@@ -17,10 +17,10 @@ from pathlib import Path
 import pytest
 from mcap.reader import make_reader
 
-from estimator_svc import config as cfg_mod
-from estimator_svc import mcap_log as mlog
-from estimator_svc.mcap_log import TOPICS, recover
-from estimator_svc.service import Service
+from estimator_svc.adapters import mcap_log as mlog
+from estimator_svc.adapters.mcap_log import TOPICS, recover
+from estimator_svc.runtime import config as cfg_mod
+from estimator_svc.runtime.service import Service
 from sim_ecu.ecu import EcuConfig, SimulatedEcu
 from sim_ecu.scenarios import default_sensors, get_scenario
 
@@ -86,8 +86,8 @@ def test_a_full_queue_drops_and_counts_instead_of_waiting(tmp_path: Path, monkey
 
 RUNNER = """
 import sys, time
-from estimator_svc import config as cfg_mod
-from estimator_svc.service import Service
+from estimator_svc.runtime import config as cfg_mod
+from estimator_svc.runtime.service import Service
 cfg = cfg_mod.load(overrides={"bus": {"interface": "virtual", "channel": "kill"},
                               "loop": {"output_worker": sys.argv[2]},
                               "log": {"enabled": True, "directory": sys.argv[1], "flush_s": 0.5}})
@@ -202,7 +202,7 @@ def test_a_full_disk_drops_log_data_and_logging_resumes_when_space_returns(
 
 
 def test_the_logged_configuration_holds_no_password() -> None:
-    from estimator_svc.service import run_metadata
+    from estimator_svc.runtime.service import run_metadata
 
     cfg = cfg_mod.load(
         overrides={"zenoh": {"config": {"transport/auth/usrpwd/password": "s3cret-pw"}}}

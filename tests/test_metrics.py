@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from estimator_svc.metrics import plateau_metrics, run_metrics
+from estimator_svc.analysis.metrics import plateau_metrics, run_metrics
 
 
 def _signals():

@@ -11,9 +11,9 @@ from pathlib import Path
 import pytest
 from mcap.reader import make_reader
 
-from estimator_svc import config as cfg_mod
-from estimator_svc import output_worker as ow
-from estimator_svc.service import Service
+from estimator_svc.adapters import output_worker as ow
+from estimator_svc.runtime import config as cfg_mod
+from estimator_svc.runtime.service import Service
 from sim_ecu.ecu import EcuConfig, SimulatedEcu
 from sim_ecu.scenarios import default_sensors, get_scenario
 

@@ -17,15 +17,15 @@ from pathlib import Path
 import pytest
 from mcap.writer import Writer
 
-from estimator_svc import config as cfg_mod
-from estimator_svc import mcap_log as mlog
+from estimator_svc.adapters import mcap_log as mlog
+from estimator_svc.runtime import config as cfg_mod
 
 MIB = 2**20
 
 
 def _cli(*args: str) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
-        [sys.executable, "-m", "estimator_svc.cli", *args],
+        [sys.executable, "-m", "estimator_svc", *args],
         capture_output=True,
         text=True,
         timeout=300,
@@ -180,8 +180,8 @@ def _candump(path: Path, speed_mps: float) -> Path:
     """A short candump log of the project's vehicle speed frame at one value."""
     import can
 
-    from estimator_svc.can.mapping import resolve, tx_message
-    from estimator_svc.can.tx import FrameEncoder
+    from estimator_svc.adapters.can.mapping import resolve, tx_message
+    from estimator_svc.adapters.can.tx import FrameEncoder
 
     cfg = cfg_mod.load()
     mapping = resolve(cfg)

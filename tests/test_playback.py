@@ -7,9 +7,9 @@ from pathlib import Path
 
 import can
 
-from estimator_svc import config as cfg_mod
-from estimator_svc.playback import compare_with_log, periods_of, replay
-from estimator_svc.service import Service
+from estimator_svc.apps.playback import compare_with_log, periods_of, replay
+from estimator_svc.runtime import config as cfg_mod
+from estimator_svc.runtime.service import Service
 from sim_ecu.ecu import EcuConfig, SimulatedEcu
 from sim_ecu.scenarios import NoiseModel, default_sensors, get_scenario
 from sim_ecu.scheduled_bus import ScheduledBus, frame_table
@@ -44,7 +44,7 @@ def _playback_cli(tmp_path: Path, names: list[str], seconds: float, *extra: str)
         [
             sys.executable,
             "-m",
-            "estimator_svc.cli",
+            "estimator_svc",
             "playback",
             *map(str, logs),
             "--config",
@@ -137,7 +137,7 @@ def test_playback_on_a_dask_cluster(tmp_path: Path) -> None:
 
 
 def test_playback_scores_against_a_recorded_truth(tmp_path: Path) -> None:
-    from estimator_svc.playback import play_one
+    from estimator_svc.apps.playback import play_one
     from sim_ecu.truth_log import write_truth
 
     sc = get_scenario("paper")

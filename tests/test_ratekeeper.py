@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from estimator_svc.ratekeeper import Ratekeeper
+from estimator_svc.runtime.ratekeeper import Ratekeeper
 
 MS = 1_000_000
 

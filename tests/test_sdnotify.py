@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from estimator_svc.sdnotify import (
+from estimator_svc.adapters.sdnotify import (
     NOTIFY_SOCKET_ENV,
     Notifier,
     WatchdogPinger,

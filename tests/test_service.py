@@ -9,8 +9,8 @@ import can
 import numpy as np
 import pytest
 
-from estimator_svc import config as cfg_mod
-from estimator_svc.service import Service, ServiceState
+from estimator_svc.runtime import config as cfg_mod
+from estimator_svc.runtime.service import Service, ServiceState
 from sim_ecu.ecu import EcuConfig, SimulatedEcu
 from sim_ecu.scenarios import default_sensors, get_scenario
 

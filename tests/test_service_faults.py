@@ -16,9 +16,9 @@ import can
 import numpy as np
 import pytest
 
-from estimator_svc import config as cfg_mod
-from estimator_svc.can.rx import CAN_ERR_BUSOFF
-from estimator_svc.service import REOPEN_BACKOFF_S, Service
+from estimator_svc.adapters.can.rx import CAN_ERR_BUSOFF
+from estimator_svc.runtime import config as cfg_mod
+from estimator_svc.runtime.service import REOPEN_BACKOFF_S, Service
 from sim_ecu.ecu import EcuConfig, SimulatedEcu
 from sim_ecu.scenarios import default_sensors, get_scenario
 

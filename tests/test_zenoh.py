@@ -11,9 +11,14 @@ from pathlib import Path
 
 import pytest
 
-from estimator_svc import config as cfg_mod
-from estimator_svc.service import Service
-from estimator_svc.zenoh_out import ESTIMATE_SCHEMA, SCHEMA_VERSION, STATUS_SCHEMA, ZenohOutput
+from estimator_svc.adapters.zenoh_out import (
+    ESTIMATE_SCHEMA,
+    SCHEMA_VERSION,
+    STATUS_SCHEMA,
+    ZenohOutput,
+)
+from estimator_svc.runtime import config as cfg_mod
+from estimator_svc.runtime.service import Service
 from sim_ecu.ecu import EcuConfig, SimulatedEcu
 from sim_ecu.scenarios import default_sensors, get_scenario
 

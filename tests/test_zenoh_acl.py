@@ -25,8 +25,8 @@ from typing import Any
 
 import pytest
 
-from estimator_svc import config as cfg_mod
-from estimator_svc.zenoh_out import ESTIMATE_SCHEMA, REDACTED, ZenohOutput, redact_secrets
+from estimator_svc.adapters.zenoh_out import ESTIMATE_SCHEMA, REDACTED, ZenohOutput, redact_secrets
+from estimator_svc.runtime import config as cfg_mod
 
 from .test_zenoh import _free_port
 

@@ -5,9 +5,9 @@ from __future__ import annotations
 import can
 import pytest
 
-from estimator_svc import config as cfg_mod
-from estimator_svc.can.mapping import Mapping, resolve, tx_message
-from estimator_svc.can.tx import FrameEncoder
+from estimator_svc.adapters.can.mapping import Mapping, resolve, tx_message
+from estimator_svc.adapters.can.tx import FrameEncoder
+from estimator_svc.runtime import config as cfg_mod
 
 
 @pytest.fixture(scope="session")

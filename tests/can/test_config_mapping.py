@@ -7,9 +7,9 @@ from pathlib import Path
 
 import pytest
 
-from estimator_svc import config as cfg_mod
-from estimator_svc.can.mapping import resolve
-from estimator_svc.config import ConfigError
+from estimator_svc.adapters.can.mapping import resolve
+from estimator_svc.runtime import config as cfg_mod
+from estimator_svc.runtime.config import ConfigError
 
 # A third-party DBC: wheel speed in rpm, vehicle speed in m/s, brake as a pressure in kPa,
 # a Motorola checksum byte and an XOR checksum. Nothing in it is named like ours.

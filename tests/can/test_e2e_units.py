@@ -6,7 +6,7 @@ import math
 
 import pytest
 
-from estimator_svc.can import e2e, units
+from estimator_svc.adapters.can import e2e, units
 
 
 def test_crc8_j1850_check_value() -> None:

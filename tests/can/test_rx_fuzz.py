@@ -37,11 +37,11 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from estimator_svc import config as cfg_mod
-from estimator_svc.can import e2e
-from estimator_svc.can.mapping import Mapping, resolve, tx_message
-from estimator_svc.can.rx import CAN_ERR_BUSOFF, InputParser
-from estimator_svc.can.tx import FrameEncoder
+from estimator_svc.adapters.can import e2e
+from estimator_svc.adapters.can.mapping import Mapping, resolve, tx_message
+from estimator_svc.adapters.can.rx import CAN_ERR_BUSOFF, InputParser
+from estimator_svc.adapters.can.tx import FrameEncoder
+from estimator_svc.runtime import config as cfg_mod
 from sim_ecu.ecu import EcuConfig, SimulatedEcu
 from sim_ecu.scenarios import NoiseModel, default_sensors, get_scenario
 
@@ -93,7 +93,7 @@ SILENCE_MS = 15
 WARM_UP_BATCHES = 10
 
 
-# -- checksums, independently of estimator_svc.can.e2e -----------------------------------------
+# -- checksums, independently of estimator_svc.adapters.can.e2e ---------------------------------
 
 
 def _crc8_table(poly: int) -> np.ndarray:

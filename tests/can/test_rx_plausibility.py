@@ -14,9 +14,9 @@ from collections.abc import Iterator
 
 import pytest
 
-from estimator_svc import config as cfg_mod
-from estimator_svc.can.mapping import Mapping, resolve
-from estimator_svc.can.rx import InputParser
+from estimator_svc.adapters.can.mapping import Mapping, resolve
+from estimator_svc.adapters.can.rx import InputParser
+from estimator_svc.runtime import config as cfg_mod
 from sim_ecu.ecu import EcuConfig, SimulatedEcu
 from sim_ecu.scenarios import NoiseModel, default_sensors, get_scenario
 

@@ -8,11 +8,11 @@ from pathlib import Path
 import can
 import pytest
 
-from estimator_svc import config as cfg_mod
-from estimator_svc.can.e2e import crc8_j1850
-from estimator_svc.can.mapping import Mapping, resolve
-from estimator_svc.can.rx import CAN_ERR_BUSOFF, InputParser
-from estimator_svc.can.tx import FrameEncoder
+from estimator_svc.adapters.can.e2e import crc8_j1850
+from estimator_svc.adapters.can.mapping import Mapping, resolve
+from estimator_svc.adapters.can.rx import CAN_ERR_BUSOFF, InputParser
+from estimator_svc.adapters.can.tx import FrameEncoder
+from estimator_svc.runtime import config as cfg_mod
 
 from .conftest import InputFrames
 from .test_config_mapping import OTHER_CONFIG, OTHER_DBC

@@ -110,9 +110,9 @@ def test_truth_is_written_as_csv_and_mcap(tmp_path: Path) -> None:
 
 
 def test_corrupt_sensors_send_invalid_or_out_of_range_values() -> None:
-    from estimator_svc import config as cfg_mod
-    from estimator_svc.can.mapping import resolve
-    from estimator_svc.can.rx import InputParser
+    from estimator_svc.adapters.can.mapping import resolve
+    from estimator_svc.adapters.can.rx import InputParser
+    from estimator_svc.runtime import config as cfg_mod
 
     ecu = _ecu(
         faults=Faults(

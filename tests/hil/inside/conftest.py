@@ -91,7 +91,7 @@ class Processes:
             [
                 sys.executable,
                 "-m",
-                "estimator_svc.cli",
+                "estimator_svc",
                 "run",
                 "--config",
                 str(config),

@@ -15,9 +15,9 @@ from pathlib import Path
 import can
 import numpy as np
 
-from estimator_svc import config as cfg_mod
-from estimator_svc.can.e2e import crc8_j1850
-from estimator_svc.playback import compare_with_log, periods_of, replay
+from estimator_svc.adapters.can.e2e import crc8_j1850
+from estimator_svc.apps.playback import compare_with_log, periods_of, replay
+from estimator_svc.runtime import config as cfg_mod
 
 from .conftest import (
     CHANNEL,

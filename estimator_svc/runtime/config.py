@@ -4,7 +4,7 @@ Every key is checked for type and range, unknown keys are refused, and each
 error names the key and the reason, so ``estimator-svc check-config`` and
 the start-up of the service report the same one-line message. Checks that
 need the DBC (message and signal names, units, gains) happen when the mapping
-is resolved (`estimator_svc.can.mapping`); the ``[zenoh]`` settings are handed
+is resolved (`estimator_svc.adapters.can.mapping`); the ``[zenoh]`` settings are handed
 to Zenoh's own parser here, whether or not Zenoh is enabled. An empty file (or
 one holding only comments) means all defaults.
 """
@@ -25,10 +25,10 @@ from typing import Any
 
 import can.interfaces
 
-from .core.estimator import EstimatorKind
-from .core.params import QuarterVehicleParams, paper_parameters
-from .mcap_log import LogConfig
-from .zenoh_out import ZenohConfig
+from estimator_svc.adapters.mcap_log import LogConfig
+from estimator_svc.adapters.zenoh_out import ZenohConfig
+from estimator_svc.core.estimator import EstimatorKind
+from estimator_svc.core.params import QuarterVehicleParams, paper_parameters
 
 BUILTIN_PREFIX = "builtin:"
 CORNERS = ("FL", "FR", "RL", "RR")
@@ -208,7 +208,7 @@ def default_tables() -> dict[str, Any]:
 
 def builtin_dbc_dir() -> Path:
     """Where the project's own DBC files are: the source tree, or the installed data files."""
-    tree = Path(__file__).resolve().parents[1] / "dbc"
+    tree = Path(__file__).resolve().parents[2] / "dbc"
     if tree.is_dir():
         return tree
     return Path(sys.prefix) / "share" / "friction-estimator" / "dbc"
@@ -525,7 +525,7 @@ def from_tables(tables: dict[str, Any], base_dir: Path, source: str = "<tables>"
         raise ConfigError("bus.channel", "must not be empty")
     dbc_files = _dbc_files(top.table("dbc"), base_dir)
     e = top.table("e2e")
-    from .can.e2e import CHECKSUMS
+    from estimator_svc.adapters.can.e2e import CHECKSUMS
 
     algos = tuple(CHECKSUMS)
     overrides = {}

@@ -21,12 +21,12 @@ from typing import Any
 import can
 import numpy as np
 
+from estimator_svc.analysis import metrics as met
+from estimator_svc.runtime import config as cfg_mod
+from estimator_svc.runtime.service import Service, TickRecord
 from sim_ecu.ecu import EcuConfig, SimulatedEcu, cached_truth
 from sim_ecu.scenarios import Scenario, SensorSpec, Truth
 
-from . import config as cfg_mod
-from . import metrics as met
-from .service import Service, TickRecord
 from .simulate import segments
 
 _channels = itertools.count()

@@ -20,7 +20,8 @@ from cantools.database.can import Database
 from cantools.database.can import Message as DbcMessage
 from cantools.database.can import Signal as DbcSignal
 
-from ..config import ConfigError, E2EConfig, InputSource, ServiceConfig
+from estimator_svc.runtime.config import ConfigError, E2EConfig, InputSource, ServiceConfig
+
 from . import e2e, units
 
 CYCLE_TIME_ATTRIBUTE = "GenMsgCycleTime"

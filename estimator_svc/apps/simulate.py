@@ -20,15 +20,15 @@ from pathlib import Path
 
 import numpy as np
 
+from estimator_svc.analysis import metrics as met
+from estimator_svc.analysis.offline import EstimatorRun, build, run_estimator
+from estimator_svc.core.design import NoiseSpec, SlidingOutput, default_noise_spec
+from estimator_svc.core.estimator import Estimator, EstimatorKind
+from estimator_svc.core.model import ModelKind
+from estimator_svc.core.params import paper_parameters
 from sim_ecu.scenarios import NoiseModel, Scenario, SensorSpec, Truth, get_scenario, run_plant
 from sim_ecu.sensors import Measurements, measure, sensor_sigmas
 
-from . import metrics as met
-from .core.design import NoiseSpec, SlidingOutput, default_noise_spec
-from .core.estimator import Estimator, EstimatorKind
-from .core.model import ModelKind
-from .core.params import paper_parameters
-from .offline import EstimatorRun, build, run_estimator
 from .progress import Progress
 
 TRACE_COLUMNS = (
@@ -268,8 +268,8 @@ def simulate(opts: SimulateOptions) -> dict[str, object]:
     )
     figures: list[str] = []
     if opts.figures:
-        from .core.model import state_space
-        from .report import write_figures
+        from estimator_svc.analysis.report import write_figures
+        from estimator_svc.core.model import state_space
 
         e1 = state_space(paper_parameters()).e1
         figures = [

@@ -11,12 +11,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .core import estimator as est_mod
-from .core import observer as obs
-from .core.design import NoiseSpec, SlidingOutput, default_gain_schedule
-from .core.model import ModelKind
-from .core.params import QuarterVehicleParams
-from .core.recovery import default_recovery_config
+from estimator_svc.core import estimator as est_mod
+from estimator_svc.core import observer as obs
+from estimator_svc.core.design import NoiseSpec, SlidingOutput, default_gain_schedule
+from estimator_svc.core.model import ModelKind
+from estimator_svc.core.params import QuarterVehicleParams
+from estimator_svc.core.recovery import default_recovery_config
 
 
 @dataclass(frozen=True)

@@ -18,16 +18,15 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from estimator_svc.core.design import DesignError, SlidingOutput
+from estimator_svc.core.estimator import EstimatorKind
+from estimator_svc.core.model import ModelKind
 from sim_ecu.scenarios import SCENARIOS, NoiseModel
 
-from .core.design import DesignError, SlidingOutput
-from .core.estimator import EstimatorKind
-from .core.model import ModelKind
-
 if TYPE_CHECKING:
-    from .can.mapping import Mapping
-    from .config import ServiceConfig
-    from .core.estimator import Estimator
+    from estimator_svc.adapters.can.mapping import Mapping
+    from estimator_svc.core.estimator import Estimator
+    from estimator_svc.runtime.config import ServiceConfig
 
 
 def _positive_float(text: str) -> float:
@@ -137,10 +136,10 @@ def _load_checked(path: Path) -> tuple[ServiceConfig, Mapping, Estimator]:
 
     Returns the configuration, the mapping and the built estimator; raises `ConfigError`.
     """
-    from .can.mapping import resolve
-    from .config import ConfigError, load
-    from .core import estimator as est_mod
-    from .service import declared_noise, estimator_config
+    from estimator_svc.adapters.can.mapping import resolve
+    from estimator_svc.core import estimator as est_mod
+    from estimator_svc.runtime.config import ConfigError, load
+    from estimator_svc.runtime.service import declared_noise, estimator_config
 
     cfg = load(path)
     mapping = resolve(cfg)
@@ -157,7 +156,7 @@ def _load_checked(path: Path) -> tuple[ServiceConfig, Mapping, Estimator]:
 
 
 def _run_check_config(args: argparse.Namespace) -> int:
-    from .config import ConfigError
+    from estimator_svc.runtime.config import ConfigError
 
     try:
         cfg, mapping, _ = _load_checked(args.config)
@@ -176,9 +175,9 @@ def _run_service(args: argparse.Namespace) -> int:
 
     import can
 
-    from .config import ConfigError
-    from .output_worker import WorkerError
-    from .service import Service, apply_realtime
+    from estimator_svc.adapters.output_worker import WorkerError
+    from estimator_svc.runtime.config import ConfigError
+    from estimator_svc.runtime.service import Service, apply_realtime
 
     logging.basicConfig(level=args.log_level, format="%(levelname)s %(name)s: %(message)s")
     log = logging.getLogger("estimator_svc")
@@ -229,7 +228,8 @@ def _run_service(args: argparse.Namespace) -> int:
 def _run_playback(args: argparse.Namespace) -> int:
     import os
 
-    from .config import ConfigError
+    from estimator_svc.runtime.config import ConfigError
+
     from .playback import (
         OutputError,
         atomic_path,
@@ -294,7 +294,7 @@ def _same_file(a: Path, b: Path) -> bool:
 
 
 def _run_mcap_recover(args: argparse.Namespace) -> int:
-    from .mcap_log import RecoverError, recover
+    from estimator_svc.adapters.mcap_log import RecoverError, recover
 
     if not args.file.is_file():
         print(f"estimator-svc: no such file: {args.file}", file=sys.stderr)

@@ -6,7 +6,7 @@ MCAP costs more than the loop's own work, and each hand-over of the interpreter
 delays the loop's wake-up. Here the loop only gathers the period's records in a
 list and, once a period, writes them to a pipe in one ``write`` (a `marshal`
 blob behind a 4-byte length). A worker process (``python -m
-estimator_svc.output_worker``) reads them and runs the same `McapLogger` and
+estimator_svc.adapters.output_worker``) reads them and runs the same `McapLogger` and
 `ZenohOutput` the in-process mode uses; the second core does that work.
 
 Nothing here waits on the worker:
@@ -168,7 +168,13 @@ class OutputWorker:
             fcntl.fcntl(data_w, _F_SETPIPE_SZ, PIPE_BYTES)
         try:
             self._proc = subprocess.Popen(
-                [sys.executable, "-m", "estimator_svc.output_worker", str(data_r), str(back_w)],
+                [
+                    sys.executable,
+                    "-m",
+                    "estimator_svc.adapters.output_worker",
+                    str(data_r),
+                    str(back_w),
+                ],
                 pass_fds=(data_r, back_w),
                 stdin=subprocess.DEVNULL,
                 env=WORKER_MALLOC | dict(os.environ),

@@ -26,8 +26,8 @@ from typing import Any
 
 import can
 
-from .config import ServiceConfig
-from .service import Service, TickRecord
+from estimator_svc.runtime.config import ServiceConfig
+from estimator_svc.runtime.service import Service, TickRecord
 
 
 @dataclass
@@ -171,7 +171,7 @@ def summarise(path: Path, cfg: ServiceConfig, records: list[TickRecord]) -> dict
     """Duration, validity, and xi/mu statistics per surface class of one played-back input."""
     import numpy as np
 
-    from .core.recovery import SurfaceClass
+    from estimator_svc.core.recovery import SurfaceClass
 
     n = len(records)
     valid = np.array([r.valid for r in records], dtype=bool)
@@ -351,9 +351,9 @@ def truth_metrics(
     """The core benchmark's accuracy metrics of a playback against its recorded truth."""
     import numpy as np
 
+    from estimator_svc.analysis import metrics as met
     from sim_ecu.scenarios import get_scenario
 
-    from . import metrics as met
     from .simulate import segments
 
     t, wall, xi_true, name = load_truth(truth_path)
@@ -475,7 +475,7 @@ def play_one(
 def _play_in_worker(
     args: tuple[Path, Path | None, dict[str, Any], Path, int | None],
 ) -> dict[str, Any]:
-    from . import config as cfg_mod
+    from estimator_svc.runtime import config as cfg_mod
 
     path, cfg_path, overrides, out, bar_position = args
     return play_one(path, cfg_mod.load(cfg_path, overrides), out, bar_position)

@@ -17,12 +17,12 @@ from typing import Any, TextIO
 
 import numpy as np
 
+from estimator_svc.runtime.service import Service, TickRecord
 from sim_ecu.ecu import cached_truth
 from sim_ecu.scenarios import NoiseModel, default_sensors, get_scenario
 
 from .bus_run import BusRun, run_on_virtual_bus
 from .progress import Progress
-from .service import Service, TickRecord
 
 LIVE_REFRESH_S = 0.2
 

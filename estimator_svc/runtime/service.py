@@ -37,20 +37,21 @@ from typing import Any
 import can
 import numpy as np
 
-from . import mcap_log as mlog
-from .can.mapping import Mapping, resolve
-from .can.rx import InputParser
-from .can.tx import FrameEncoder
+from estimator_svc.adapters import mcap_log as mlog
+from estimator_svc.adapters.can.mapping import Mapping, resolve
+from estimator_svc.adapters.can.rx import InputParser
+from estimator_svc.adapters.can.tx import FrameEncoder
+from estimator_svc.adapters.output_worker import OutputWorker, WorkerLog, WorkerZenoh
+from estimator_svc.adapters.sdnotify import Notifier, WatchdogPinger, watchdog_period_s
+from estimator_svc.adapters.zenoh_out import ZenohOutput, redact_secrets
+from estimator_svc.analysis.offline import estimator_config
+from estimator_svc.core import estimator as est_mod
+from estimator_svc.core import observer as obs
+from estimator_svc.core.design import NoiseSpec, default_noise_spec
+from estimator_svc.core.recovery import SurfaceClass, classify_surface
+
 from .config import CORNERS, ServiceConfig
-from .core import estimator as est_mod
-from .core import observer as obs
-from .core.design import NoiseSpec, default_noise_spec
-from .core.recovery import SurfaceClass, classify_surface
-from .offline import estimator_config
-from .output_worker import OutputWorker, WorkerLog, WorkerZenoh
 from .ratekeeper import Ratekeeper, Tick, set_realtime, set_timer_slack_ns
-from .sdnotify import Notifier, WatchdogPinger, watchdog_period_s
-from .zenoh_out import ZenohOutput, redact_secrets
 
 log = logging.getLogger("estimator_svc")
 
