@@ -43,7 +43,7 @@ from sim_ecu.scheduled_bus import ScheduledBus, frame_table
 cycle_s, seconds = float(sys.argv[1]) * 1e-3, float(sys.argv[2])
 cfg = cfg_mod.load(overrides={"loop": {"cpu_affinity": [0]}})
 apply_realtime(0, cfg.loop.cpu_affinity)
-mapping = resolve(cfg)
+mapping = resolve(cfg.can_spec())
 sc = get_scenario("paper")
 mapped = {m.db.name for m in mapping.rx.values()}
 cycles = {n: (cycle_s if n in mapped else 1e3) for n in PLANT_MESSAGES}

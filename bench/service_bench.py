@@ -83,7 +83,7 @@ def make_table(path: Path, extra_frames_per_s: float = 0.0) -> None:
         ),
         cached_truth(sc),
     )
-    filters = resolve(cfg_mod.load()).can_filters()
+    filters = resolve(cfg_mod.load().can_spec()).can_filters()
     frame_table(ecu, filters, extra_frames_per_s).save(path)
 
 

@@ -43,8 +43,9 @@ from estimator_svc.adapters.can.mapping import (
     load_databases,
     tx_message,
 )
+from estimator_svc.adapters.can.spec import E2EConfig
 from estimator_svc.adapters.can.tx import FrameEncoder
-from estimator_svc.runtime.config import CORNERS, E2EConfig, builtin_dbc_dir
+from estimator_svc.runtime.config import CORNERS, builtin_dbc_dir
 from estimator_svc.runtime.ratekeeper import set_timer_slack_ns
 
 from . import plant as plant_mod

@@ -184,7 +184,7 @@ def _candump(path: Path, speed_mps: float) -> Path:
     from estimator_svc.adapters.can.tx import FrameEncoder
 
     cfg = cfg_mod.load()
-    mapping = resolve(cfg)
+    mapping = resolve(cfg.can_spec())
     speed = mapping.input_message["vehicle_speed"].db
     enc = FrameEncoder(tx_message(mapping.db, speed.name, cfg.e2e))
     signal = mapping.inputs["vehicle_speed"].signal.name

@@ -142,7 +142,7 @@ def _load_checked(path: Path) -> tuple[ServiceConfig, Mapping, Estimator]:
     from estimator_svc.runtime.service import declared_noise, estimator_config
 
     cfg = load(path)
-    mapping = resolve(cfg)
+    mapping = resolve(cfg.can_spec())
     ecfg = estimator_config(cfg.estimator.kind, 1.0 / cfg.loop.period_s, declared_noise(cfg))
     try:
         est = est_mod.build_estimator(ecfg, cfg.vehicle)

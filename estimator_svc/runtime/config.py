@@ -25,10 +25,21 @@ from typing import Any
 
 import can.interfaces
 
+from estimator_svc.adapters.can.spec import (
+    CanSpec,
+    E2EConfig,
+    E2EOverride,
+    InputSource,
+    InputSpec,
+    Measured,
+    OutputMessage,
+    PlausibilityConfig,
+)
 from estimator_svc.adapters.mcap_log import LogConfig
 from estimator_svc.adapters.zenoh_out import ZenohConfig
 from estimator_svc.core.estimator import EstimatorKind
 from estimator_svc.core.params import QuarterVehicleParams, paper_parameters
+from estimator_svc.errors import ConfigError
 
 BUILTIN_PREFIX = "builtin:"
 CORNERS = ("FL", "FR", "RL", "RR")
@@ -80,16 +91,6 @@ STUCK_FRAMES_MIN = 10
 is ordinary quantisation, not a stuck sensor."""
 
 
-class ConfigError(ValueError):
-    """A configuration that the service refuses; the message names the key."""
-
-    def __init__(self, key: str, reason: str) -> None:
-        reason = " ".join(reason.splitlines())  # one line, whatever a library's text holds
-        super().__init__(f"{key}: {reason}" if key else reason)
-        self.key = key
-        self.reason = reason
-
-
 @dataclass(frozen=True)
 class BusConfig:
     interface: str
@@ -98,42 +99,6 @@ class BusConfig:
     fd: bool
     kernel_filters: bool
     listen_only: bool
-
-
-@dataclass(frozen=True)
-class InputSource:
-    """One observer input: a DBC signal and how to convert it."""
-
-    message: str
-    signal: str
-    scale: float | None
-    """Factor from the signal's value to the observer's unit; None: from the DBC unit."""
-    timeout_ms: float | None
-    """None: ``timeout_factor`` times the message's cycle time."""
-    gain_nm_per_bar: float | None
-    """Brake torque per bar of brake pressure; only for a pressure signal."""
-
-
-@dataclass(frozen=True)
-class E2EOverride:
-    algorithm: str | None
-    counter: str | None
-    checksum: str | None
-
-
-@dataclass(frozen=True)
-class E2EConfig:
-    algorithm: str
-    counter_suffix: str
-    checksum_suffix: str
-    messages: dict[str, E2EOverride]
-
-
-@dataclass(frozen=True)
-class OutputMessage:
-    message: str
-    signals: dict[str, str]
-    """Output field -> signal name in the message (only the mapped fields)."""
 
 
 @dataclass(frozen=True)
@@ -163,22 +128,6 @@ class EstimatorSection:
 
 
 @dataclass(frozen=True)
-class PlausibilityConfig:
-    """Limits of the receive path's plausibility checks (``[plausibility]``)."""
-
-    max_wheel_accel_radps2: float
-    """Largest wheel angular acceleration a new sample may imply [rad/s^2]."""
-    speed_margin_mps: float
-    speed_margin_fraction: float
-    """The wheel's surface speed r |w| may exceed the vehicle speed |v| by
-    max(``speed_margin_mps``, ``speed_margin_fraction`` |v|) [m/s, -]."""
-    stuck_frames: int
-    """Equal raw speed readings in a row that make a moving signal stuck; 0: off."""
-    standstill_mps: float
-    """Surface speed below which a constant reading is standstill, not stuck [m/s]."""
-
-
-@dataclass(frozen=True)
 class ServiceConfig:
     """A validated configuration."""
 
@@ -198,6 +147,32 @@ class ServiceConfig:
     source: str = "<defaults>"
     raw: dict[str, Any] = field(default_factory=dict, repr=False, compare=False)
     """The merged TOML tables, for logging the effective configuration."""
+
+    def can_spec(self) -> CanSpec:
+        """What the CAN mapping is resolved from."""
+        quantity = {
+            "vehicle_speed": (Measured.SPEED, 0.0, self.estimator.speed_sigma_mps),
+            "wheel_speed": (
+                Measured.WHEEL_SPEED,
+                self.vehicle.wheel_radius_m,
+                self.estimator.wheel_sigma_radps,
+            ),
+            "brake": (Measured.TORQUE, 0.0, 0.0),
+        }
+        inputs = tuple(
+            InputSpec(name, measured, src, radius, sigma)
+            for name, src in self.inputs.items()
+            for measured, radius, sigma in (quantity[name],)
+        )
+        return CanSpec(
+            dbc_files=self.dbc_files,
+            e2e=self.e2e,
+            timeout_factor=self.timeout_factor,
+            inputs=inputs,
+            estimate=self.estimate,
+            status=self.status,
+            plausibility=self.plausibility,
+        )
 
 
 def default_tables() -> dict[str, Any]:

@@ -219,7 +219,7 @@ class Service:
         estimator: est_mod.Estimator | None = None,
     ) -> None:
         self.cfg = cfg
-        self.mapping = mapping if mapping is not None else resolve(cfg)
+        self.mapping = mapping if mapping is not None else resolve(cfg.can_spec())
         self.est = estimator
         if self.est is None:
             ecfg = estimator_config(
@@ -288,9 +288,6 @@ class Service:
         sending those."""
         self.observer_resets = 0
         """Observer re-initialisations after a non-finite or diverging state."""
-        self._bus_off_mark: tuple[int, int, int] | None = None
-        """Input sample counts at the last bus-off: the inputs stay invalid until each has a
-        fresh sample."""
         self._warned_ns: dict[str, int] = {}
         self._warn_suppressed: dict[str, int] = {}
         self.zenoh: ZenohOutput | WorkerZenoh | None = None
@@ -351,12 +348,7 @@ class Service:
                 wheel_seq = seq
                 self._pending_sources.append(parser.source_timestamp("wheel_speed"))
         if parser.stats.bus_off != bus_off:
-            self._bus_off_mark = self._input_seqs()
             self._warn(now_ns, "bus-off", "bus-off reported: inputs invalid until fresh frames")
-
-    def _input_seqs(self) -> tuple[int, int, int]:
-        p = self.parser
-        return (p.seq("vehicle_speed"), p.seq("wheel_speed"), p.seq("brake"))
 
     def _warn(self, now_ns: int, key: str, message: str) -> None:
         """Log a warning of kind ``key`` at most once per `LOG_INTERVAL_NS` (the ones
@@ -421,11 +413,6 @@ class Service:
         p = self.parser
         p.update(now_ns)
         inputs_valid = p.valid("vehicle_speed") and p.valid("wheel_speed") and p.valid("brake")
-        if self._bus_off_mark is not None:
-            if all(n > m for n, m in zip(self._input_seqs(), self._bus_off_mark, strict=True)):
-                self._bus_off_mark = None
-            else:
-                inputs_valid = False
         assert self.est is not None
         est = self.est
         out = None

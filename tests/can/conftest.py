@@ -17,7 +17,7 @@ def default_cfg() -> cfg_mod.ServiceConfig:
 
 @pytest.fixture(scope="session")
 def mapping(default_cfg: cfg_mod.ServiceConfig) -> Mapping:
-    return resolve(default_cfg)
+    return resolve(default_cfg.can_spec())
 
 
 class InputFrames:

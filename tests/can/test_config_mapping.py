@@ -92,7 +92,7 @@ def _write(tmp_path: Path, text: str, dbc: str | None = OTHER_DBC) -> Path:
 def test_defaults_are_valid() -> None:
     cfg = cfg_mod.load()
     assert cfg.loop.period_ms == 1.0
-    m = resolve(cfg)
+    m = resolve(cfg.can_spec())
     assert {b.message for b in m.inputs.values()} == {
         "VehicleSpeed",
         "WheelSpeedsFront",
@@ -104,7 +104,7 @@ def test_defaults_are_valid() -> None:
 
 def test_a_foreign_dbc_is_mapped_by_configuration_alone(tmp_path: Path) -> None:
     cfg = cfg_mod.load(_write(tmp_path, OTHER_CONFIG))
-    m = resolve(cfg)
+    m = resolve(cfg.can_spec())
     assert m.inputs["wheel_speed"].factor == pytest.approx(2 * math.pi / 60)
     assert m.inputs["vehicle_speed"].factor == 1.0
     # kPa -> bar (0.01) times 30 N m/bar.
@@ -155,7 +155,7 @@ def test_mapping_errors_name_the_key(tmp_path: Path, patch: str, key: str, reaso
     text = OTHER_CONFIG.replace('signal = "ESP_Speeds.WhlSpd_FL"', patch)
     cfg = cfg_mod.load(_write(tmp_path, text))
     with pytest.raises(ConfigError) as err:
-        resolve(cfg)
+        resolve(cfg.can_spec())
     assert err.value.key == key
     assert reason in err.value.reason
 
@@ -163,16 +163,16 @@ def test_mapping_errors_name_the_key(tmp_path: Path, patch: str, key: str, reaso
 def test_a_pressure_needs_a_gain(tmp_path: Path) -> None:
     cfg = cfg_mod.load(_write(tmp_path, OTHER_CONFIG.replace("gain_nm_per_bar = 30.0", "")))
     with pytest.raises(ConfigError, match="inputs.brake.gain_nm_per_bar: the brake signal is a"):
-        resolve(cfg)
+        resolve(cfg.can_spec())
 
 
 def test_the_shipped_example_configs_are_valid(tmp_path: Path) -> None:
     config_dir = Path(__file__).resolve().parents[2] / "config"
-    resolve(cfg_mod.load(config_dir / "vcan.toml"))
+    resolve(cfg_mod.load(config_dir / "vcan.toml").can_spec())
     (tmp_path / "my_car.dbc").write_text(OTHER_DBC)
     own = cfg_mod.load(
         config_dir / "own-car.toml", overrides={"dbc": {"files": [str(tmp_path / "my_car.dbc")]}}
     )
-    m = resolve(own)
+    m = resolve(own.can_spec())
     assert m.inputs["brake"].factor == pytest.approx(0.3)
     assert m.inputs["brake"].name == "brake" and m.input_message["brake"].timeout_s == 0.1

@@ -372,7 +372,7 @@ def run(parser: InputParser, fuzzer: Fuzzer, n_frames: int, periods: int = 512) 
                         res.violations.append(f"{name} valid at {x!r}")
             if valid("wheel_speed") and parser.seq("vehicle_speed"):
                 v = abs(value("vehicle_speed"))
-                surface = abs(value("wheel_speed")) * lim.wheel_radius_m
+                surface = abs(value("wheel_speed")) * mapping.inputs["wheel_speed"].radius_m
                 if surface > v + max(lim.speed_margin_mps, lim.speed_margin_fraction * v):
                     res.violations.append(f"wheel {surface} m/s valid against {v} m/s")
             res.all_valid_periods += ok == len(limits)
@@ -435,7 +435,7 @@ def test_hostile_frames_on_a_foreign_dbc(tmp_path: Path) -> None:
     (tmp_path / "other.dbc").write_text(OTHER_DBC)
     (tmp_path / "svc.toml").write_text(OTHER_CONFIG)
     cfg = cfg_mod.load(tmp_path / "svc.toml")
-    m = resolve(cfg)
+    m = resolve(cfg.can_spec())
     # A live stream from the project's own encoder: 25 -> 15 m/s, the wheel rolling, 1500 kPa.
     enc = {n: FrameEncoder(tx_message(m.db, n, cfg.e2e)) for n in ("ESP_Speeds", "ESP_Brake")}
     t = np.arange(2000) * 1e-3
@@ -502,6 +502,7 @@ def test_consecutive_wheel_samples_never_exceed_the_bound(
             px, pnow, psent = prev
             elapsed = max((now - pnow) * 1e-9, (sent - psent) * spec.cycle_s)
             if prev_seq and elapsed <= spec.timeout_s:
-                bound = lim.max_wheel_accel_radps2 * elapsed + lim.wheel_step_tolerance_radps
+                tolerance = mapping.inputs["wheel_speed"].step_tolerance
+                bound = lim.max_wheel_accel_radps2 * elapsed + tolerance
                 assert abs(x - px) <= bound + 1e-9
             prev_seq, prev = seq, (x, now, sent)

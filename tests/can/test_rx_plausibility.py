@@ -61,13 +61,13 @@ def feeder(mapping: Mapping, frames: InputFrames) -> Feeder:
 
 
 def _mapping(**plausibility: object) -> Mapping:
-    return resolve(cfg_mod.load(overrides={"plausibility": plausibility}))
+    return resolve(cfg_mod.load(overrides={"plausibility": plausibility}).can_spec())
 
 
 def test_the_allowance_is_resolved_from_the_noise_and_the_quantisation(mapping: Mapping) -> None:
-    lim = mapping.plausibility
-    assert lim.max_wheel_accel_radps2 == 8000.0 and lim.wheel_radius_m == 0.3
-    assert lim.wheel_step_tolerance_radps == pytest.approx(TOLERANCE_RADPS, rel=1e-12)
+    lim, wheel = mapping.plausibility, mapping.inputs["wheel_speed"]
+    assert lim.max_wheel_accel_radps2 == 8000.0 and wheel.radius_m == 0.3
+    assert wheel.step_tolerance == pytest.approx(TOLERANCE_RADPS, rel=1e-12)
 
 
 # -- gradient ----------------------------------------------------------------------------------

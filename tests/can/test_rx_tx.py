@@ -117,7 +117,7 @@ def test_out_of_range_values_clear_validity_at_once(tmp_path: Path) -> None:
     # vehicle speed range [0, 100] m/s is narrower than its 16-bit raw range.
     (tmp_path / "other.dbc").write_text(OTHER_DBC)
     (tmp_path / "svc.toml").write_text(OTHER_CONFIG)
-    m = resolve(cfg_mod.load(tmp_path / "svc.toml"))
+    m = resolve(cfg_mod.load(tmp_path / "svc.toml").can_spec())
     spec = m.input_message["vehicle_speed"]
     p = InputParser(m)
 
@@ -156,7 +156,12 @@ def test_error_frames_and_unknown_ids_are_counted_and_ignored(
     assert not p.feed(can.Message(arbitration_id=0x101, is_extended_id=True, data=b"\x00" * 8), MS)
     assert p.stats.error_frames == 2 and p.stats.bus_off == 1 and p.stats.unknown_ids == 2
     p.update(MS)
-    assert p.valid("wheel_speed")
+    # A bus-off holds every input invalid until its next good sample.
+    assert not any(p.valid(n) for n in ("vehicle_speed", "wheel_speed", "brake"))
+    for msg in frames.all(36.0, 33.0, 150.0):
+        assert p.feed(msg, 2 * MS)
+    p.update(2 * MS)
+    assert all(p.valid(n) for n in ("vehicle_speed", "wheel_speed", "brake"))
 
 
 def test_estimate_frame_bytes(mapping: Mapping) -> None:

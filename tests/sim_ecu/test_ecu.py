@@ -122,7 +122,7 @@ def test_corrupt_sensors_send_invalid_or_out_of_range_values() -> None:
             )
         )
     )
-    p = InputParser(resolve(cfg_mod.load()))
+    p = InputParser(resolve(cfg_mod.load().can_spec()))
     for k, t in enumerate((0.999, 1.0, 1.005, 1.011)):
         for name in ("VehicleSpeed", "WheelSpeedsFront", "BrakeTorqueFront"):
             assert p.feed(ecu.frame(name, t), k)  # well-formed frames: counters, checksums

@@ -20,9 +20,10 @@ from cantools.database.can import Database
 from cantools.database.can import Message as DbcMessage
 from cantools.database.can import Signal as DbcSignal
 
-from estimator_svc.runtime.config import ConfigError, E2EConfig, InputSource, ServiceConfig
+from estimator_svc.errors import ConfigError
 
 from . import e2e, units
+from .spec import CanSpec, E2EConfig, InputSource, InputSpec, Measured
 
 CYCLE_TIME_ATTRIBUTE = "GenMsgCycleTime"
 INVALID_VALUE_ATTRIBUTE = "GenSigInvalidValue"
@@ -75,6 +76,13 @@ class Binding:
     factor: float
     unit: str
     """The DBC's unit string (for messages)."""
+    measured: Measured
+    radius_m: float = 0.0
+    """Surface speed per unit of the value [m] (1 for a vehicle speed, the rolling radius for
+    a wheel speed, 0 for anything else: no stuck or mismatch check)."""
+    step_tolerance: float = 0.0
+    """Allowed on top of the gradient bound per sample, for a wheel speed: noise and
+    quantisation [rad/s]."""
 
 
 @dataclass(frozen=True)
@@ -107,12 +115,10 @@ class TxMessage:
 
 @dataclass(frozen=True)
 class Plausibility:
-    """Limits of the receive path's plausibility checks, resolved for the mapped signals."""
+    """Limits of the receive path's plausibility checks."""
 
     max_wheel_accel_radps2: float
     """Largest wheel angular acceleration a new sample may imply [rad/s^2]."""
-    wheel_step_tolerance_radps: float
-    """Allowed on top of the acceleration bound per sample: noise and quantisation [rad/s]."""
     speed_margin_mps: float
     speed_margin_fraction: float
     """r |w| may exceed |v| by max(margin, fraction |v|) [m/s, -]."""
@@ -120,8 +126,8 @@ class Plausibility:
     """Equal raw readings in a row that make a moving speed stuck; 0: off."""
     standstill_mps: float
     """Surface speed below which a constant reading is not stuck [m/s]."""
-    wheel_radius_m: float
-    """Rolling radius r that turns the wheel speed into a surface speed [m]."""
+    vehicle_speed: str | None
+    """The input the wheel speeds are compared with; None: no mismatch check."""
 
 
 GRADIENT_NOISE_SIGMAS = 6.0
@@ -306,40 +312,51 @@ def protection_of(msg: DbcMessage, cfg: E2EConfig) -> Protection:
     return Protection(counter, counter_bits, checksum, byte, fn, algorithm)
 
 
-def _binding(name: str, src: InputSource, msg: DbcMessage, wheel_radius_m: float) -> Binding:
+def _binding(inp: InputSpec, msg: DbcMessage) -> Binding:
+    name, src = inp.name, inp.source
     key = f"inputs.{name}"
     sig = _signal(msg, src.signal, f"{key}.signal")
     unit = sig.unit or ""
-    if src.gain_nm_per_bar is not None and name != "brake":
-        raise ConfigError(f"{key}.gain_nm_per_bar", "only applies to inputs.brake")
+    if src.gain_nm_per_bar is not None and inp.measured is not Measured.TORQUE:
+        raise ConfigError(f"{key}.gain_nm_per_bar", "only applies to a brake input")
     if src.scale is not None:
         # A factor given by hand replaces the unit lookup (DBCs often leave units empty).
         factor = src.scale * (src.gain_nm_per_bar or 1.0)
-        return Binding(name, msg.name, _check_of(sig), factor, unit)
+    else:
+        factor = _unit_factor(inp, unit, msg, sig, key)
+    check = _check_of(sig)
+    radius = {Measured.SPEED: 1.0, Measured.WHEEL_SPEED: inp.radius_m}.get(inp.measured, 0.0)
+    tolerance = 0.0
+    if inp.measured is Measured.WHEEL_SPEED:
+        quantum = abs(check.scale * factor)
+        noise = GRADIENT_NOISE_SIGMAS * math.sqrt(2.0) * inp.sigma
+        tolerance = noise + GRADIENT_QUANT_STEPS * quantum
+    return Binding(name, msg.name, check, factor, unit, inp.measured, radius, tolerance)
+
+
+def _unit_factor(inp: InputSpec, unit: str, msg: DbcMessage, sig: DbcSignal, key: str) -> float:
+    """The factor from the DBC unit to the observer's unit of the input's quantity."""
     try:
-        if name == "vehicle_speed":
-            factor = units.factor(unit, units.Quantity.LINEAR_SPEED)
-        elif name == "wheel_speed":
+        if inp.measured is Measured.SPEED:
+            return units.factor(unit, units.Quantity.LINEAR_SPEED)
+        if inp.measured is Measured.WHEEL_SPEED:
             quantity = units.classify_speed(unit)
             if quantity is units.Quantity.ANGULAR_SPEED:
-                factor = units.factor(unit, quantity)
-            elif quantity is units.Quantity.LINEAR_SPEED:
+                return units.factor(unit, quantity)
+            if quantity is units.Quantity.LINEAR_SPEED:
                 # A wheel's circumferential speed: divide by the rolling radius.
-                factor = units.factor(unit, quantity) / wheel_radius_m
-            else:
-                raise units.UnitError(
-                    f"unit {unit!r} is neither an angular speed "
-                    f"({', '.join(units.known_units(units.Quantity.ANGULAR_SPEED))}) "
-                    f"nor a linear speed "
-                    f"({', '.join(units.known_units(units.Quantity.LINEAR_SPEED))})"
-                )
-        else:
-            factor = _brake_factor(unit, src, key)
+                return units.factor(unit, quantity) / inp.radius_m
+            raise units.UnitError(
+                f"unit {unit!r} is neither an angular speed "
+                f"({', '.join(units.known_units(units.Quantity.ANGULAR_SPEED))}) "
+                f"nor a linear speed "
+                f"({', '.join(units.known_units(units.Quantity.LINEAR_SPEED))})"
+            )
+        return _brake_factor(unit, inp.source, key)
     except units.UnitError as exc:
         raise ConfigError(
             f"{key}.signal", f"{msg.name}.{sig.name}: {exc}; set {key}.scale to convert by hand"
         ) from None
-    return Binding(name, msg.name, _check_of(sig), factor, unit)
 
 
 def _brake_factor(unit: str, src: InputSource, key: str) -> float:
@@ -387,26 +404,27 @@ def tx_message(
     )
 
 
-def resolve(cfg: ServiceConfig, db: Database | None = None) -> Mapping:
+def resolve(spec: CanSpec, db: Database | None = None) -> Mapping:
     """Build the mapping of a configuration (loading its DBC files unless ``db`` is given)."""
     if db is None:
-        db = load_databases(cfg.dbc_files)
-    for name in cfg.e2e.messages:
+        db = load_databases(spec.dbc_files)
+    for name in spec.e2e.messages:
         _message(db, name, f"e2e.messages.{name}")
     by_message: dict[str, list[Binding]] = {}
     timeouts: dict[str, float] = {}
     inputs: dict[str, Binding] = {}
-    for name, src in cfg.inputs.items():
-        key = f"inputs.{name}"
+    for inp in spec.inputs:
+        src = inp.source
+        key = f"inputs.{inp.name}"
         msg = _message(db, src.message, f"{key}.signal")
-        b = _binding(name, src, msg, cfg.vehicle.wheel_radius_m)
+        b = _binding(inp, msg)
         same = (b.message, b.signal.name)
         twin = next((o for o in inputs.values() if (o.message, o.signal.name) == same), None)
         if twin is not None:
             raise ConfigError(
                 f"{key}.signal", f"{b.message}.{b.signal.name} is already inputs.{twin.name}"
             )
-        inputs[name] = b
+        inputs[inp.name] = b
         by_message.setdefault(msg.name, []).append(b)
         dbc_cycle = cycle_time_s(msg)
         if src.timeout_ms is not None and dbc_cycle and src.timeout_ms * 1e-3 < dbc_cycle:
@@ -417,7 +435,7 @@ def resolve(cfg: ServiceConfig, db: Database | None = None) -> Mapping:
                 f"got {src.timeout_ms:g}",
             )
         cycle = dbc_cycle or FALLBACK_CYCLE_S
-        timeout = src.timeout_ms * 1e-3 if src.timeout_ms else cfg.timeout_factor * cycle
+        timeout = src.timeout_ms * 1e-3 if src.timeout_ms else spec.timeout_factor * cycle
         timeouts[msg.name] = min(timeouts.get(msg.name, math.inf), timeout)
     rx: dict[tuple[int, bool], RxMessage] = {}
     input_message = {}
@@ -431,38 +449,33 @@ def resolve(cfg: ServiceConfig, db: Database | None = None) -> Mapping:
             length=msg.length,
             cycle_s=cycle,
             timeout_s=timeouts[name],
-            protection=protection_of(msg, cfg.e2e),
+            protection=protection_of(msg, spec.e2e),
             bindings=tuple(bindings),
         )
         rx[(msg.frame_id, msg.is_extended_frame)] = r
         for b in bindings:
             input_message[b.name] = r
     estimate = status = None
-    if cfg.estimate is not None:
+    if spec.estimate is not None:
         estimate = tx_message(
-            db, cfg.estimate.message, cfg.e2e, cfg.estimate.signals, "outputs.estimate"
+            db, spec.estimate.message, spec.e2e, spec.estimate.signals, "outputs.estimate"
         )
-    if cfg.status is not None:
-        status = tx_message(db, cfg.status.message, cfg.e2e, cfg.status.signals, "outputs.status")
+    if spec.status is not None:
+        status = tx_message(
+            db, spec.status.message, spec.e2e, spec.status.signals, "outputs.status"
+        )
     for which, tx in (("estimate", estimate), ("status", status)):
         if tx is not None and (tx.frame_id, tx.is_extended) in rx:
             raise ConfigError(
                 f"outputs.{which}.message", f"{tx.db.name} is also mapped as an input"
             )
-    return Mapping(db, rx, inputs, input_message, estimate, status, _plausibility(cfg, inputs))
-
-
-def _plausibility(cfg: ServiceConfig, inputs: dict[str, Binding]) -> Plausibility:
-    pc = cfg.plausibility
-    wheel = inputs["wheel_speed"]
-    quantum_radps = abs(wheel.signal.scale * wheel.factor)
-    noise_radps = GRADIENT_NOISE_SIGMAS * math.sqrt(2.0) * cfg.estimator.wheel_sigma_radps
-    return Plausibility(
+    pc = spec.plausibility
+    plausibility = Plausibility(
         max_wheel_accel_radps2=pc.max_wheel_accel_radps2,
-        wheel_step_tolerance_radps=noise_radps + GRADIENT_QUANT_STEPS * quantum_radps,
         speed_margin_mps=pc.speed_margin_mps,
         speed_margin_fraction=pc.speed_margin_fraction,
         stuck_frames=pc.stuck_frames,
         standstill_mps=pc.standstill_mps,
-        wheel_radius_m=cfg.vehicle.wheel_radius_m,
+        vehicle_speed=spec.vehicle_speed if spec.vehicle_speed in inputs else None,
     )
+    return Mapping(db, rx, inputs, input_message, estimate, status, plausibility)
