@@ -30,7 +30,7 @@ sys.path.insert(0, str(ROOT))
 
 from bench._report import finish  # noqa: E402
 from estimator_svc.apps.bus_run import run_on_scheduled_bus, run_on_virtual_bus  # noqa: E402
-from estimator_svc.apps.simulate import declared_noise, estimate, metrics_of  # noqa: E402
+from estimator_svc.apps.simulate import estimate, metrics_of, sensor_noise  # noqa: E402
 from estimator_svc.core.estimator import EstimatorKind  # noqa: E402
 from sim_ecu.ecu import cached_truth  # noqa: E402
 from sim_ecu.scenarios import CORE_SCENARIOS, NoiseModel, default_sensors, get_scenario  # noqa: E402
@@ -40,7 +40,7 @@ def rows_for(name: str, model: NoiseModel) -> list[dict[str, Any]]:
     sc = get_scenario(name)
     truth = cached_truth(sc)
     spec = default_sensors(model, seed=1)
-    noise = declared_noise(sc, spec)
+    noise = sensor_noise(sc, spec)
     over = {
         "estimator": {
             "speed_sigma_mps": noise.speed_sigma_mps,

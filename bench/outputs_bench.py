@@ -172,8 +172,7 @@ def handover(log_dir: Path, n: int = 20000) -> dict[str, dict[str, float]]:
     import timeit
 
     from estimator_svc.adapters import mcap_log as mlog
-    from estimator_svc.core import estimator as est_mod
-    from estimator_svc.runtime.service import _frame_values
+    from estimator_svc.runtime.service import frame_values
 
     sc = get_scenario("paper")
     ecu = SimulatedEcu(EcuConfig(sc, default_sensors(NoiseModel.REALISTIC)), cached_truth(sc))
@@ -192,15 +191,15 @@ def handover(log_dir: Path, n: int = 20000) -> dict[str, dict[str, float]]:
             for k in range(50):
                 q.bus.q.extend(frames)  # type: ignore[attr-defined]
                 svc.tick(time.monotonic_ns(), 1, k * 1e-3)
-            assert svc.est_state is not None
-            _, step_out = est_mod.step(svc.est_state, svc._measurement(True), svc.est)
+            result = svc.pipeline.step(svc.reader.read(), 1)
+            assert result.stepped
 
-            def period(svc: Service = svc, step_out: Any = step_out) -> None:
+            def period(svc: Service = svc, result: Any = result) -> None:
                 mcap, zen, worker = svc.mcap, svc.zenoh, svc.worker
                 if mcap is not None:
                     for msg in frames:
-                        mcap.record(mlog.RX, 0, _frame_values(msg))
-                    svc._log_period(0, True, step_out)
+                        mcap.record(mlog.RX, 0, frame_values(msg))
+                    svc.outputs.record_period(0, result, svc.state)
                     mcap.record(mlog.LOOP, 0, (1, 10.0, 1, 0))
                 if zen is not None:
                     zen.publish_estimate(0, svc.published)

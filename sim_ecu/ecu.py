@@ -45,7 +45,8 @@ from estimator_svc.adapters.can.mapping import (
 )
 from estimator_svc.adapters.can.spec import E2EConfig
 from estimator_svc.adapters.can.tx import FrameEncoder
-from estimator_svc.runtime.config import CORNERS, builtin_dbc_dir
+from estimator_svc.core.vehicle import CORNERS
+from estimator_svc.runtime.config import builtin_dbc_dir
 from estimator_svc.runtime.ratekeeper import set_timer_slack_ns
 
 from . import plant as plant_mod

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from estimator_svc.apps.bus_run import run_on_scheduled_bus, run_on_virtual_bus
-from estimator_svc.apps.simulate import declared_noise, estimate, metrics_of
+from estimator_svc.apps.simulate import estimate, metrics_of, sensor_noise
 from estimator_svc.core.estimator import EstimatorKind
 from sim_ecu.ecu import PLANT_MESSAGES
 from sim_ecu.scenarios import NoiseModel, SensorSpec, default_sensors, get_scenario
@@ -22,7 +22,7 @@ PERIOD_MS = 2.0
 
 
 def _overrides(spec: SensorSpec, period_ms: float) -> dict[str, dict[str, float]]:
-    noise = declared_noise(get_scenario("paper"), spec)
+    noise = sensor_noise(get_scenario("paper"), spec)
     return {
         "loop": {"period_ms": period_ms},
         "estimator": {

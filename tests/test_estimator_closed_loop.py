@@ -8,7 +8,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from estimator_svc.analysis.offline import build
-from estimator_svc.apps.simulate import declared_noise, estimate, metrics_of, sensor_spec
+from estimator_svc.apps.simulate import estimate, metrics_of, sensor_noise, sensor_spec
 from estimator_svc.core import estimator as est_mod
 from estimator_svc.core import observer as obs
 from estimator_svc.core.design import default_noise_spec
@@ -87,7 +87,7 @@ def test_batch_equals_scalar(paper_truth_1khz, noise: NoiseModel) -> None:
     sc = get_scenario("paper")
     spec = sc.with_sensors(model=noise).sensors
     meas = measure(paper_truth_1khz, spec, 1000.0)
-    est = build(EstimatorKind.IMPLICIT_STA, 1000.0, declared_noise(sc, spec), paper_parameters())
+    est = build(EstimatorKind.IMPLICIT_STA, 1000.0, sensor_noise(sc, spec), paper_parameters())
     n_steps = 1500
     first = obs.Measurement(
         float(meas.v_mps[0]), float(meas.wr_radps[0]), float(meas.tb_nm[0]), True

@@ -118,7 +118,7 @@ def test_validity_follows_the_inputs_and_the_estimate_is_held(ecu: SimulatedEcu)
     _drive(svc, bus, ecu, 1540, 1700)
     d = _last_estimate(svc, bus)
     assert d["FrictionValid"] == 1 and abs(d["FrictionXi"] - 4.0) < 0.04
-    assert svc.restarts == 0 and math.isfinite(held)
+    assert svc.pipeline.restarts == 0 and math.isfinite(held)
     assert svc.parser.stats.timeouts == 3
 
 
@@ -129,7 +129,7 @@ def test_a_long_outage_restarts_the_observer(ecu: SimulatedEcu) -> None:
         svc.keeper.index = k
         svc.tick(k * MS, 1, k * 1e-3)
     _drive(svc, bus, ecu, 700, 1400)
-    assert svc.restarts == 1
+    assert svc.pipeline.restarts == 1
     d = _last_estimate(svc, bus)
     assert abs(d["FrictionXi"] - 4.0) < 0.04
 
@@ -145,8 +145,8 @@ def test_an_overrun_steps_the_observer_through_every_missed_period(ecu: Simulate
     for k in range(400, 405):
         b.keeper.index = k
         b.tick(k * MS, 1, k * 1e-3)
-    assert a.est_state is not None and b.est_state is not None
-    np.testing.assert_allclose(a.est_state.obs.x, b.est_state.obs.x, rtol=1e-12)
+    assert a.pipeline.state is not None and b.pipeline.state is not None
+    np.testing.assert_allclose(a.pipeline.state.obs.x, b.pipeline.state.obs.x, rtol=1e-12)
 
 
 def test_listen_only_sends_nothing_and_send_errors_are_counted(ecu: SimulatedEcu) -> None:
@@ -154,11 +154,12 @@ def test_listen_only_sends_nothing_and_send_errors_are_counted(ecu: SimulatedEcu
     bus = ScriptedBus()
     svc = Service(cfg, bus=bus)
     _drive(svc, bus, ecu, 0, 50)
-    assert bus.sent == [] and svc.sent == 0
+    assert bus.sent == [] and svc.link.sent == 0
     svc2, bus2 = _service()
     bus2.fail_sends = True
     _drive(svc2, bus2, ecu, 0, 50)
-    assert svc2.tx_errors == 51 and svc2.estimates == 49  # 50 estimates + 1 status; 1 start-up
+    # 50 estimates + 1 status frame fail to send; the first period only starts the observer.
+    assert svc2.link.tx_errors == 51 and svc2.pipeline.estimates == 49
 
 
 def test_status_reports_degraded_after_a_rejected_frame_and_the_loop_lag(

@@ -16,9 +16,10 @@ import can
 import numpy as np
 import pytest
 
+from estimator_svc.adapters.can.link import REOPEN_BACKOFF_S
 from estimator_svc.adapters.can.rx import CAN_ERR_BUSOFF
 from estimator_svc.runtime import config as cfg_mod
-from estimator_svc.runtime.service import REOPEN_BACKOFF_S, Service
+from estimator_svc.runtime.service import Service
 from sim_ecu.ecu import EcuConfig, SimulatedEcu
 from sim_ecu.scenarios import default_sensors, get_scenario
 
@@ -68,7 +69,7 @@ def test_a_lost_bus_is_reopened_with_backoff_and_the_loop_goes_on(
         return buses[-1]
 
     svc = Service(cfg_mod.load())
-    svc.bus_factory = factory
+    svc.link.factory = factory
     svc.open()
     valid = []
     for k in range(1000):  # the paper scenario's estimate is valid from about 0.5 s
@@ -83,7 +84,7 @@ def test_a_lost_bus_is_reopened_with_backoff_and_the_loop_goes_on(
         svc.keeper.index = k
         svc.tick(k * MS, 1, k * 1e-3)  # no bus, no frames: the loop still runs every period
         valid.append(svc.published["valid"])
-    assert svc.bus is None and svc.bus_lost == 1 and len(buses) == 1
+    assert svc.bus is None and svc.link.lost == 1 and len(buses) == 1
     # Inputs time out at 10x their cycle time (10 ms for 1 ms frames): invalid soon after.
     assert not any(valid[k_down + 20 : k_down + 3000])
     link_up[0] = True
@@ -99,7 +100,7 @@ def test_a_lost_bus_is_reopened_with_backoff_and_the_loop_goes_on(
             svc.keeper.index = k
             svc.tick(k * MS, 1, k * 1e-3)
         valid.append(svc.published["valid"])
-    assert back is not None and svc.bus_reopened == 1
+    assert back is not None and svc.link.reopened == 1
     # Re-opened within the longest backoff (0.5 s = 500 periods) of the link returning.
     assert back - k_up <= REOPEN_BACKOFF_S[-1] * 1000 + 1
     assert valid[-1] == 1
@@ -122,7 +123,7 @@ def test_another_sender_of_our_estimate_id_stops_us_sending_it(ecu: SimulatedEcu
     bus.sent.clear()
     for k in range(100, 400):
         _tick(svc, bus, ecu, k)
-    assert svc.foreign_ids == {est_id: 1}
+    assert svc.link.foreign_ids == {est_id: 1}
     assert not any(m.arbitration_id == est_id for m in bus.sent)
     assert any(m.arbitration_id == status_id for m in bus.sent)  # the status still goes out
     assert "another node" in svc.status_text()
@@ -150,7 +151,7 @@ def test_a_full_transmit_queue_is_counted_not_fatal(ecu: SimulatedEcu) -> None:
     bus.fail_sends = False
     for k in range(150, 200):
         _tick(svc, bus, ecu, k)
-    assert svc.tx_dropped >= 100 and svc.bus_lost == 0 and svc.bus is bus
+    assert svc.link.tx_dropped >= 100 and svc.link.lost == 0 and svc.bus is bus
     assert bus.sent[-1].arbitration_id in (svc.mapping.estimate.frame_id,)  # type: ignore[union-attr]
     bus.shutdown()
 
@@ -168,7 +169,7 @@ def test_bus_off_invalidates_the_inputs_until_fresh_frames(ecu: SimulatedEcu) ->
     assert svc.published["valid"] == 0 and svc.parser.stats.bus_off == 1
     # Fresh frames of every input arrive at the next period; the observer was not reset.
     _tick(svc, bus, ecu, 1001)
-    assert svc.published["valid"] == 1 and svc.restarts == 0
+    assert svc.published["valid"] == 1 and svc.pipeline.restarts == 0
     bus.shutdown()
 
 
@@ -179,12 +180,12 @@ def test_a_diverging_observer_is_reinitialised_and_that_period_is_not_valid(
     svc = Service(cfg_mod.load(), bus=bus)
     for k in range(1000):
         _tick(svc, bus, ecu, k)
-    assert svc.published["valid"] == 1 and svc.est_state is not None
+    assert svc.published["valid"] == 1 and svc.pipeline.state is not None
     for bad in (np.nan, np.inf, 1e12):
-        ob = svc.est_state.obs
+        ob = svc.pipeline.state.obs
         x = np.array(ob.x, dtype=float)
         x[0] = bad
-        svc.est_state = svc.est_state._replace(obs=ob._replace(x=x))
+        svc.pipeline.state = svc.pipeline.state._replace(obs=ob._replace(x=x))
         _tick(svc, bus, ecu, k := k + 1)
         assert svc.published["valid"] == 0
         for _ in range(500):  # and it converges again from the measurements
@@ -192,7 +193,7 @@ def test_a_diverging_observer_is_reinitialised_and_that_period_is_not_valid(
             if svc.published["valid"]:
                 break
         assert svc.published["valid"] == 1 and np.isfinite(svc.published["xi"])
-    assert svc.observer_resets == 3
+    assert svc.pipeline.observer_resets == 3
     bus.shutdown()
 
 

@@ -13,10 +13,9 @@ import numpy as np
 
 from estimator_svc.core import estimator as est_mod
 from estimator_svc.core import observer as obs
-from estimator_svc.core.design import NoiseSpec, SlidingOutput, default_gain_schedule
+from estimator_svc.core.design import NoiseSpec, SlidingOutput
 from estimator_svc.core.model import ModelKind
 from estimator_svc.core.params import QuarterVehicleParams
-from estimator_svc.core.recovery import default_recovery_config
 
 
 @dataclass(frozen=True)
@@ -40,25 +39,6 @@ class EstimatorRun:
     in_sliding_set: np.ndarray
     acquisitions: int
     surface_changes: int
-
-
-def estimator_config(
-    kind: est_mod.EstimatorKind,
-    rate_hz: float,
-    noise: NoiseSpec,
-    model: ModelKind = ModelKind.RIGID,
-    sliding: SlidingOutput = SlidingOutput.WHEEL_SPEED,
-) -> est_mod.EstimatorConfig:
-    """The project's default configuration of an estimator at a rate."""
-    return est_mod.EstimatorConfig(
-        kind=kind,
-        period_s=1.0 / rate_hz,
-        model=model,
-        sliding=sliding,
-        noise=noise,
-        schedule=default_gain_schedule(),
-        recovery=default_recovery_config(),
-    )
 
 
 def model_state(est: est_mod.Estimator, x5: tuple[float, ...] | np.ndarray) -> np.ndarray:
@@ -157,4 +137,6 @@ def build(
     sliding: SlidingOutput = SlidingOutput.WHEEL_SPEED,
 ) -> est_mod.Estimator:
     """Build an estimator with the project's defaults."""
-    return est_mod.build_estimator(estimator_config(kind, rate_hz, noise, model, sliding), params)
+    return est_mod.build_estimator(
+        est_mod.default_config(kind, rate_hz, noise, model, sliding), params
+    )

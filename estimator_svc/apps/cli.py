@@ -137,15 +137,13 @@ def _load_checked(path: Path) -> tuple[ServiceConfig, Mapping, Estimator]:
     Returns the configuration, the mapping and the built estimator; raises `ConfigError`.
     """
     from estimator_svc.adapters.can.mapping import resolve
-    from estimator_svc.core import estimator as est_mod
     from estimator_svc.runtime.config import ConfigError, load
-    from estimator_svc.runtime.service import declared_noise, estimator_config
+    from estimator_svc.runtime.service import build_estimator
 
     cfg = load(path)
     mapping = resolve(cfg.can_spec())
-    ecfg = estimator_config(cfg.estimator.kind, 1.0 / cfg.loop.period_s, declared_noise(cfg))
     try:
-        est = est_mod.build_estimator(ecfg, cfg.vehicle)
+        est = build_estimator(cfg)
     except DesignError as exc:
         raise ConfigError(
             "vehicle",

@@ -1,7 +1,7 @@
 """Re-run the service's pipeline over recorded logs, as fast as possible.
 
-The same code as the live service runs: `Service.tick` with its decoding,
-validation and observer steps, fed by a bus that hands out the recorded frames
+The same code as the live service runs: its receive path (decoding and
+validation) and `Pipeline.step` (the observer steps), fed with the recorded frames
 period by period.
 
 * An MCAP written by the service replays exactly: each ``/loop`` record closes
@@ -15,7 +15,6 @@ period by period.
 from __future__ import annotations
 
 import base64
-import collections
 import contextlib
 import json
 import os
@@ -26,8 +25,18 @@ from typing import Any
 
 import can
 
+from estimator_svc.adapters.can.mapping import resolve
+from estimator_svc.adapters.can.rx import InputParser
 from estimator_svc.runtime.config import ServiceConfig
-from estimator_svc.runtime.service import Service, TickRecord
+from estimator_svc.runtime.inputs import InputReader
+from estimator_svc.runtime.pipeline import Pipeline
+from estimator_svc.runtime.service import (
+    HealthWindow,
+    TickRecord,
+    build_estimator,
+    service_state,
+    status_every,
+)
 
 
 @dataclass
@@ -38,21 +47,8 @@ class Period:
     index: int
     periods: int
     frames: list[can.Message]
-
-
-class _PlaybackBus(can.BusABC):
-    """Hands out the frames of the current period; what the service sends is kept."""
-
-    def __init__(self) -> None:
-        self.pending: collections.deque[can.Message] = collections.deque()
-        self.sent: list[can.Message] = []
-        super().__init__(channel="playback")
-
-    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
-        return (self.pending.popleft() if self.pending else None), True
-
-    def send(self, msg: can.Message, timeout: float | None = None) -> None:
-        self.sent.append(msg)
+    overruns: int = 0
+    """Loop overruns counted by then (a service MCAP's ``/loop``; 0 for a CAN log)."""
 
 
 def _frame(d: dict[str, Any]) -> can.Message:
@@ -81,7 +77,9 @@ def periods_from_mcap(path: Path) -> Iterator[Period]:
             if channel.topic == "/can/rx":
                 frames.append(_frame(d))
             else:
-                yield Period(msg.log_time, int(d["index"]), int(d["periods"]), frames)
+                yield Period(
+                    msg.log_time, int(d["index"]), int(d["periods"]), frames, int(d["overruns"])
+                )
                 frames = []
 
 
@@ -118,27 +116,37 @@ def replay(
     times_ns: list[int] | None = None,
     progress: Any = None,
 ) -> list[TickRecord]:
-    """Run the service's period over recorded periods; the per-period records.
+    """Run the service's pipeline over recorded periods; the per-period records.
+
+    The frames of each period go through the service's receive path and the pipeline at
+    the period's time, exactly as the live loop drains and steps them (the output frames
+    are not built: only the estimates matter here).
 
     ``times_ns``, if given, receives each period's time (wall clock for a CAN log, the
     logged time for a service MCAP); ``progress`` is called with 1000 every 1000 periods.
     """
-    bus = _PlaybackBus()
-    svc = Service(cfg, bus=bus)
-    svc.transmit = False  # estimates only: no frames to build
+    mapping = resolve(cfg.can_spec())
+    parser = InputParser(mapping)
+    reader = InputReader(parser)
+    pipeline = Pipeline(build_estimator(cfg), cfg.loop.max_catch_up)
+    every = status_every(cfg, mapping)
+    window = HealthWindow()
     records: list[TickRecord] = []
-    svc.on_tick = records.append
-    try:
-        for p in periods:
-            if times_ns is not None:
-                times_ns.append(p.now_ns)
-            bus.pending.extend(p.frames)
-            svc.keeper.index = p.index
-            svc.tick(p.now_ns, p.periods, p.index * cfg.loop.period_s)
-            if progress is not None and len(records) % 1000 == 0:
-                progress(1000)
-    finally:
-        bus.shutdown()
+    for p in periods:
+        if times_ns is not None:
+            times_ns.append(p.now_ns)
+        for msg in p.frames:
+            parser.feed(msg, p.now_ns)
+        parser.update(p.now_ns)
+        result = pipeline.step(reader.read(), p.periods)
+        bad = parser.stats.bad_frames
+        degraded = window.degraded(p.overruns, bad)
+        state = service_state(pipeline.started, result.inputs.valid, degraded)
+        if every and p.index % every == 0:
+            window.restart(p.overruns, bad)
+        records.append(TickRecord.of(p.index * cfg.loop.period_s, p.periods, state, result))
+        if progress is not None and len(records) % 1000 == 0:
+            progress(1000)
     return records
 
 

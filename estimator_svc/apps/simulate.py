@@ -22,7 +22,7 @@ import numpy as np
 
 from estimator_svc.analysis import metrics as met
 from estimator_svc.analysis.offline import EstimatorRun, build, run_estimator
-from estimator_svc.core.design import NoiseSpec, SlidingOutput, default_noise_spec
+from estimator_svc.core.design import NoiseSpec, SlidingOutput, declared_noise
 from estimator_svc.core.estimator import Estimator, EstimatorKind
 from estimator_svc.core.model import ModelKind
 from estimator_svc.core.params import paper_parameters
@@ -90,12 +90,12 @@ def sensor_spec(
     return spec
 
 
-def declared_noise(scenario: Scenario, spec: SensorSpec) -> NoiseSpec:
-    """What the estimator is told about its sensors under a noise model."""
-    base = default_noise_spec()
+def sensor_noise(scenario: Scenario, spec: SensorSpec) -> NoiseSpec:
+    """What the estimator is told about its sensors under a noise model (their standard
+    deviations at the scenario's initial speed)."""
     v0 = scenario.initial_speed_mps
     sv, sw = sensor_sigmas(spec, v0, v0 / scenario.plant_params().radius_m)
-    return NoiseSpec(sv, sw, base.torque_sigma_nm, base.bristle_sigma_m_per_s)
+    return declared_noise(sv, sw)
 
 
 def estimate(
@@ -113,9 +113,7 @@ def estimate(
     one built for the kind, rate, declared noise, model and sliding output)."""
     meas = measure(truth, spec, rate_hz)
     if est is None:
-        est = build(
-            kind, rate_hz, declared_noise(scenario, spec), paper_parameters(), model, sliding
-        )
+        est = build(kind, rate_hz, sensor_noise(scenario, spec), paper_parameters(), model, sliding)
     fresh = meas.fresh_v if sliding is SlidingOutput.VEHICLE_SPEED else meas.fresh_wr
     run = run_estimator(
         est,
@@ -228,7 +226,7 @@ def simulate(opts: SimulateOptions) -> dict[str, object]:
     est = build(
         opts.estimator,
         opts.rate_hz,
-        declared_noise(scenario, spec),
+        sensor_noise(scenario, spec),
         paper_parameters(),
         opts.model,
         opts.sliding,

@@ -176,6 +176,15 @@ def default_noise_spec() -> NoiseSpec:
     )
 
 
+def declared_noise(speed_sigma_mps: float, wheel_sigma_radps: float) -> NoiseSpec:
+    """The noise of the speed sensors as a user declares it, with the default model
+    uncertainty (`default_noise_spec`) for the torque and the bristle rate."""
+    base = default_noise_spec()
+    return NoiseSpec(
+        speed_sigma_mps, wheel_sigma_radps, base.torque_sigma_nm, base.bristle_sigma_m_per_s
+    )
+
+
 def default_gain_schedule() -> GainSchedule:
     """Envelope of the perturbation derivative measured on the plant, times about 1.5.
 

@@ -32,6 +32,7 @@ from .design import (
     ObserverDesign,
     SlidingOutput,
     build_design,
+    default_gain_schedule,
 )
 from .model import ModelKind, rigid_twist_rad
 from .params import QuarterVehicleParams
@@ -221,6 +222,26 @@ class EstimatorOutput(NamedTuple):
     e_sliding: _num.FloatOrArray
     in_sliding_set: bool | np.ndarray
     settled: bool | np.ndarray
+
+
+def default_config(
+    kind: EstimatorKind,
+    rate_hz: float,
+    noise: NoiseSpec,
+    model: ModelKind = ModelKind.RIGID,
+    sliding: SlidingOutput = SlidingOutput.WHEEL_SPEED,
+) -> EstimatorConfig:
+    """The project's configuration of an estimator at a rate: the default STA gain schedule
+    and recovery tuning."""
+    return EstimatorConfig(
+        kind=kind,
+        period_s=1.0 / rate_hz,
+        model=model,
+        sliding=sliding,
+        noise=noise,
+        schedule=default_gain_schedule(),
+        recovery=rec.default_recovery_config(),
+    )
 
 
 def build_estimator(config: EstimatorConfig, params: QuarterVehicleParams) -> Estimator:

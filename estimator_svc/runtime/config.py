@@ -39,10 +39,10 @@ from estimator_svc.adapters.mcap_log import LogConfig
 from estimator_svc.adapters.zenoh_out import ZenohConfig
 from estimator_svc.core.estimator import EstimatorKind
 from estimator_svc.core.params import QuarterVehicleParams, paper_parameters
+from estimator_svc.core.vehicle import CORNERS
 from estimator_svc.errors import ConfigError
 
 BUILTIN_PREFIX = "builtin:"
-CORNERS = ("FL", "FR", "RL", "RR")
 ESTIMATE_FIELDS = (
     "xi",
     "mu",
