@@ -22,17 +22,13 @@ import can
 import numpy as np
 
 from estimator_svc.analysis import metrics as met
+from estimator_svc.analysis.truth import latest_at, plateaus
 from estimator_svc.runtime import config as cfg_mod
-from estimator_svc.runtime.service import Service, TickRecord
+from estimator_svc.runtime.service import GIL_SWITCH_INTERVAL_S, Service, TickRecord
 from sim_ecu.ecu import EcuConfig, SimulatedEcu, cached_truth
 from sim_ecu.scenarios import Scenario, SensorSpec, Truth
 
-from .simulate import segments
-
 _channels = itertools.count()
-GIL_SWITCH_INTERVAL_S = 1e-4
-"""Python hands the GIL between threads every 5 ms by default: a busy ECU thread would delay
-the service's wake-ups by that much. Threads sharing one process here switch every 0.1 ms."""
 
 SERVICE_LEAD_S = 0.05
 """The service starts this long before the ECU, so the first frames find it running [s]."""
@@ -66,8 +62,7 @@ class BusRun:
                 out[name] = np.zeros(n, dtype=bool)
             return out
         t_f = np.array([ts for ts, _ in self.frames]) - self.ecu.t0_wall_ns * 1e-9
-        k = np.clip(np.searchsorted(t_f, t, side="right") - 1, 0, len(t_f) - 1)
-        before = t_f[k] > t
+        k, before = latest_at(t_f, t)
 
         def column(field: str, default: float = np.nan) -> np.ndarray:
             sig = self.fields.get(field)
@@ -89,9 +84,7 @@ class BusRun:
     def segments(self) -> list[tuple[float, float, str]]:
         """The scenario's road segments within the run (a repeated scenario counts once)."""
         end = min(self.duration_s, self.ecu.cfg.scenario.duration_s)
-        return [
-            (a, min(b, end), label) for a, b, label in segments(self.ecu.cfg.scenario) if a < end
-        ]
+        return plateaus(self.ecu.cfg.scenario, end)
 
     def metrics(self) -> met.RunMetrics:
         """Accuracy against the ECU's truth, as ``simulate`` scores it."""

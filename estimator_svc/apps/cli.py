@@ -21,7 +21,6 @@ from typing import TYPE_CHECKING
 from estimator_svc.core.design import DesignError, SlidingOutput
 from estimator_svc.core.estimator import EstimatorKind
 from estimator_svc.core.model import ModelKind
-from sim_ecu.scenarios import SCENARIOS, NoiseModel
 
 if TYPE_CHECKING:
     from estimator_svc.adapters.can.mapping import Mapping
@@ -43,9 +42,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sub = parser.add_subparsers(dest="command", required=True)
     sim = sub.add_parser("simulate", help="run the plant and the estimator offline")
-    sim.add_argument(
-        "--scenario", default="paper", choices=sorted(SCENARIOS), help="driving scenario"
-    )
+    sim.add_argument("--scenario", default="paper", help="built-in driving scenario (sim-ecu list)")
     noise = sim.add_mutually_exclusive_group()
     noise.add_argument(
         "--noise",
@@ -118,12 +115,14 @@ def _add_service_parsers(sub: argparse._SubParsersAction) -> None:  # type: igno
     demo = sub.add_parser(
         "demo", help="simulated ECU and service on an in-process virtual bus (no kernel CAN)"
     )
-    demo.add_argument("--scenario", default="paper", choices=sorted(SCENARIOS))
+    demo.add_argument(
+        "--scenario", default="paper", help="built-in driving scenario (sim-ecu list)"
+    )
     demo.add_argument("--seconds", type=_positive_float, help="run length (default: scenario's)")
     demo.add_argument(
         "--noise",
         default="realistic",
-        choices=[m.value for m in NoiseModel],
+        choices=("none", "paper", "realistic"),
         help="sensor noise of the simulated ECU (default realistic)",
     )
     demo.add_argument("--out", type=Path, default=Path("out/demo"), help="output directory")
@@ -319,16 +318,39 @@ def _run_mcap_recover(args: argparse.Namespace) -> int:
     return 0
 
 
+def _known_scenario(name: str) -> bool:
+    """Whether a scenario exists (the simulator is imported only by the commands using it);
+    says which do if not."""
+    from sim_ecu.scenarios import SCENARIOS
+
+    if name in SCENARIOS:
+        return True
+    print(
+        f"estimator-svc: --scenario: unknown scenario {name!r} (known: "
+        f"{', '.join(sorted(SCENARIOS))})",
+        file=sys.stderr,
+    )
+    return False
+
+
 def _run_demo(args: argparse.Namespace) -> int:
+    from sim_ecu.scenarios import NoiseModel
+
     from .demo import run_demo
 
+    if not _known_scenario(args.scenario):
+        return 2
     run_demo(args.scenario, args.seconds, NoiseModel(args.noise), args.out, not args.no_live)
     return 0
 
 
 def _run_simulate(args: argparse.Namespace) -> int:
+    from sim_ecu.scenarios import NoiseModel
+
     from .simulate import SimulateOptions, simulate
 
+    if not _known_scenario(args.scenario):
+        return 2
     if args.noise is not None:
         if not 0.0 <= args.noise < 1.0:
             print(f"estimator-svc: --noise must be in [0, 1), got {args.noise}", file=sys.stderr)

@@ -94,12 +94,13 @@ def summary_rows(run: BusRun) -> list[dict[str, Any]]:
     return rows
 
 
-def plot(run: BusRun, path: Path) -> None:
-    """xi_hat against the truth, valid stretches shaded."""
-    import matplotlib
+def plot(run: BusRun, path: Path) -> bool:
+    """xi_hat against the truth, valid stretches shaded; False without matplotlib."""
+    from estimator_svc.analysis.plotting import pyplot
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
+    if plt is None:
+        return False
 
     g = run.on_truth_grid()
     truth = run.ecu.truth
@@ -125,6 +126,7 @@ def plot(run: BusRun, path: Path) -> None:
     ax.legend(loc="upper right")
     fig.savefig(path, dpi=110)
     plt.close(fig)
+    return True
 
 
 def run_demo(
@@ -176,7 +178,10 @@ def run_demo(
         "service": s,
     }
     (out_dir / "summary.json").write_text(json.dumps(result, indent=2) + "\n")
-    plot(run, out_dir / "xi.png")
+    if not plot(run, out_dir / "xi.png"):
+        from estimator_svc.analysis.plotting import EXTRA_HINT
+
+        stream.write(f"xi.png not drawn: matplotlib is missing ({EXTRA_HINT})\n")
     _print_summary(result, out_dir, stream)
     return result
 

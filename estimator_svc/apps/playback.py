@@ -271,13 +271,16 @@ def write_estimates_csv(path: Path, records: list[TickRecord]) -> None:
             )
 
 
-def plot_report(path: Path, records: list[TickRecord]) -> None:
-    """Inputs, slip, xi_hat and mu_hat with validity shading, surface class."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+def plot_report(path: Path, records: list[TickRecord]) -> bool:
+    """Inputs, slip, xi_hat and mu_hat with validity shading, surface class; False (and
+    nothing written) without matplotlib."""
     import numpy as np
+
+    from estimator_svc.analysis.plotting import pyplot
+
+    plt = pyplot()
+    if plt is None:
+        return False
 
     t = np.array([r.t_s for r in records])
     valid = np.array([r.valid for r in records])
@@ -312,6 +315,7 @@ def plot_report(path: Path, records: list[TickRecord]) -> None:
     fig.suptitle(f"{path.name}: surfaces seen {', '.join(classes) or 'none'}")
     fig.savefig(path.with_suffix(".png") if path.suffix != ".png" else path, dpi=100)
     plt.close(fig)
+    return True
 
 
 def truth_of(path: Path) -> Path | None:
@@ -360,15 +364,12 @@ def truth_metrics(
     import numpy as np
 
     from estimator_svc.analysis import metrics as met
+    from estimator_svc.analysis.truth import latest_at, plateaus
     from sim_ecu.scenarios import get_scenario
-
-    from .simulate import segments
 
     t, wall, xi_true, name = load_truth(truth_path)
     name = name or scenario
-    rec_t = np.array(times_ns, dtype=float) * 1e-9
-    k = np.clip(np.searchsorted(rec_t, wall, side="right") - 1, 0, len(rec_t) - 1)
-    before = rec_t[k] > wall
+    k, before = latest_at(np.array(times_ns, dtype=float) * 1e-9, wall)
 
     def col(attr: str) -> Any:
         return np.array([getattr(r, attr) for r in records])[k]
@@ -377,8 +378,7 @@ def truth_metrics(
     valid = col("valid").astype(bool) & ~before
     observable = col("observable").astype(bool) & ~before
     if name:
-        end = float(t[-1])
-        segs = [(a, min(b, end), lab) for a, b, lab in segments(get_scenario(name)) if a < end]
+        segs = plateaus(get_scenario(name), float(t[-1]))
     else:
         segs = [(float(t[0]), float(t[-1]), "all")]
     m = met.run_metrics(
@@ -446,18 +446,16 @@ def play_one(
     """Play one input back and write its estimates.csv, results.mcap, summary.json and
     report.png to out;
     with a recorded truth beside the input (`truth_of`), its accuracy metrics too."""
-    import sys
-
-    from tqdm import tqdm
+    from .progress import bar as progress_bar
 
     times_ns: list[int] = []
-    bar = tqdm(
-        desc=path.name,
+    bar = progress_bar(
+        None,
+        path.name,
+        bar_position is not None,
         unit=" periods",
         unit_scale=True,
         position=bar_position,
-        leave=False,
-        disable=bar_position is None or not sys.stderr.isatty(),
         mininterval=0.5,
     )
     try:
@@ -473,10 +471,15 @@ def play_one(
     truth = truth_of(path)
     if truth is not None and records:
         summary["accuracy"] = truth_metrics(truth, records, times_ns)
+    from estimator_svc.analysis.plotting import EXTRA_HINT, pyplot
+
+    if pyplot() is None:
+        summary["report"] = f"not drawn: matplotlib is missing ({EXTRA_HINT})"
+    else:
+        with atomic_path(out / "report.png") as tmp:
+            plot_report(tmp, records)
     with atomic_path(out / "summary.json") as tmp:
         tmp.write_text(json.dumps(summary, indent=2) + "\n")
-    with atomic_path(out / "report.png") as tmp:
-        plot_report(tmp, records)
     return summary
 
 

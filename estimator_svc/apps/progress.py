@@ -1,11 +1,33 @@
-"""A progress bar (tqdm) that can be switched off and fed from several stages."""
+"""Progress bars (tqdm, from the ``analysis`` extra) that can be switched off and fed from
+several stages; without tqdm installed there is simply no bar."""
 
 from __future__ import annotations
 
 import sys
 from collections.abc import Callable
+from typing import Any
 
-from tqdm import tqdm
+
+class _NoBar:
+    """Stands in for a bar that is not drawn."""
+
+    def update(self, units: int) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+
+def bar(total: int | None, desc: str, enabled: bool, **kwargs: Any) -> Any:
+    """A tqdm bar on standard error, or one that draws nothing (disabled, standard error not a
+    terminal, or tqdm not installed)."""
+    if not (enabled and sys.stderr.isatty()):
+        return _NoBar()
+    try:
+        from tqdm import tqdm
+    except ImportError:
+        return _NoBar()
+    return tqdm(total=total, desc=desc, leave=False, dynamic_ncols=True, **kwargs)
 
 
 class Progress:
@@ -22,14 +44,7 @@ class Progress:
     """
 
     def __init__(self, total: int, enabled: bool, desc: str) -> None:
-        self._bar = tqdm(
-            total=total,
-            desc=desc,
-            unit="step",
-            disable=not (enabled and sys.stderr.isatty()),
-            leave=False,
-            dynamic_ncols=True,
-        )
+        self._bar = bar(total, desc, enabled, unit="step")
         self._done_part = 0
 
     def advance(self, units: int) -> None:

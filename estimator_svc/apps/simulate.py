@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import math
+import sys
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -22,6 +23,7 @@ import numpy as np
 
 from estimator_svc.analysis import metrics as met
 from estimator_svc.analysis.offline import EstimatorRun, build, run_estimator
+from estimator_svc.analysis.truth import plateaus
 from estimator_svc.core.design import NoiseSpec, SlidingOutput, declared_noise
 from estimator_svc.core.estimator import Estimator, EstimatorKind
 from estimator_svc.core.model import ModelKind
@@ -128,13 +130,6 @@ def estimate(
     return meas, run
 
 
-def segments(scenario: Scenario) -> list[tuple[float, float, str]]:
-    """Road segments as (start, end, label)."""
-    starts = [s.start_s for s in scenario.road]
-    ends = starts[1:] + [scenario.duration_s]
-    return [(a, b, s.label) for a, b, s in zip(starts, ends, scenario.road, strict=True)]
-
-
 def metrics_of(scenario: Scenario, truth: Truth, run: EstimatorRun) -> met.RunMetrics:
     """Accuracy metrics of a run."""
     non_finite = int(np.count_nonzero(~np.isfinite(run.x_hat)))
@@ -146,7 +141,7 @@ def metrics_of(scenario: Scenario, truth: Truth, run: EstimatorRun) -> met.RunMe
         run.xi_hi,
         run.observable,
         run.valid,
-        segments(scenario),
+        plateaus(scenario),
         non_finite,
         settled=run.settled,
     )
@@ -265,7 +260,11 @@ def simulate(opts: SimulateOptions) -> dict[str, object]:
         f"{scenario.name}, {spec.model.value} noise, {opts.rate_hz:g} Hz, {opts.estimator.value}"
     )
     figures: list[str] = []
-    if opts.figures:
+    from estimator_svc.analysis.plotting import EXTRA_HINT, pyplot
+
+    if opts.figures and pyplot() is None:
+        sys.stderr.write(f"figures not drawn: matplotlib is missing ({EXTRA_HINT})\n")
+    elif opts.figures:
         from estimator_svc.analysis.report import write_figures
         from estimator_svc.core.model import state_space
 

@@ -23,7 +23,7 @@ FORBIDDEN = {
 
 def test_core_source_imports_nothing_forbidden() -> None:
     root = pathlib.Path(estimator_svc.core.__file__).parent
-    for path in root.glob("*.py"):
+    for path in root.rglob("*.py"):
         tree = ast.parse(path.read_text(), filename=str(path))
         for node in ast.walk(tree):
             names = []
