@@ -109,9 +109,11 @@ def maximum(a: Num, b: float) -> Num:
 @overload
 def minimum(a: float, b: float) -> float: ...
 @overload
-def minimum(a: np.ndarray, b: float) -> np.ndarray: ...
-def minimum(a: Num, b: float) -> Num:
-    """Elementwise minimum with a scalar."""
+def minimum(a: np.ndarray, b: FloatOrArray) -> np.ndarray: ...
+@overload
+def minimum(a: FloatOrArray, b: FloatOrArray) -> FloatOrArray: ...
+def minimum(a: FloatOrArray, b: FloatOrArray) -> FloatOrArray:
+    """Elementwise minimum (of two floats, or of an array and a float or array)."""
     if a.__class__ is float or isinstance(a, float):
         return a if a < b else b
     return np.minimum(a, b)

@@ -322,7 +322,18 @@ def build_estimator(config: EstimatorConfig, params: QuarterVehicleParams) -> Es
     slow_decay = math.exp(-2.0 * h / design.other_error_time_s)
     slow_scale = 1.0 if config.sliding is SlidingOutput.WHEEL_SPEED else r
     return Estimator(
-        config, params, design, ctx, recovery, sigma_o, settle, se, c, slow_decay, slow_scale, sos
+        config=config,
+        params=params,
+        design=design,
+        ctx=ctx,
+        recovery=recovery,
+        innovation_sigma=sigma_o,
+        sliding_settle_mps=settle,
+        innovation_se=se,
+        monitor_gain=c,
+        slow_decay=slow_decay,
+        slow_scale=slow_scale,
+        lpf_sos=sos,
     )
 
 
@@ -349,16 +360,16 @@ def initial_state(
         est.innovation_sigma**2 if x0_given is False else (ACQUIRE_SIGMAS * est.innovation_se) ** 2
     )
     return EstimatorState(
-        ost,
-        rst,
-        lpf,
-        zero,
-        zero + 1.0,
-        zero,
-        zero + WARMUP_TIME_CONSTANTS * est.ctx.smoothing_s,
-        zero + est.design.other_error_var + start_var,
-        zero + est.innovation_sigma**2,
-        zero,
+        obs=ost,
+        rec=rst,
+        lpf=lpf,
+        innov_mean=zero,
+        sliding_mean=zero + 1.0,
+        acquisitions=zero,
+        warmup_s=zero + WARMUP_TIME_CONSTANTS * est.ctx.smoothing_s,
+        slow_var=zero + est.design.other_error_var + start_var,
+        other_noise_var=zero + est.innovation_sigma**2,
+        other_noise_n=zero,
     )
 
 
@@ -559,24 +570,29 @@ def _measured_noise_gain(
     return x, _num.where(use, (1.0 - k) * p_pred / f, slow_var)
 
 
-def _substep(
-    state: EstimatorState,
-    meas: obs.Measurement,
-    est: Estimator,
-    noise: _OtherNoise,
-    sample_end: bool = True,
-) -> tuple[EstimatorState, EstimatorOutput]:
-    """One internal step of the observer, the monitors and the recovery.
+class _Monitors(NamedTuple):
+    """The convergence monitors after an observer step (see `_monitor`)."""
 
-    ``noise`` is the period's `_track_other_noise`; ``sample_end`` marks the last sub-step of
-    a period, where its measurement is the sample's own.
-    """
+    x: np.ndarray
+    """The state, moved where a gross error was re-acquired."""
+    innov: _num.FloatOrArray
+    innov_mean: _num.FloatOrArray
+    sliding_mean: _num.FloatOrArray
+    acquire: bool | np.ndarray
+    acquisitions: _num.FloatOrArray
+    warmup_s: _num.FloatOrArray
+    slow_var: _num.FloatOrArray
+
+
+def _monitor(
+    state: EstimatorState, res: obs.StepResult, x: np.ndarray, est: Estimator
+) -> _Monitors:
+    """Running means of the innovation and the sliding error; a mean innovation beyond
+    `ACQUIRE_SIGMAS` standard errors is a gross error of the reduced-order states, corrected
+    at once along the re-acquisition direction (the way an estimator is re-initialised from
+    its measurements), which also restarts the warm-up and the slow error's variance."""
     design = est.design
-    ost, res = obs.step(state.obs, meas, design, FRONT_END[est.config.kind])
-    x = ost.x
-    idx = design.ss.index
     one = x.ndim == 1
-
     # Innovation of the f3-free measured combination, and its running mean.
     o_hat = x @ design.innovation_row
     innov = res.o_bar - (float(o_hat) if one else o_hat)
@@ -590,12 +606,9 @@ def _substep(
         if acquire:
             x = x + design.reacquire_dir * innov_mean
             innov_mean = 0.0
-            ost = ost._replace(x=x)
     else:
         x = x + np.where(acquire, innov_mean, 0.0)[:, None] * design.reacquire_dir[None, :]
         innov_mean = np.where(acquire, 0.0, innov_mean)
-        ost = ost._replace(x=x)
-    acquisitions = state.acquisitions + _num.where(acquire, 1.0, 0.0)
     warmup = _num.where(
         acquire, WARMUP_TIME_CONSTANTS * est.ctx.smoothing_s, _num.maximum(state.warmup_s - h, 0.0)
     )
@@ -605,60 +618,108 @@ def _substep(
         p_ss + (ACQUIRE_SIGMAS * se) ** 2,
         p_ss + (state.slow_var - p_ss) * est.slow_decay,
     )
-    if sample_end:
-        x_new, slow_var = _measured_noise_gain(state, noise, x, slow_var, innov, acquire, est)
-        if x_new is not x:
-            x = x_new
-            ost = ost._replace(x=x)
-    settled = (
-        (abs(innov_mean) < SETTLED_SIGMAS * se)
-        & (sliding_mean < est.sliding_settle_mps)
-        & (warmup <= 0.0)
+    return _Monitors(
+        x=x,
+        innov=innov,
+        innov_mean=innov_mean,
+        sliding_mean=sliding_mean,
+        acquire=acquire,
+        acquisitions=state.acquisitions + _num.where(acquire, 1.0, 0.0),
+        warmup_s=warmup,
+        slow_var=slow_var,
     )
 
-    nu = res.nu
-    lpf = state.lpf
-    if est.lpf_sos is not None and lpf is not None:
-        nu, lpf = _sosfilt_step(est.lpf_sos, lpf, nu)
+
+def _signals(
+    x: np.ndarray,
+    nu: _num.FloatOrArray,
+    res: obs.StepResult,
+    meas: obs.Measurement,
+    settled: bool | np.ndarray,
+    slow_sigma_mps: _num.FloatOrArray,
+    est: Estimator,
+) -> rec.ObserverSignals:
+    """What the recovery takes from the observer's state after a step."""
+    design = est.design
+    idx = design.ss.index
+    one = x.ndim == 1
     r = est.params.wheel_radius_m
     v = x[idx.v] if one else x[:, idx.v]
     w = x[idx.wheel] if one else x[:, idx.wheel]
     zz = x[idx.z] if one else x[:, idx.z]
     if one:
         v, w, zz = float(v), float(w), float(zz)
-    s_meas = res.s_meas
     s_hat = design.sliding_row[design.sliding_index] * (
         x[design.sliding_index] if one else x[:, design.sliding_index]
     )
     if one:
         s_hat = float(s_hat)
-    rst, estimate = rec.step(
-        state.rec,
-        nu,
-        v - r * w,
-        zz,
-        s_meas,
-        s_hat,
-        _num.absolute(meas.wr_radps),
-        meas.fresh_sliding,
-        settled,
-        est.recovery,
-        est.ctx,
-        _num.sqrt(slow_var * noise.factor) * est.slow_scale,
+    return rec.ObserverSignals(
+        nu=nu,
+        vr=v - r * w,
+        z=zz,
+        s_meas=res.s_meas,
+        s_hat=s_hat,
+        wheel_abs_radps=_num.absolute(meas.wr_radps),
+        fresh=meas.fresh_sliding,
+        settled=settled,
+        slow_sigma_mps=slow_sigma_mps,
     )
+
+
+def _substep(
+    state: EstimatorState,
+    meas: obs.Measurement,
+    est: Estimator,
+    noise: _OtherNoise,
+    sample_end: bool = True,
+) -> tuple[EstimatorState, EstimatorOutput]:
+    """One internal step of the observer, the monitors and the recovery.
+
+    ``noise`` is the period's `_track_other_noise`; ``sample_end`` marks the last sub-step of
+    a period, where its measurement is the sample's own.
+    """
+    ost, res = obs.step(state.obs, meas, est.design, FRONT_END[est.config.kind])
+    mon = _monitor(state, res, ost.x, est)
+    x, slow_var = mon.x, mon.slow_var
+    if sample_end:
+        x, slow_var = _measured_noise_gain(state, noise, x, slow_var, mon.innov, mon.acquire, est)
+    if x is not ost.x:
+        ost = ost._replace(x=x)
+    se = est.innovation_se
+    settled = (
+        (_num.absolute(mon.innov_mean) < SETTLED_SIGMAS * se)
+        & (mon.sliding_mean < est.sliding_settle_mps)
+        & (mon.warmup_s <= 0.0)
+    )
+    nu = res.nu
+    lpf = state.lpf
+    if est.lpf_sos is not None and lpf is not None:
+        nu, lpf = _sosfilt_step(est.lpf_sos, lpf, nu)
+    slow_sigma = _num.sqrt(slow_var * noise.factor) * est.slow_scale
+    signals = _signals(x, nu, res, meas, settled, slow_sigma, est)
+    rst, estimate = rec.step(state.rec, signals, est.recovery, est.ctx)
     new = EstimatorState(
-        ost,
-        rst,
-        lpf,
-        innov_mean,
-        sliding_mean,
-        acquisitions,
-        warmup,
-        slow_var,
-        noise.var,
-        noise.n,
+        obs=ost,
+        rec=rst,
+        lpf=lpf,
+        innov_mean=mon.innov_mean,
+        sliding_mean=mon.sliding_mean,
+        acquisitions=mon.acquisitions,
+        warmup_s=mon.warmup_s,
+        slow_var=slow_var,
+        other_noise_var=noise.var,
+        other_noise_n=noise.n,
     )
-    return new, EstimatorOutput(estimate, x, res.nu, res.e_sliding, res.in_sliding_set, settled)
+    out = EstimatorOutput(
+        estimate=estimate,
+        x=x,
+        nu=res.nu,
+        e_sliding=res.e_sliding,
+        in_sliding_set=res.in_sliding_set,
+        settled=settled,
+    )
+    return new, out
 
 
 def full_state(est: Estimator, x: np.ndarray, brake_torque_nm: float, f3: float) -> np.ndarray:

@@ -478,19 +478,16 @@ def _plausibility(t: _Table) -> PlausibilityConfig:
     return pc
 
 
-def from_tables(tables: dict[str, Any], base_dir: Path, source: str = "<tables>") -> ServiceConfig:
-    """Validate merged TOML tables."""
-    top = _Table(tables, "")
-    b = top.table("bus")
+def _bus(t: _Table) -> BusConfig:
     bus = BusConfig(
-        interface=b.string("interface"),
-        channel=b.string("channel"),
-        bitrate=b.integer("bitrate", lo=0, hi=8_000_000),
-        fd=b.boolean("fd"),
-        kernel_filters=b.boolean("kernel_filters"),
-        listen_only=b.boolean("listen_only"),
+        interface=t.string("interface"),
+        channel=t.string("channel"),
+        bitrate=t.integer("bitrate", lo=0, hi=8_000_000),
+        fd=t.boolean("fd"),
+        kernel_filters=t.boolean("kernel_filters"),
+        listen_only=t.boolean("listen_only"),
     )
-    b.done()
+    t.done()
     if bus.interface not in can.interfaces.VALID_INTERFACES:
         known = ", ".join(sorted(can.interfaces.VALID_INTERFACES))
         raise ConfigError(
@@ -498,13 +495,15 @@ def from_tables(tables: dict[str, Any], base_dir: Path, source: str = "<tables>"
         )
     if not bus.channel:
         raise ConfigError("bus.channel", "must not be empty")
-    dbc_files = _dbc_files(top.table("dbc"), base_dir)
-    e = top.table("e2e")
+    return bus
+
+
+def _e2e(t: _Table) -> E2EConfig:
     from estimator_svc.adapters.can.e2e import CHECKSUMS
 
     algos = tuple(CHECKSUMS)
     overrides = {}
-    msgs = e.table("messages")
+    msgs = t.table("messages")
     for name in list(msgs.data):
         o = msgs.table(name)
         overrides[name] = E2EOverride(
@@ -515,12 +514,68 @@ def from_tables(tables: dict[str, Any], base_dir: Path, source: str = "<tables>"
         o.done()
     msgs.done()
     e2e = E2EConfig(
-        algorithm=e.string("algorithm", choices=algos),
-        counter_suffix=e.string("counter_suffix"),
-        checksum_suffix=e.string("checksum_suffix"),
+        algorithm=t.string("algorithm", choices=algos),
+        counter_suffix=t.string("counter_suffix"),
+        checksum_suffix=t.string("checksum_suffix"),
         messages=overrides,
     )
-    e.done()
+    t.done()
+    return e2e
+
+
+def _loop(t: _Table) -> LoopConfig:
+    loop = LoopConfig(
+        period_ms=t.number("period_ms", lo=0.1, hi=100.0),
+        publish_divisor=t.integer("publish_divisor", lo=1, hi=10_000),
+        status_period_ms=t.number("status_period_ms", lo=0.0, hi=60_000.0),
+        max_catch_up=t.integer("max_catch_up", lo=0, hi=10_000),
+        realtime_priority=t.integer("realtime_priority", lo=0, hi=99),
+        cpu_affinity=_cpus(t),
+        output_worker=t.string("output_worker", choices=("process", "thread")),
+    )
+    t.done()
+    if 0.0 < loop.status_period_ms < loop.period_ms:
+        raise ConfigError(
+            "loop.status_period_ms",
+            f"must be 0 (the DBC's cycle time) or at least loop.period_ms ({loop.period_ms:g}), "
+            f"got {loop.status_period_ms:g}",
+        )
+    return loop
+
+
+def _estimator(t: _Table) -> EstimatorSection:
+    es = EstimatorSection(
+        kind=EstimatorKind(t.string("kind", choices=tuple(k.value for k in EstimatorKind))),
+        corner=t.string("corner", choices=CORNERS),
+        speed_sigma_mps=t.number("speed_sigma_mps", lo=0.0, lo_open=True, hi=10.0),
+        wheel_sigma_radps=t.number("wheel_sigma_radps", lo=0.0, lo_open=True, hi=10.0),
+    )
+    t.done()
+    return es
+
+
+def _log(t: _Table) -> LogConfig:
+    lc = LogConfig(
+        enabled=t.boolean("enabled"),
+        directory=Path(t.string("directory")).expanduser(),
+        prefix=t.string("prefix"),
+        chunk_kib=t.integer("chunk_kib", lo=1, hi=65536),
+        flush_s=t.number("flush_s", lo=0.01, hi=3600.0),
+        rotate_mib=t.number("rotate_mib", lo=0.01, hi=1e6),
+        rotate_s=t.number("rotate_s", lo=1.0, hi=1e7),
+        min_free_mib=t.number("min_free_mib", lo=0.0, hi=1e7),
+    )
+    t.done()
+    _check_log(lc)
+    return lc
+
+
+def from_tables(tables: dict[str, Any], base_dir: Path, source: str = "<tables>") -> ServiceConfig:
+    """Validate merged TOML tables, section by section (the first error found is raised)."""
+    top = _Table(tables, "")
+    bus = _bus(top.table("bus"))
+    dbc_files = _dbc_files(top.table("dbc"), base_dir)
+    e2e = _e2e(top.table("e2e"))
     i = top.table("inputs")
     timeout_factor = i.number("timeout_factor", lo=1.0, hi=1000.0)
     inputs = {name: _input(i.table(name)) for name in INPUT_NAMES}
@@ -529,46 +584,11 @@ def from_tables(tables: dict[str, Any], base_dir: Path, source: str = "<tables>"
     estimate = _output(o.table("estimate"), ESTIMATE_FIELDS)
     status = _output(o.table("status"), STATUS_FIELDS)
     o.done()
-    lp = top.table("loop")
-    loop = LoopConfig(
-        period_ms=lp.number("period_ms", lo=0.1, hi=100.0),
-        publish_divisor=lp.integer("publish_divisor", lo=1, hi=10_000),
-        status_period_ms=lp.number("status_period_ms", lo=0.0, hi=60_000.0),
-        max_catch_up=lp.integer("max_catch_up", lo=0, hi=10_000),
-        realtime_priority=lp.integer("realtime_priority", lo=0, hi=99),
-        cpu_affinity=_cpus(lp),
-        output_worker=lp.string("output_worker", choices=("process", "thread")),
-    )
-    lp.done()
-    if 0.0 < loop.status_period_ms < loop.period_ms:
-        raise ConfigError(
-            "loop.status_period_ms",
-            f"must be 0 (the DBC's cycle time) or at least loop.period_ms ({loop.period_ms:g}), "
-            f"got {loop.status_period_ms:g}",
-        )
-    es = top.table("estimator")
-    estimator = EstimatorSection(
-        kind=EstimatorKind(es.string("kind", choices=tuple(k.value for k in EstimatorKind))),
-        corner=es.string("corner", choices=CORNERS),
-        speed_sigma_mps=es.number("speed_sigma_mps", lo=0.0, lo_open=True, hi=10.0),
-        wheel_sigma_radps=es.number("wheel_sigma_radps", lo=0.0, lo_open=True, hi=10.0),
-    )
-    es.done()
+    loop = _loop(top.table("loop"))
+    estimator = _estimator(top.table("estimator"))
     vehicle = _vehicle(top.table("vehicle"))
     zenoh = _zenoh(top.table("zenoh"))
-    lg = top.table("log")
-    log_cfg = LogConfig(
-        enabled=lg.boolean("enabled"),
-        directory=Path(lg.string("directory")).expanduser(),
-        prefix=lg.string("prefix"),
-        chunk_kib=lg.integer("chunk_kib", lo=1, hi=65536),
-        flush_s=lg.number("flush_s", lo=0.01, hi=3600.0),
-        rotate_mib=lg.number("rotate_mib", lo=0.01, hi=1e6),
-        rotate_s=lg.number("rotate_s", lo=1.0, hi=1e7),
-        min_free_mib=lg.number("min_free_mib", lo=0.0, hi=1e7),
-    )
-    lg.done()
-    _check_log(log_cfg)
+    log_cfg = _log(top.table("log"))
     plausibility = _plausibility(top.table("plausibility"))
     top.done()
     return ServiceConfig(

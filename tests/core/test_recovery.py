@@ -31,6 +31,14 @@ def _ctx(sigma_s: float = 1e-4) -> rec.RecoveryContext:
     )
 
 
+def _sig(nu: float, vr: float, z: float, settled: bool = True) -> rec.ObserverSignals:
+    """An observer step with the given injection, slip and bristle state, a noise-free
+    sliding output at zero and a wheel at 80 rad/s."""
+    return rec.ObserverSignals(
+        nu=nu, vr=vr, z=z, s_meas=0.0, s_hat=0.0, wheel_abs_radps=80.0, fresh=True, settled=settled
+    )
+
+
 def _run(xi_of, steps: int, vr: float = 0.5, z: float = 9e-4, settled: bool = True):
     cfg = rec.default_recovery_config()
     ctx = _ctx()
@@ -40,7 +48,7 @@ def _run(xi_of, steps: int, vr: float = 0.5, z: float = 9e-4, settled: bool = Tr
     for k in range(steps):
         xi = xi_of(k * H)
         nu = E1 * xi * abs(vr) * z / stribeck(vr, p)
-        st, e = rec.step(st, nu, vr, z, 0.0, 0.0, 80.0, True, settled, cfg, ctx)
+        st, e = rec.step(st, _sig(nu, vr, z, settled), cfg, ctx)
         out.append(e)
     return out
 
@@ -64,7 +72,7 @@ def _consistent(
     """``steps`` steps of injection consistent with xi = 2.5 at slip vr and z = 9e-4."""
     nu = E1 * 2.5 * vr * 9e-4 / stribeck(vr, paper_parameters())
     for _ in range(steps):
-        st, e = rec.step(st, nu, vr, 9e-4, 0.0, 0.0, 80.0, True, True, cfg, ctx)
+        st, e = rec.step(st, _sig(nu, vr, 9e-4, True), cfg, ctx)
     return st, e
 
 
@@ -81,7 +89,7 @@ def test_xi_is_held_and_flagged_when_not_observable() -> None:
     assert held == pytest.approx(learnt, rel=1e-3)
     for _ in range(1500):
         # ... and then, whatever the injection says, xi does not move.
-        st, e = rec.step(st, 123.0, 0.001, 9e-4, 0.0, 0.0, 80.0, True, True, cfg, ctx)
+        st, e = rec.step(st, _sig(123.0, 0.001, 9e-4, True), cfg, ctx)
         assert not e.observable and not e.valid
     assert e.xi == held
     # and its uncertainty grows while the road is not seen.
@@ -126,7 +134,7 @@ def _run_states(xi_of, steps: int, vr: float = 0.5, z: float = 9e-4):
     changes, xi_hat = [], []
     for k in range(steps):
         nu = E1 * xi_of(k * H) * abs(vr) * z / stribeck(vr, p)
-        st, e = rec.step(st, nu, vr, z, 0.0, 0.0, 80.0, True, True, cfg, ctx)
+        st, e = rec.step(st, _sig(nu, vr, z, True), cfg, ctx)
         changes.append(st.changes)
         xi_hat.append(e.xi)
     return np.array(changes), np.array(xi_hat)
