@@ -97,8 +97,9 @@ def test_demo_writes_summary_and_plot(tmp_path: Path) -> None:
     loop = summary["service"]["loop"]
     assert abs(summary["estimate_frames"] - loop["wakeups"]) <= 2
     assert 1500 <= loop["wakeups"] + loop["overruns"] <= 1000 * summary["wall_s"]
-    # It ran in real time at all: 480-686 frames on the loaded hosts of 2026-12-17, 145 with two
-    # CPU hogs on its two cores (the ECU, service and listener share one interpreter).
+    # It ran in real time at all: a loaded 2-core host with a CPU hog on each core still sends
+    # well over a hundred (the ECU, service and listener share one interpreter); 1% of the
+    # 1500 periods is the floor of "ran at all".
     assert summary["estimate_frames"] > 15
     assert summary["plateaus"][0]["surface"] == "snow"
     assert (out / "xi.png").stat().st_size > 10_000

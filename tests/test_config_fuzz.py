@@ -1,6 +1,6 @@
 """Every broken configuration is refused at start-up with one line that names the key.
 
-Issue 5, item 4. From two valid bases, the defaults (an empty file) and `config/own-car.toml`
+From two valid bases, the defaults (an empty file) and `config/own-car.toml`
 (on a DBC whose names, units and protection differ from ours), the configurations below are
 generated systematically and each goes through the path `check-config` and `run` take before
 they open anything (`cli._load_checked`: load, resolve against the DBC, design the observer):

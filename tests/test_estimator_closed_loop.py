@@ -264,10 +264,10 @@ def test_a_step_whose_scatter_test_leads_by_a_block_is_detected(paper_truth_1khz
 
 def test_clean_data_converge_at_the_gain_of_the_measured_noise(paper_truth_1khz) -> None:
     # Paper at 100 Hz, noise-free: after the 5 m/s start offset is re-acquired, the fixed
-    # design gain (tuned for the declared 0.1 m/s) leaves the residual speed error to a
-    # 0.54 s time constant, and the snow plateau's median error was 1.41%. With the gain of
-    # the measured noise it is corrected within a few samples: measured 0.10%. Realistic
-    # noise is unaffected (its factor stays 1: see the test above).
+    # design gain (tuned for the declared 0.1 m/s) would leave the residual speed error to a
+    # 0.54 s time constant, and the snow plateau's median error above 1%. With the gain of
+    # the measured noise it is corrected within a few samples (about 0.1%). Realistic noise
+    # is unaffected (its factor stays 1: see the test above).
     sc = get_scenario("paper")
     truth = paper_truth_1khz.decimate(10)
     _, run = estimate(sc, truth, sc.sensors, EstimatorKind.IMPLICIT_STA, 100.0)

@@ -59,8 +59,8 @@ READ_BYTES = 64 << 10
 """The most taken from the pipe at a time (about 100 periods of records)."""
 INTAKE_RECORDS = 4096
 """Log records the worker takes ahead of its MCAP writer (about 0.6 s at 1 kHz). Beyond it the
-records wait in the pipe and in the service's pending buffer, as bytes: taken in as Python
-objects after a stall, a backlog raised this process's memory for good (the allocator keeps
+records wait in the pipe and in the service's pending buffer, as bytes: a backlog taken in as
+Python objects after a stall would raise this process's memory for good (the allocator keeps
 what it has once used), to a new high with each longer stall."""
 POLL_S = 0.005
 """How often the worker takes what the loop wrote, at the fastest: samples reach Zenoh within
@@ -71,10 +71,9 @@ about four calls each would take a fifth of the CPU."""
 WORKER_MALLOC = {"MALLOC_MMAP_THRESHOLD_": str(128 << 10)}
 """glibc's allocator for the worker, unless the environment says otherwise: buffers from 128 KiB
 up (the 1 MiB MCAP chunk, its compressed copy) always mapped on their own and unmapped when
-freed. By default glibc raises that threshold after the first such free, and from then on the
-chunk buffers came from the heap, which kept growing by fragments: the worker's memory crept
-by 0.36 MB a minute in a run at 1 kHz with the worker stopped for up to 2 s every 5 s, and
-showed no trend with this (39.5 MB at 1 min, 39.8 MB at 3 min)."""
+freed. By default glibc raises that threshold after the first such free, and the chunk buffers
+then come from the heap, which grows by fragments: in a long run with stalls the worker's
+memory would creep (`python bench/soak.py` measures the drift)."""
 RESPAWN_S = 1.0
 START_TIMEOUT_S = 20.0
 _F_SETPIPE_SZ = 1031

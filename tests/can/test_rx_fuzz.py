@@ -1,4 +1,4 @@
-"""The whole receive path under a million random and mutated frames (issue 5, item 5).
+"""The whole receive path under a million random and mutated frames.
 
 Frames go through `InputParser.feed` and `update` the way the service's period does (drain a
 few frames at one time stamp, then update and read the inputs): the simulated ECU's frames of a
