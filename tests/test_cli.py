@@ -9,7 +9,8 @@ from pathlib import Path
 from estimator_svc.apps.simulate import TRACE_COLUMNS
 
 
-def _run(*args: str) -> subprocess.CompletedProcess[str]:
+def run_cli(*args: str) -> subprocess.CompletedProcess[str]:
+    """``estimator-svc ARGS`` in a child process, its output captured."""
     return subprocess.run(
         [sys.executable, "-m", "estimator_svc", *args],
         capture_output=True,
@@ -20,7 +21,7 @@ def _run(*args: str) -> subprocess.CompletedProcess[str]:
 
 def test_simulate_writes_trace_metrics_and_figures(tmp_path: Path) -> None:
     out = tmp_path / "ice"
-    res = _run(
+    res = run_cli(
         "simulate",
         "--scenario",
         "ice",
@@ -46,11 +47,11 @@ def test_simulate_writes_trace_metrics_and_figures(tmp_path: Path) -> None:
 
 
 def test_bad_arguments_fail_with_a_message(tmp_path: Path) -> None:
-    res = _run("simulate", "--scenario", "moon", "--out", str(tmp_path))
+    res = run_cli("simulate", "--scenario", "moon", "--out", str(tmp_path))
     assert res.returncode == 2 and "moon" in res.stderr
-    res = _run("simulate", "--noise", "1.5", "--out", str(tmp_path))
+    res = run_cli("simulate", "--noise", "1.5", "--out", str(tmp_path))
     assert res.returncode == 2 and "--noise" in res.stderr
-    res = _run(
+    res = run_cli(
         "simulate",
         "--model",
         "full",
@@ -66,12 +67,12 @@ def test_bad_arguments_fail_with_a_message(tmp_path: Path) -> None:
 def test_check_config_accepts_the_defaults_and_names_a_broken_key(tmp_path: Path) -> None:
     good = tmp_path / "good.toml"
     good.write_text('[bus]\nchannel = "vcan7"\n')
-    res = _run("check-config", str(good))
+    res = run_cli("check-config", str(good))
     assert res.returncode == 0, res.stderr
     assert "wheel_speed=WheelSpeedsFront.WheelSpeed_FL [rad/s]" in res.stdout
     bad = tmp_path / "bad.toml"
     bad.write_text('[inputs.wheel_speed]\nsignal = "WheelSpeedsFront.WheelSpeed_XX"\n')
-    res = _run("check-config", str(bad))
+    res = run_cli("check-config", str(bad))
     assert res.returncode == 2
     lines = res.stderr.strip().splitlines()
     assert len(lines) == 1 and "inputs.wheel_speed.signal" in lines[0]
@@ -80,13 +81,13 @@ def test_check_config_accepts_the_defaults_and_names_a_broken_key(tmp_path: Path
 def test_run_refuses_a_broken_config_before_opening_the_bus(tmp_path: Path) -> None:
     bad = tmp_path / "bad.toml"
     bad.write_text("[loop]\nperiod_ms = -1\n")
-    res = _run("run", "--config", str(bad))
+    res = run_cli("run", "--config", str(bad))
     assert res.returncode == 2 and "loop.period_ms" in res.stderr
 
 
 def test_demo_writes_summary_and_plot(tmp_path: Path) -> None:
     out = tmp_path / "demo"
-    res = _run("demo", "--seconds", "1.5", "--no-live", "--out", str(out))
+    res = run_cli("demo", "--seconds", "1.5", "--no-live", "--out", str(out))
     assert res.returncode == 0, res.stderr
     summary = json.loads((out / "summary.json").read_text())
     assert summary["scenario"] == "paper"

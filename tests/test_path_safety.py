@@ -10,8 +10,6 @@ from __future__ import annotations
 import hashlib
 import os
 import shutil
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -20,16 +18,9 @@ from mcap.writer import Writer
 from estimator_svc.adapters import mcap_log as mlog
 from estimator_svc.runtime import config as cfg_mod
 
+from .test_cli import run_cli as _cli
+
 MIB = 2**20
-
-
-def _cli(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "estimator_svc", *args],
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
 
 
 def _sha(path: Path) -> str:

@@ -23,7 +23,7 @@ from cantools.database.can import Signal as DbcSignal
 from estimator_svc.errors import ConfigError
 
 from . import e2e, units
-from .spec import CanSpec, E2EConfig, InputSource, InputSpec, Measured
+from .spec import CanSpec, E2EConfig, InputSource, InputSpec, Measured, PlausibilityConfig
 
 CYCLE_TIME_ATTRIBUTE = "GenMsgCycleTime"
 INVALID_VALUE_ATTRIBUTE = "GenSigInvalidValue"
@@ -113,23 +113,6 @@ class TxMessage:
     signals: dict[str, DbcSignal]
 
 
-@dataclass(frozen=True)
-class Plausibility:
-    """Limits of the receive path's plausibility checks."""
-
-    max_wheel_accel_radps2: float
-    """Largest wheel angular acceleration a new sample may imply [rad/s^2]."""
-    speed_margin_mps: float
-    speed_margin_fraction: float
-    """r |w| may exceed |v| by max(margin, fraction |v|) [m/s, -]."""
-    stuck_frames: int
-    """Equal raw readings in a row that make a moving speed stuck; 0: off."""
-    standstill_mps: float
-    """Surface speed below which a constant reading is not stuck [m/s]."""
-    vehicle_speed: str | None
-    """The input the wheel speeds are compared with; None: no mismatch check."""
-
-
 GRADIENT_NOISE_SIGMAS = 6.0
 """Standard deviations of the difference of two noisy wheel samples allowed beyond the
 acceleration bound (a false rejection about once in 5e8 samples of Gaussian noise)."""
@@ -148,7 +131,9 @@ class Mapping:
     input_message: dict[str, RxMessage]
     estimate: TxMessage | None
     status: TxMessage | None
-    plausibility: Plausibility
+    plausibility: PlausibilityConfig
+    vehicle_speed: str | None
+    """The input the wheel speeds are compared with (None: no wheel-against-vehicle check)."""
 
     def output_ids(self) -> frozenset[tuple[int, bool]]:
         """(frame ID, extended) of the frames the service sends."""
@@ -469,13 +454,5 @@ def resolve(spec: CanSpec, db: Database | None = None) -> Mapping:
             raise ConfigError(
                 f"outputs.{which}.message", f"{tx.db.name} is also mapped as an input"
             )
-    pc = spec.plausibility
-    plausibility = Plausibility(
-        max_wheel_accel_radps2=pc.max_wheel_accel_radps2,
-        speed_margin_mps=pc.speed_margin_mps,
-        speed_margin_fraction=pc.speed_margin_fraction,
-        stuck_frames=pc.stuck_frames,
-        standstill_mps=pc.standstill_mps,
-        vehicle_speed=spec.vehicle_speed if spec.vehicle_speed in inputs else None,
-    )
-    return Mapping(db, rx, inputs, input_message, estimate, status, plausibility)
+    speed = spec.vehicle_speed if spec.vehicle_speed in inputs else None
+    return Mapping(db, rx, inputs, input_message, estimate, status, spec.plausibility, speed)

@@ -64,7 +64,7 @@ class InputParser:
                 st.checks = SpeedChecks(binding, spec.cycle_s, spec.timeout_s)
             self._inputs[name] = st
             self._by_message.setdefault(key, []).append(st)
-        speed = self._limits.vehicle_speed
+        speed = self.mapping.vehicle_speed
         self._vehicle = self._inputs.get(speed) if speed is not None else None
         self._wheels = [
             s for s in self._inputs.values() if s.binding.measured is Measured.WHEEL_SPEED

@@ -27,7 +27,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from ..mapping import Binding, Plausibility
+from ..mapping import Binding
+from ..spec import PlausibilityConfig as Plausibility
 from .stats import RxStats
 
 NS_S = 1e-9
