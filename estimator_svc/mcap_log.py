@@ -36,6 +36,7 @@ import re
 import shutil
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, BinaryIO, Protocol
@@ -307,12 +308,20 @@ class McapLogger:
         Wall clock minus monotonic clock at start-up: records are stamped on the
         monotonic clock and logged at that time plus the offset (a wall-clock jump
         during the run moves nothing).
+    clock : callable returning float, optional
+        The writer's clock [s] for the flush, rotation and retry intervals (default
+        `time.monotonic`; a test steps a fake one).
     """
 
     def __init__(
-        self, cfg: LogConfig, metadata: dict[str, dict[str, str]], clock_offset_ns: int
+        self,
+        cfg: LogConfig,
+        metadata: dict[str, dict[str, str]],
+        clock_offset_ns: int,
+        clock: Callable[[], float] = time.monotonic,
     ) -> None:
         self.cfg = cfg
+        self.clock = clock
         self.metadata = metadata
         self.offset_ns = clock_offset_ns
         self._queue: collections.deque[tuple[int, int, tuple[Any, ...]]] = collections.deque()
@@ -421,7 +430,7 @@ class McapLogger:
             w.add_metadata(name, data)
         self._writer = w
         self.files.append(path)
-        self._opened_at = self._flushed_at = time.monotonic()
+        self._opened_at = self._flushed_at = self.clock()
 
     def _close_file(self) -> None:
         try:
@@ -458,7 +467,7 @@ class McapLogger:
         self._close_file()
 
     def _cycle(self) -> None:
-        now = time.monotonic()
+        now = self.clock()
         if self._writer is None:
             # After a write error (a full disk, a vanished folder): retry every RETRY_S, and
             # drop (and count) what comes meanwhile.
