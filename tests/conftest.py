@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import functools
 import os
+import threading
+import time
+from collections.abc import Callable
 
 import pytest
 
@@ -27,3 +30,36 @@ def truth_of(name: str, rate_hz: float) -> Truth:
 @pytest.fixture(scope="session")
 def paper_truth_1khz() -> Truth:
     return truth_of("paper", 1000.0)
+
+
+DEADLINE_S = 30.0
+"""Only bounds a failing test: how long something that must happen is waited for. Nothing
+passes or fails on how fast it happens."""
+
+
+def wait_for(condition: Callable[[], object], what: str) -> None:
+    """Poll ``condition`` until it holds; fail if it never does within `DEADLINE_S`."""
+    t_end = time.monotonic() + DEADLINE_S
+    while not condition():
+        if time.monotonic() > t_end:
+            raise AssertionError(f"not within {DEADLINE_S:g} s: {what}")
+        time.sleep(0.01)
+
+
+def returns(call: Callable[[], None]) -> None:
+    """Run ``call`` in a thread of its own and fail if it has not returned within
+    `DEADLINE_S`: a call that waits on something the test holds never returns."""
+    failed: list[BaseException] = []
+
+    def run() -> None:
+        try:
+            call()
+        except BaseException as exc:  # handed to the test's thread
+            failed.append(exc)
+
+    t = threading.Thread(target=run, daemon=True)
+    t.start()
+    t.join(DEADLINE_S)
+    assert not t.is_alive(), f"{call} did not return within {DEADLINE_S:g} s"
+    if failed:
+        raise failed[0]

@@ -19,6 +19,8 @@ from estimator_svc.sdnotify import (
     watchdog_period_s,
 )
 
+from .conftest import returns
+
 RECV_TIMEOUT_S = 2.0
 """Only bounds a failing test: a datagram to a local socket is queued before sendto returns."""
 UCRED = struct.Struct("3i")  # struct ucred: pid, uid, gid
@@ -159,13 +161,14 @@ def test_full_queue_does_not_block(listener: tuple[socket.socket, str]) -> None:
     sock, path = listener
     n = Notifier(path)
     pings = 2000  # far beyond the queue of an unread datagram socket
-    t0 = time.monotonic()
-    for _ in range(pings):
-        n.watchdog()
-    elapsed_s = time.monotonic() - t0
+
+    def ping() -> None:
+        for _ in range(pings):
+            n.watchdog()
+
+    returns(ping)  # nothing reads the socket: a blocking send would never return
     assert n.errors > 0 and n.sent + n.errors == pings
     assert n.last_error is not None and "BlockingIOError" in n.last_error
-    assert elapsed_s < RECV_TIMEOUT_S  # a blocking send would hang here for ever
     assert len(_pending(sock)) == n.sent
     n.close()
 
