@@ -4,20 +4,24 @@ from __future__ import annotations
 
 import contextlib
 import os
+import pickle
 import signal
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import pytest
 from mcap.reader import make_reader
 
 from estimator_svc import config as cfg_mod
+from estimator_svc import mcap_log as mlog
 from estimator_svc import output_worker as ow
 from estimator_svc.service import Service
 from sim_ecu.ecu import EcuConfig, SimulatedEcu
 from sim_ecu.scenarios import default_sensors, get_scenario
 
-from .conftest import truth_of
+from .conftest import returns, truth_of, wait_for
+from .test_mcap_log import complete_messages
 from .test_service import MS, ScriptedBus
 
 
@@ -92,15 +96,13 @@ def test_a_stalled_worker_never_holds_the_loop_and_the_overflow_is_counted(
     pid = svc.worker._proc.pid
     os.kill(pid, signal.SIGSTOP)
     try:
-        t0 = time.perf_counter()
-        _ticks(svc, bus, ecu, 0, 4000)
-        elapsed = time.perf_counter() - t0
+        # The worker is stopped: a period that waited for it would never end.
+        returns(lambda: _ticks(svc, bus, ecu, 0, 4000))
         # 4000 periods of ~0.5 kB overflow the 1 MiB pipe and the 64 KiB buffer: the rest
-        # is counted as lost, not waited for. At well under 1 ms a period when nothing waits
-        # (the observer step is ~30 us), 4000 periods take far less than 4 s.
+        # is counted as lost, not waited for. The buffer stops growing at the limit: past it
+        # by one period's frame (~0.5 kB) at most, of the 4 kB allowed.
         assert svc.worker.lost_log > 0
         assert len(svc.worker._pending) <= ow.PENDING_LIMIT + 4096
-        assert elapsed < 4.0, elapsed
     finally:
         os.kill(pid, signal.SIGCONT)
     svc.close()
@@ -134,6 +136,11 @@ def test_a_dead_worker_is_counted_and_replaced(
     assert _messages(svc.mcap.files[-1], "/estimate") >= 200
 
 
+def _estimates_on_disk(path: Path) -> int:
+    """Estimates in the complete records of a log the worker is still writing."""
+    return sum(topic == "/estimate" for topic, _ in complete_messages(path.read_bytes()))
+
+
 def test_a_service_that_stops_reading_the_reports_never_stalls_the_worker(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -143,29 +150,31 @@ def test_a_service_that_stops_reading_the_reports_never_stalls_the_worker(
     assert worker is not None and worker._proc is not None and svc.mcap is not None
     ecu = _ecu()
     _ticks(svc, bus, ecu, 0, 100)
-    # Fill the report pipe as a service that never polls would (with well-formed empty
-    # reports, so what the service reads afterwards still parses): the worker's end of it
-    # is the descriptor named on its command line.
-    pid = worker._proc.pid
-    back_fd = int(Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")[-2])
-    fill = os.open(f"/proc/{pid}/fd/{back_fd}", os.O_WRONLY | os.O_NONBLOCK)
-    try:
-        with contextlib.suppress(BlockingIOError):
-            while True:
-                os.write(fill, ow._frame({}))
-    finally:
-        os.close(fill)
-    time.sleep(3 * ow.REPORT_S)  # reports fall due into the full pipe
     (path,) = tmp_path.glob("*.mcap")
-    size = path.stat().st_size
     with monkeypatch.context() as m:
-        m.setattr(worker, "poll", lambda: None)  # and the service still does not read them
-        _ticks(svc, bus, ecu, 100, 500)
-    # The worker goes on writing: 500 periods reach the file within a few flushes (0.1 s).
-    t_end = time.monotonic() + 5.0
-    while path.stat().st_size == size and time.monotonic() < t_end:
-        time.sleep(0.05)
-    assert path.stat().st_size > size
+        m.setattr(worker, "poll", lambda: None)  # from here on the service reads no report
+        # Fill the report pipe as a service that never polls would (with well-formed empty
+        # reports, so what the service reads afterwards still parses): the worker's end of
+        # it is the descriptor named on its command line.
+        pid = worker._proc.pid
+        back_fd = int(Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")[-2])
+        fill = os.open(f"/proc/{pid}/fd/{back_fd}", os.O_WRONLY | os.O_NONBLOCK)
+        try:
+            with contextlib.suppress(BlockingIOError):
+                while True:
+                    os.write(fill, ow._frame({}))
+        finally:
+            os.close(fill)
+        # Reports fall due every REPORT_S. Once twice that has passed, the worker's round that
+        # takes in the next 400 periods ends with a report into the full pipe unless one was
+        # due before; so the last 100 are taken in after a report that could not be sent.
+        # (The sleep only places that moment: a slow worker takes them in later, and the
+        # waits allow for it.)
+        time.sleep(2 * ow.REPORT_S)
+        _ticks(svc, bus, ecu, 100, 400)
+        wait_for(lambda: _estimates_on_disk(path) == 500, "the worker writes 400 more periods")
+        _ticks(svc, bus, ecu, 500, 100)
+        wait_for(lambda: _estimates_on_disk(path) == 600, "the worker writes the last 100")
     svc.close()
     assert _messages(path, "/estimate") == 600
     assert svc.mcap.written >= 600 * 5 and worker.lost_log == 0
@@ -194,36 +203,61 @@ def test_after_a_stall_the_backlog_waits_in_the_pipe_not_in_the_workers_memory(
     assert 0 < peak <= 7000, peak
 
 
-def _wakeups(pid: int) -> int:
-    """Voluntary context switches of a process's main thread: one per sleep it wakes from."""
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("voluntary_ctxt_switches:"):
-            return int(line.split()[1])
-    raise AssertionError("no voluntary_ctxt_switches in /proc status")
-
-
-def test_the_worker_polls_once_a_period_of_a_slow_loop(tmp_path: Path) -> None:
-    # A 50 ms loop writes once every 50 ms; polling every 5 ms (POLL_S) would wake the worker
-    # 200 times a second for nothing.
+def test_the_worker_polls_once_a_period_of_a_slow_loop(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # A 50 ms loop hands its records over once every 50 ms; polling every 5 ms (POLL_S) would
+    # wake the worker ten times a period for nothing. The worker runs here in the test's
+    # process on a fake clock, fed one period every 50 ms of it: its polls are counted
+    # against the periods handed over, not against the time they take.
     cfg = cfg_mod.load(
         overrides={
             "log": {"enabled": True, "directory": str(tmp_path)},
             "loop": {"output_worker": "process", "period_ms": 50},
         }
     )
-    svc = Service(cfg, bus=ScriptedBus())
-    svc.open()
+    svc = Service(cfg, bus=ScriptedBus())  # not opened: its worker is the one run below
+    assert svc.worker is not None
+    setup = svc.worker._setup  # what the service hands its worker
+    assert pickle.loads(setup)["poll_s"] == cfg.loop.period_s == 0.05
+    periods = 40
+    data_r, data_w = os.pipe()
+    back_r, back_w = os.pipe()
+    open_fds = [data_r, data_w, back_r, back_w]
+    os.write(data_w, len(setup).to_bytes(4, "little") + setup)
+    clock = [0.0]
+    due = [cfg.loop.period_s]  # the loop's next hand-over
+    handed: list[int] = []
+    polls = 0
+
+    def sleep(seconds: float) -> None:  # the worker's sleep between polls
+        nonlocal polls
+        polls += 1
+        clock[0] += seconds
+        while due[0] <= clock[0] and len(handed) < periods:
+            k = len(handed)
+            os.write(data_w, ow._frame([(mlog.LOOP, k * 50_000_000, (k, 1.0, 1, 0))]))
+            handed.append(k)
+            due[0] += cfg.loop.period_s
+            if len(handed) == periods:
+                os.close(data_w)  # the service's last period: the worker ends with it
+                open_fds.remove(data_w)
+
+    monkeypatch.setattr(ow, "time", SimpleNamespace(sleep=sleep, monotonic=lambda: clock[0]))
+    # Leave the test's process as it is: its CPUs, pytest's signal handlers and logging.
+    monkeypatch.setattr(ow, "_leave_the_loop_alone", lambda cpus: None)
+    monkeypatch.setattr(ow.signal, "signal", lambda sig, handler: None)
+    monkeypatch.setattr(ow.logging, "basicConfig", lambda **kw: None)
     try:
-        assert svc.worker is not None and svc.worker._proc is not None
-        pid = svc.worker._proc.pid
-        time.sleep(0.5)  # past its start-up
-        n0, t0 = _wakeups(pid), time.monotonic()
-        time.sleep(2.0)
-        n, dt = _wakeups(pid) - n0, time.monotonic() - t0
+        assert ow.worker_main(data_r, back_w) == 0
     finally:
-        svc.close()
-    # About dt / 50 ms = 40 sleeps, plus the odd wait for the writer's lock. At 5 ms it would
-    # be ~400 (fewer only on a machine too slow to wake it that often). The bound allows
-    # twice the expected number.
-    assert n <= 2 * dt / 0.05, n
-    assert n >= 0.25 * dt / 0.05, n  # and it does poll (a quarter: a slow host wakes it late)
+        for fd in open_fds:
+            os.close(fd)
+    assert handed == list(range(periods)) and polls == periods  # one poll a period
+    (path,) = tmp_path.glob("*.mcap")
+    assert _messages(path, "/loop") == periods  # each poll took its period in
+
+
+def test_the_worker_of_a_fast_loop_polls_at_poll_s() -> None:
+    worker = ow.OutputWorker(None, {}, 0, None, "FL", {}, poll_s=0.001)
+    assert pickle.loads(worker._setup)["poll_s"] == ow.POLL_S
