@@ -259,7 +259,12 @@ def test_a_step_whose_scatter_test_leads_by_a_block_is_detected(paper_truth_1khz
     _, run = estimate(sc, truth, spec, EstimatorKind.IMPLICIT_STA, 100.0)
     wet = metrics_of(sc, truth, run).plateaus[1]
     assert wet.label == "wet" and wet.delay_s is not None and wet.delay_s <= 0.1
-    assert wet.coverage is None or wet.coverage >= 0.85
+    # Publishing nothing on the plateau would pass a coverage check vacuously: some samples
+    # must be. Measured: 7 of its 300 published, all inside their band (with the step missed,
+    # 74 or more at 1.35%); the run is deterministic. The floor of 5 leaves room below the 7,
+    # and on so few samples 85% still allows one miss at most.
+    assert wet.valid_samples >= 5, wet.valid_samples
+    assert wet.coverage is not None and wet.coverage >= 0.85
 
 
 def test_clean_data_converge_at_the_gain_of_the_measured_noise(paper_truth_1khz) -> None:
