@@ -53,8 +53,19 @@ def test_a_subscriber_process_gets_every_estimate_status_config_and_liveliness(
     svc = Service(cfg, bus=bus)
     svc.open()
     assert svc.zenoh is not None
+    n = 1000
+    # The subscriber listens until every estimate and status has come (60 s: only the bound
+    # of a failing test), then asks the queryables.
     sub = subprocess.Popen(
-        [sys.executable, str(SUBSCRIBER), endpoint, "vehicle/test-car", "4.0"],
+        [
+            sys.executable,
+            str(SUBSCRIBER),
+            endpoint,
+            "vehicle/test-car",
+            "60",
+            f"friction/FL={n}",
+            f"status={n // 100}",
+        ],
         stdout=subprocess.PIPE,
         text=True,
     )
@@ -67,7 +78,6 @@ def test_a_subscriber_process_gets_every_estimate_status_config_and_liveliness(
         ecu = SimulatedEcu(
             EcuConfig(get_scenario("paper"), default_sensors()), truth_of("paper", 1e3)
         )
-        n = 1000
         for k in range(n):
             for name in ("VehicleSpeed", "WheelSpeedsFront", "BrakeTorqueFront"):
                 bus.rx.append(ecu.frame(name, k * 1e-3))
@@ -75,7 +85,7 @@ def test_a_subscriber_process_gets_every_estimate_status_config_and_liveliness(
             svc.tick(k * MS, 1, k * 1e-3)
             if k % 50 == 0:
                 time.sleep(0.005)  # a loop's pace, roughly: the session thread sends
-        out, _ = sub.communicate(timeout=60)
+        out, _ = sub.communicate(timeout=120)
     finally:
         if sub.poll() is None:
             sub.kill()

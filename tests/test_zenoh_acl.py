@@ -38,7 +38,9 @@ EXAMPLE_DIR = "/etc/estimator-svc/zenoh"
 EXAMPLE_LISTEN = "tls/127.0.0.1:7448"
 READER_PASSWORD = "reader-secret"
 N_PUT = 20
-LINE_TIMEOUT_S = 15.0
+LINE_TIMEOUT_S = 30.0
+"""Only bounds a failing test: how long a client's next line is waited for (beyond its own
+waits for samples and tokens, 20 s)."""
 
 
 @pytest.fixture(scope="module")
@@ -269,12 +271,16 @@ def test_only_the_authenticated_reader_receives_and_nobody_else_gets_in(
             c.send(f"put {N_PUT}")
         for c in (intruder, control, stranger):
             c.expect("put-done")
-        time.sleep(0.5)  # the last samples on their way to the reader
+        # Until the reader has every sample the control put, and the tokens it is to see: by
+        # then whatever of the intruder's got through would have come too.
+        reader.send(f"samples control {N_PUT}")
+        reader.expect("samples-done")
+        reader.send(f"tokens {base}/alive {base}/alive/control")
+        reader.expect("tokens-done")
         for c in (reader, stranger):
             c.send("query")
         for c in (reader, stranger):
             c.expect("query-done")
-        time.sleep(0.2)
         res = {c.name: c.result() for c in clients}
     finally:
         stop.set()

@@ -18,6 +18,10 @@ a line:
            or not a subscriber is known), marked ``"origin": NAME``; prints ``put-done``;
 ``query``  queries KEY/config, KEY/status and KEY/friction/FL (all queryables, every reply);
            prints ``query-done``;
+``samples ORIGIN N``  waits up to `WAIT_S` until N samples marked ORIGIN have come on each of
+           KEY/friction/FL and KEY/status; prints ``samples-done`` (the result shows the counts);
+``tokens KEY ...``  waits up to `WAIT_S` until each liveliness token KEY has been seen; prints
+           ``tokens-done``;
 ``quit``   (or end of input) closes the session and prints the result as one JSON line.
 """
 
@@ -25,17 +29,21 @@ from __future__ import annotations
 
 import argparse
 import collections
+import contextlib
 import json
 import os
 import queue
 import sys
 import threading
 import time
+from collections.abc import Callable
 from typing import Any
 
 import zenoh
 
 MATCH_WAIT_S = 2.0
+WAIT_S = 20.0
+"""Only bounds a failing test: how long ``samples`` and ``tokens`` wait for what they expect."""
 
 
 def _config(args: argparse.Namespace) -> zenoh.Config:
@@ -135,6 +143,26 @@ def main() -> int:
             session.declare_queryable(f"{base}/**", queries.put)
             session.liveliness().declare_token(f"{base}/alive/{args.name}")
             pub = session.declare_publisher(f"{base}/friction/FL")
+        counts: collections.Counter[str] = collections.Counter()
+        seen: set[str] = set()
+
+        def take(timeout: float) -> None:
+            """Count what the callbacks queued, waiting up to ``timeout`` for a sample."""
+            with contextlib.suppress(queue.Empty):
+                key, payload = samples.get(timeout=timeout)
+                counts[f"{key} {_origin(payload)}"] += 1
+            while not samples.empty():
+                key, payload = samples.get()
+                counts[f"{key} {_origin(payload)}"] += 1
+            while not tokens.empty():
+                seen.add(tokens.get())
+
+        def wait(done: Callable[[], bool]) -> None:
+            t_end = time.monotonic() + WAIT_S
+            take(0.0)
+            while not done() and time.monotonic() < t_end:
+                take(0.05)
+
         print("ready", flush=True)
         while line := sys.stdin.readline():
             cmd = line.split()
@@ -174,17 +202,20 @@ def main() -> int:
                                 }
                             )
                 print("query-done", flush=True)
+            elif cmd[0] == "samples":
+                origin, n = cmd[1], int(cmd[2])
+                keys = [f"{base}/{suffix} {origin}" for suffix in ("friction/FL", "status")]
+                wait(lambda keys=keys, n=n: all(counts[k] >= n for k in keys))
+                print("samples-done", flush=True)
+            elif cmd[0] == "tokens":
+                wanted = set(cmd[1:])
+                wait(lambda wanted=wanted: wanted <= seen)
+                print("tokens-done", flush=True)
             elif cmd[0] == "quit":
                 break
         stop.set()
-    counts: collections.Counter[str] = collections.Counter()
-    while not samples.empty():
-        key, payload = samples.get()
-        counts[f"{key} {_origin(payload)}"] += 1
+    take(0.0)
     result["counts"] = dict(counts)
-    seen = set()
-    while not tokens.empty():
-        seen.add(tokens.get())
     result["tokens"] = sorted(seen)
     print(json.dumps(result), flush=True)
     return 0

@@ -1,13 +1,16 @@
-"""A separate subscriber process for tests/test_zenoh.py.
+"""A separate subscriber process for tests/test_zenoh.py and bench/outputs_bench.py.
 
-    python tests/zenoh_subscriber.py ENDPOINT BASE_KEY SECONDS
+    python tests/zenoh_subscriber.py ENDPOINT BASE_KEY SECONDS [SUFFIX=COUNT ...]
 
 Connects to ENDPOINT (scouting off), subscribes to BASE_KEY/**, prints "ready", then
-after SECONDS asks the queryable and the liveliness tokens and prints one JSON line.
+listens for SECONDS, or with SUFFIX=COUNT given until COUNT samples have come on each
+BASE_KEY/SUFFIX (SECONDS then only bounds the wait); asks the queryable and the liveliness
+tokens, counts what came meanwhile too and prints one JSON line.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import queue
 import sys
@@ -18,19 +21,39 @@ import zenoh
 
 def main() -> int:
     endpoint, base, seconds = sys.argv[1], sys.argv[2], float(sys.argv[3])
+    expect = {f"{base}/{k}": int(n) for k, n in (a.split("=", 1) for a in sys.argv[4:])}
     conf = zenoh.Config()
     conf.insert_json5("mode", '"peer"')
     conf.insert_json5("listen/endpoints", '["tcp/127.0.0.1:0"]')
     conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
     conf.insert_json5("scouting/multicast/enabled", "false")
     samples: queue.SimpleQueue[tuple[str, bytes]] = queue.SimpleQueue()
+    raw: dict[str, list[bytes]] = {}
+
+    def take(timeout: float) -> None:
+        """Move what the callback queued to ``raw``, waiting up to ``timeout`` for a sample."""
+        with contextlib.suppress(queue.Empty):
+            key, payload = samples.get(timeout=timeout)
+            raw.setdefault(key, []).append(payload)
+        while not samples.empty():
+            key, payload = samples.get()
+            raw.setdefault(key, []).append(payload)
+
+    def complete() -> bool:
+        return all(len(raw.get(k, [])) >= n for k, n in expect.items())
+
     with zenoh.open(conf) as session:
         # The callback only hands the sample over (no work in Zenoh's thread).
         session.declare_subscriber(
             f"{base}/**", lambda s: samples.put((str(s.key_expr), s.payload.to_bytes()))
         )
         print("ready", flush=True)
-        time.sleep(seconds)
+        if expect:
+            t_end = time.monotonic() + seconds
+            while not complete() and (left := t_end - time.monotonic()) > 0:
+                take(min(left, 0.1))
+        else:
+            time.sleep(seconds)  # a benchmark's window: it counts what comes within it
         answers = {}
         for suffix in ("config", "status", "friction/FL"):
             for reply in session.get(f"{base}/{suffix}", timeout=2.0):
@@ -41,10 +64,8 @@ def main() -> int:
             for r in session.liveliness().get(f"{base}/alive", timeout=2.0)
             if r.ok is not None
         ]
-    by_key: dict[str, list[dict[str, object]]] = {}
-    while not samples.empty():
-        key, payload = samples.get()
-        by_key.setdefault(key, []).append(json.loads(payload))
+    take(0.0)  # and what came while it asked: a sample too many shows in the counts
+    by_key = {k: [json.loads(p) for p in v] for k, v in raw.items()}
     print(
         json.dumps(
             {
