@@ -47,8 +47,11 @@ def test_round_trip_to_exact_bytes(name: str) -> None:
     for pattern in (0, 1, 2):
         raw = {}
         for sig in msg.signals:
-            top = (1 << sig.length) - 1
-            raw[sig.name] = (0, top, (top * 5) // 11)[pattern]
+            if sig.is_signed:
+                lo, top = -(1 << (sig.length - 1)), (1 << (sig.length - 1)) - 1
+            else:
+                lo, top = 0, (1 << sig.length) - 1
+            raw[sig.name] = (lo, top, lo + ((top - lo) * 5) // 11)[pattern]
         data = msg.encode(raw, scaling=False, strict=False)
         assert len(data) == msg.length
         assert msg.decode(data, scaling=False, decode_choices=False) == raw
