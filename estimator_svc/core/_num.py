@@ -98,9 +98,11 @@ def logical_not(cond: bool | np.ndarray) -> bool | np.ndarray:
 @overload
 def maximum(a: float, b: float) -> float: ...
 @overload
-def maximum(a: np.ndarray, b: float) -> np.ndarray: ...
-def maximum(a: Num, b: float) -> Num:
-    """Elementwise maximum with a scalar."""
+def maximum(a: np.ndarray, b: FloatOrArray) -> np.ndarray: ...
+@overload
+def maximum(a: FloatOrArray, b: FloatOrArray) -> FloatOrArray: ...
+def maximum(a: FloatOrArray, b: FloatOrArray) -> FloatOrArray:
+    """Elementwise maximum (of two floats, or of an array and a float or array)."""
     if a.__class__ is float or isinstance(a, float):
         return a if a > b else b
     return np.maximum(a, b)

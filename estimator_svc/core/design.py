@@ -97,12 +97,16 @@ class NoiseSpec:
         noise spectral density per second [N m].
     bristle_sigma_m_per_s : float
         Uncertainty of the bristle dynamics dz [m/s], as above.
+    accel_sigma_mps2 : float
+        Uncertainty of the car's measured acceleration, as above [m/s^2]; only the corner
+        model (whose speed follows that acceleration) uses it.
     """
 
     speed_sigma_mps: float
     wheel_sigma_radps: float
     torque_sigma_nm: float
     bristle_sigma_m_per_s: float
+    accel_sigma_mps2: float
 
     def __post_init__(self) -> None:
         for name in (
@@ -110,6 +114,7 @@ class NoiseSpec:
             "wheel_sigma_radps",
             "torque_sigma_nm",
             "bristle_sigma_m_per_s",
+            "accel_sigma_mps2",
         ):
             value = getattr(self, name)
             if not math.isfinite(value) or value <= 0.0:
@@ -173,6 +178,7 @@ def default_noise_spec() -> NoiseSpec:
         wheel_sigma_radps=0.02,
         torque_sigma_nm=2.0,
         bristle_sigma_m_per_s=1e-4,
+        accel_sigma_mps2=0.05,
     )
 
 
@@ -181,7 +187,11 @@ def declared_noise(speed_sigma_mps: float, wheel_sigma_radps: float) -> NoiseSpe
     uncertainty (`default_noise_spec`) for the torque and the bristle rate."""
     base = default_noise_spec()
     return NoiseSpec(
-        speed_sigma_mps, wheel_sigma_radps, base.torque_sigma_nm, base.bristle_sigma_m_per_s
+        speed_sigma_mps=speed_sigma_mps,
+        wheel_sigma_radps=wheel_sigma_radps,
+        torque_sigma_nm=base.torque_sigma_nm,
+        bristle_sigma_m_per_s=base.bristle_sigma_m_per_s,
+        accel_sigma_mps2=base.accel_sigma_mps2,
     )
 
 
@@ -381,6 +391,11 @@ def sliding_row(ss: StateSpace, sliding: SlidingOutput) -> tuple[np.ndarray, flo
     p = ss.params
     row = np.zeros(ss.n)
     if sliding is SlidingOutput.VEHICLE_SPEED:
+        if ss.accel_input:
+            raise DesignError(
+                "the corner model's vehicle speed follows the measured acceleration and carries "
+                "no unknown input: slide on the wheel speed"
+            )
         row[ss.index.v] = 1.0
         return row, 1.0, Output.WR
     scale = -ss.wheel_inertia_kgm2 / (p.wheel_radius_m * p.mass_kg)
@@ -419,6 +434,8 @@ def _reduced(
 
 def _lipschitz_l2(ss: StateSpace, t: np.ndarray, max_speed_mps: float) -> float:
     """Lipschitz constant of the remaining nonlinearity (drag, f1) in x_bar2 coordinates."""
+    if ss.accel_input:
+        return 0.0  # the acceleration is an input: no term is left that depends on the state
     t_inv = np.linalg.inv(t)
     grad = np.zeros((ss.n, ss.n))
     grad[:, ss.index.v] = 2.0 * max_speed_mps * ss.drag_dir
@@ -486,12 +503,15 @@ def check_condition_21(
 def _process_noise(ss: StateSpace, t: np.ndarray, noise: NoiseSpec) -> np.ndarray:
     """Process noise spectral density of x_bar2 from torque and bristle uncertainty."""
     i = ss.index
-    g = np.zeros((ss.n, 3))
+    g = np.zeros((ss.n, 4 if ss.accel_input else 3))
     # Torque uncertainty on the braked body and on the measured wheel body
-    # (the same body in the rigid model), and bristle-rate uncertainty on z.
+    # (the same body in the rigid model), and bristle-rate uncertainty on z; for the corner
+    # model, the uncertainty of the acceleration its speed follows.
     g[i.hub, 0] = -noise.torque_sigma_nm * ss.brake_dir[i.hub]
     g[i.wheel, 1] = noise.torque_sigma_nm / ss.wheel_inertia_kgm2
     g[i.z, 2] = noise.bristle_sigma_m_per_s
+    if ss.accel_input:
+        g[i.v, 3] = noise.accel_sigma_mps2
     gb = (t @ g)[1:]
     # A small floor keeps the Riccati solution well posed in unexcited directions.
     return gb @ gb.T + 1e-12 * np.eye(ss.n - 1)

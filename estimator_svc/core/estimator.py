@@ -475,6 +475,8 @@ def _period(
             wr_radps=prev.wr_radps + f * (meas.wr_radps - prev.wr_radps),
             tb_nm=prev.tb_nm + f * (meas.tb_nm - prev.tb_nm),
             fresh_sliding=meas.fresh_sliding,
+            ax_mps2=prev.ax_mps2 + f * (meas.ax_mps2 - prev.ax_mps2),
+            v_sigma_mps=meas.v_sigma_mps,
         )
         state, out = _substep(state, m, est, noise, sample_end=j == n)
     assert out is not None
@@ -506,6 +508,10 @@ def _track_other_noise(state: EstimatorState, meas: obs.Measurement, est: Estima
     room for model error.
     """
     prev = state.obs.last
+    if est.design.ss.accel_input:
+        # The corner model's speed is an estimate whose error is given with it (v_sigma_mps):
+        # its smoothness says nothing about the sensors' noise, so the declared noise holds.
+        return _OtherNoise(state.other_noise_var, state.other_noise_n, 1.0, False)
     if est.design.sliding is SlidingOutput.WHEEL_SPEED:
         d = meas.v_mps - prev.v_mps
     else:
@@ -696,7 +702,11 @@ def _substep(
     lpf = state.lpf
     if est.lpf_sos is not None and lpf is not None:
         nu, lpf = _sosfilt_step(est.lpf_sos, lpf, nu)
-    slow_sigma = _num.sqrt(slow_var * noise.factor) * est.slow_scale
+    if est.design.ss.accel_input:
+        # The ground speed's own slow error adds to the observer's (both in the slip).
+        slow_sigma = _num.sqrt(slow_var + meas.v_sigma_mps * meas.v_sigma_mps)
+    else:
+        slow_sigma = _num.sqrt(slow_var * noise.factor) * est.slow_scale
     signals = _signals(x, nu, res, meas, settled, slow_sigma, est)
     rst, estimate = rec.step(state.rec, signals, est.recovery, est.ctx)
     new = EstimatorState(

@@ -121,12 +121,16 @@ def physical_rhs(
 
 
 class ModelKind(enum.Enum):
-    """Which form of the wheel the observer's model uses."""
+    """Which form of the wheel (and of the vehicle speed) the observer's model uses."""
 
     FULL = "full"
     """The paper's five states: hub and ring joined by the torsional spring."""
     RIGID = "rigid"
     """Three states [v, w, z]: one rigid wheel, J = Jw + Jr, twist quasi-static."""
+    CORNER = "corner"
+    """The rigid wheel as one corner of a car: ``dv = a_x`` with the car's acceleration a_x
+    measured (an input), instead of this wheel's own force decelerating a quarter car. The
+    unknown input then drives only the wheel and the bristle state."""
 
 
 @dataclass(frozen=True)
@@ -165,7 +169,9 @@ class StateSpace:
     c : ndarray, shape (2, n)
         Cp, selecting the outputs [v, w].
     brake_dir, drag_dir, f2_dir : ndarray, shape (n,)
-        Directions of Tb [N m], v^2 [m^2/s^2] and |w| z [rad m/s] in Bp.
+        Directions of Tb [N m], the auxiliary input and |w| z [rad m/s] in Bp. The auxiliary
+        input is v^2 [m^2/s^2] (air drag) for `ModelKind.FULL` and `ModelKind.RIGID`, and the
+        car's acceleration a_x [m/s^2] for `ModelKind.CORNER`.
     index : ModelIndex
         Positions of v, the measured wheel speed, the braked body and z.
     params : QuarterVehicleParams
@@ -189,8 +195,16 @@ class StateSpace:
 
     @property
     def e1(self) -> float:
-        """E1 = sigma1 sigma0 g, the unknown input's gain on dv [1/s]."""
-        return float(self.e[self.index.v])
+        """E1 = sigma1 sigma0 g [1/s]: the unknown input's gain on dv of the quarter car, and the
+        scale of the injection nu = E1 f3 for every model (the corner model's dv carries no
+        unknown input, but its scaled sliding output does)."""
+        p = self.params
+        return p.lugre_damping_s_per_m * p.lugre_stiffness_per_m * p.gravity_mps2
+
+    @property
+    def accel_input(self) -> bool:
+        """Whether the auxiliary input is the car's acceleration (else v^2, the air drag)."""
+        return self.kind is ModelKind.CORNER
 
     @property
     def wheel_inertia_kgm2(self) -> float:
@@ -199,21 +213,25 @@ class StateSpace:
             return self.params.ring_inertia_kgm2
         return self.params.wheel_inertia_kgm2
 
-    def nonlinear_input(self, x: np.ndarray, brake_torque_nm: float) -> np.ndarray:
-        """Bp(x, Tb) of (5) for one state vector."""
+    def nonlinear_input(
+        self, x: np.ndarray, brake_torque_nm: float, accel_mps2: float = 0.0
+    ) -> np.ndarray:
+        """Bp(x, Tb) of (5) for one state vector (with the car's acceleration [m/s^2] as the
+        auxiliary input of the corner model)."""
         i = self.index
         v, w, z = float(x[i.v]), float(x[i.wheel]), float(x[i.z])
-        return (
-            self.brake_dir * brake_torque_nm + self.drag_dir * (v * v) + self.f2_dir * (abs(w) * z)
-        )
+        aux = accel_mps2 if self.accel_input else v * v
+        return self.brake_dir * brake_torque_nm + self.drag_dir * aux + self.f2_dir * (abs(w) * z)
 
-    def rhs(self, x: np.ndarray, brake_torque_nm: float, xi: float) -> np.ndarray:
+    def rhs(
+        self, x: np.ndarray, brake_torque_nm: float, xi: float, accel_mps2: float = 0.0
+    ) -> np.ndarray:
         """Time derivative of the state from the state-space form (5)."""
         i = self.index
         p = self.params
         vr = float(x[i.v] - p.wheel_radius_m * x[i.wheel])
         f3 = xi * abs(vr) * float(x[i.z]) / stribeck(vr, p)
-        return self.a @ x + self.nonlinear_input(x, brake_torque_nm) + self.e * f3
+        return self.a @ x + self.nonlinear_input(x, brake_torque_nm, accel_mps2) + self.e * f3
 
 
 def state_space(p: QuarterVehicleParams, kind: ModelKind = ModelKind.FULL) -> StateSpace:
@@ -251,15 +269,23 @@ def state_space(p: QuarterVehicleParams, kind: ModelKind = ModelKind.FULL) -> St
             ]
         )
         e = np.array([s1 * s0 * g, -r * fn * s1 * s0 / j, -s0])
+        if kind is ModelKind.CORNER:
+            # dv = a_x: the car's speed follows its measured acceleration, not this wheel's
+            # force; the wheel and the bristle state keep the rigid model's equations.
+            a[0] = 0.0
+            e[0] = 0.0
         index = RIGID_INDEX
         j_wheel, j_hub = j, j
     n = a.shape[0]
     brake_dir = np.zeros(n)
     brake_dir[index.hub] = -1.0 / j_hub
     drag_dir = np.zeros(n)
-    drag_dir[index.v] = -p.air_drag_kg_per_m / m
     f2_dir = np.zeros(n)
-    f2_dir[index.v] = s1 * fn * kr / m
+    if kind is ModelKind.CORNER:
+        drag_dir[index.v] = 1.0
+    else:
+        drag_dir[index.v] = -p.air_drag_kg_per_m / m
+        f2_dir[index.v] = s1 * fn * kr / m
     f2_dir[index.wheel] = -r * s1 * fn * kr / j_wheel
     f2_dir[index.z] = -kr
     c = np.zeros((len(Output), n))

@@ -73,12 +73,21 @@ class Measurement(NamedTuple):
         Brake torque [N m].
     fresh_sliding : bool or ndarray
         Whether the sliding output (v or wr) has a new sample at this step.
+    ax_mps2 : float or ndarray
+        The car's longitudinal acceleration [m/s^2] (the corner model's speed follows it;
+        the other models do not use it).
+    v_sigma_mps : float or ndarray
+        Standard deviation of the vehicle speed's slow error [m/s] where the speed is itself
+        an estimate (the corner model's ground speed); 0 where the design's own slow error is
+        all there is.
     """
 
     v_mps: float | np.ndarray
     wr_radps: float | np.ndarray
     tb_nm: float | np.ndarray
     fresh_sliding: bool | np.ndarray
+    ax_mps2: float | np.ndarray = 0.0
+    v_sigma_mps: float | np.ndarray = 0.0
 
 
 class ObserverState(NamedTuple):
@@ -241,14 +250,20 @@ def step(
     o_prev = other_bar(design, last, s_hat)
     o_now = other_bar(design, meas, s_hat)
     do = o_now - o_prev
+    # The auxiliary input: air drag on v^2, held over the step; or, for the corner model, the
+    # car's acceleration, ramping like the other measured inputs.
+    if ss.accel_input:
+        aux, daux = last.ax_mps2, meas.ax_mps2 - last.ax_mps2
+    else:
+        aux, daux = v_prev * v_prev, 0.0 * v_prev
     if x.ndim == 1:
         vec = np.empty(n + 6)
         vec[:n] = x
-        vec[n:] = (last.tb_nm, v_prev * v_prev, o_prev, meas.tb_nm - last.tb_nm, 0.0, do)
+        vec[n:] = (last.tb_nm, aux, o_prev, meas.tb_nm - last.tb_nm, daux, do)
         x_free = m[:, : n + 6] @ vec
         g = m[:, n + 6]
     else:
-        cols = (last.tb_nm, v_prev * v_prev, o_prev, meas.tb_nm - last.tb_nm, 0.0 * v_prev, do)
+        cols = (last.tb_nm, aux, o_prev, meas.tb_nm - last.tb_nm, daux + 0.0 * v_prev, do)
         vec = np.concatenate([x, np.column_stack(np.broadcast_arrays(*cols))], axis=1)
         x_free = np.matmul(m[:, :, : n + 6], vec[:, :, None])[:, :, 0]
         g = m[:, :, n + 6]

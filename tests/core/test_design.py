@@ -35,6 +35,7 @@ def test_hold_matrices_match_quadrature() -> None:
         (ModelKind.RIGID, SlidingOutput.WHEEL_SPEED),
         (ModelKind.RIGID, SlidingOutput.VEHICLE_SPEED),
         (ModelKind.FULL, SlidingOutput.VEHICLE_SPEED),
+        (ModelKind.CORNER, SlidingOutput.WHEEL_SPEED),
     ],
 )
 def test_design_holds_condition_21_and_is_stable_at_every_rate(

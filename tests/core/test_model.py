@@ -70,8 +70,36 @@ def test_rigid_state_space_equals_rigid_physics() -> None:
         np.testing.assert_array_less(np.abs(ss.rhs(x, tb, xi) - ref) / scale, 1e-9)
 
 
-@pytest.mark.parametrize("kind", list(ModelKind))
-@pytest.mark.parametrize("sliding", list(SlidingOutput))
+def test_corner_state_space_follows_the_measured_acceleration() -> None:
+    # The corner model is the rigid wheel with dv = a_x: the wheel and bristle rows equal the
+    # rigid physics, the speed row is the acceleration.
+    ss = state_space(paper_parameters(), ModelKind.CORNER)
+    rng = np.random.default_rng(10)
+    for x5 in _random_states(300):
+        x = x5[[0, 2, 4]]
+        tb, xi, ax = rng.uniform(-800.0, 1500.0), rng.uniform(0.5, 10.0), rng.uniform(-9, 3)
+        ref = _rigid_physics(x, tb, xi)
+        ref[0] = ax
+        scale = np.maximum(np.abs(ref), 1e-9 * np.max(np.abs(ref)) + 1e-12)
+        np.testing.assert_array_less(np.abs(ss.rhs(x, tb, xi, ax) - ref) / scale, 1e-9)
+
+
+def test_the_corner_model_cannot_slide_on_the_vehicle_speed() -> None:
+    from estimator_svc.core.design import DesignError
+
+    with pytest.raises(DesignError, match="wheel speed"):
+        sliding_row(state_space(paper_parameters(), ModelKind.CORNER), SlidingOutput.VEHICLE_SPEED)
+
+
+@pytest.mark.parametrize(
+    ("kind", "sliding"),
+    [
+        (k, s)
+        for k in ModelKind
+        for s in SlidingOutput
+        if not (k is ModelKind.CORNER and s is SlidingOutput.VEHICLE_SPEED)  # refused: above
+    ],
+)
 def test_transform_confines_the_unknown_input_to_the_sliding_coordinate(
     kind: ModelKind, sliding: SlidingOutput
 ) -> None:

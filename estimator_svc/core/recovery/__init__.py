@@ -51,7 +51,7 @@ from .config import (
     classify_surface,
     default_recovery_config,
 )
-from .context import NOISE_ESTIMATE_TIME_S, RecoveryContext
+from .context import NOISE_ESTIMATE_TIME_S, XI_MAX, RecoveryContext
 from .pointwise import PointwiseState
 from .regressor import ObserverSignals, RegressorState
 from .step_detector import StepDetectorState
@@ -72,6 +72,10 @@ __all__ = [
     "initial_recovery_state",
     "step",
 ]
+
+
+BOUND_MARGIN = 1e-3
+"""An estimate within this fraction of either end of xi's range counts as pinned there."""
 
 
 class RecoveryState(NamedTuple):
@@ -156,8 +160,9 @@ def step(
     if cfg.kind is Recovery.POINTWISE:
         use = reg.observable & settled
         pw = pointwise.step(st.pointwise, reg.f3_pub, reg.phi, use, ctx.period_s)
+        pw = pw._replace(xi=block_kf.clip_xi(pw.xi, ctx))
         new = st._replace(regressor=reg.state, pointwise=pw)
-        est = _publish(pw.xi, pw.xi_var, new.detector, reg, settled, cfg, 0.0 * pw.xi_var)
+        est = _publish(pw.xi, pw.xi_var, new.detector, reg, settled, cfg, ctx, 0.0 * pw.xi_var)
         return new, est
     kf = block_kf.accumulate(st.kf, reg.f3_now, reg.phi, reg.observable, ctx.period_s)
     rel_reg2 = regressor.regressor_relative_var(reg.state, reg.vr_abs, cfg, ctx)
@@ -180,7 +185,7 @@ def step(
     if kf.blk_n >= ctx.block_steps:
         upd = block_kf.update(kf, settled, rel_reg2, slow_rel * slow_rel, rw_var, cfg, ctx)
         det, alarm = step_detector.update(det, upd, kf.xi, cfg)
-        kf = block_kf.finish(kf, upd, alarm.alarm, alarm.start_at, alarm.ratio, cfg)
+        kf = block_kf.finish(kf, upd, alarm.alarm, alarm.start_at, alarm.ratio, cfg, ctx)
     # Two errors that averaging over blocks does not remove widen the published band:
     # the regressor's own relative error (its products and the Stribeck level are
     # nonlinear in the noisy slip, so part of it is a bias), and the lag of a fast slip
@@ -188,7 +193,7 @@ def step(
     lag2 = regressor.lag_relative_var(reg.state, reg.vr_abs, cfg, ctx)
     extra = slow_rel * slow_rel + rel_reg2 + lag2
     new = RecoveryState(regressor=reg.state, kf=kf, detector=det, pointwise=st.pointwise)
-    return new, _publish(kf.xi, kf.p_xx, det, reg, settled, cfg, extra)
+    return new, _publish(kf.xi, kf.p_xx, det, reg, settled, cfg, ctx, extra)
 
 
 def _publish(
@@ -198,21 +203,27 @@ def _publish(
     reg: regressor.Regression,
     settled: bool | np.ndarray,
     cfg: RecoveryConfig,
+    ctx: RecoveryContext,
     extra_rel_var: _num.FloatOrArray,
 ) -> Estimate:
-    """The estimate with its band and flags, from xi and its posterior variance."""
+    """The estimate with its band and flags, from xi and its posterior variance.
+
+    The band is clipped to xi's physical range, and an estimate pinned at either end of it
+    (the data beyond what the model explains) is not valid.
+    """
     xi_safe = _num.maximum(_num.absolute(xi), 1e-6)
     var = xi_var + (cfg.xi_relative_floor**2 + extra_rel_var) * xi * xi
     std = _num.sqrt(_num.maximum(var, 0.0))
     rel = std / xi_safe
-    lo = _num.maximum(xi - Z90 * std, 0.0)
-    hi = xi + Z90 * std
+    lo = _num.minimum(_num.maximum(xi - Z90 * std, ctx.xi_min), xi)
+    hi = _num.maximum(_num.minimum(xi + Z90 * std, XI_MAX), xi)
     observable = reg.observable
+    inside = (xi > ctx.xi_min * (1.0 + BOUND_MARGIN)) & (xi < XI_MAX * (1.0 - BOUND_MARGIN))
     valid = (
         observable
         & settled
         & (rel <= cfg.valid_relative_std)
-        & (xi > 0.0)
+        & inside
         & _num.logical_not(step_detector.suspect(det, cfg))
     )
     return Estimate(

@@ -20,7 +20,7 @@ import numpy as np
 
 from .. import _num
 from .config import RecoveryConfig
-from .context import RecoveryContext
+from .context import XI_MAX, RecoveryContext
 
 R_ADAPT_TIME_S = 1.0
 """Time constant of the adaptive measurement-noise estimate [s]."""
@@ -203,16 +203,20 @@ def finish(
     start_at: bool | np.ndarray,
     ratio: _num.FloatOrArray,
     cfg: RecoveryConfig,
+    ctx: RecoveryContext,
 ) -> BlockKfState:
     """The filter after the block: restarted where a surface change was detected, and the
     sums re-based on the block's means so they stay small.
 
     A detected change restarts the filter from this block: T at the measurement, xi
     uncertain again, so the innovation built up under the old xi does not leak in; where
-    ``start_at`` holds, xi starts at the block's own ``ratio``.
+    ``start_at`` holds, xi starts at the block's own ``ratio``. xi is kept within its
+    physical range [``ctx.xi_min``, `XI_MAX`] (the estimate projected onto it): data that
+    push it beyond are data the model does not explain, and an estimate at either end is
+    never valid.
     """
     px = _num.where(alarm, upd.p_xx + cfg.xi_jump_std**2, upd.p_xx)
-    xi_new = _num.where(start_at, ratio, upd.xi_new)
+    xi_new = clip_xi(_num.where(start_at, ratio, upd.xi_new), ctx)
     t_new = _num.where(alarm, upd.i_mean, upd.t_new)
     pt = _num.where(alarm, upd.r_meas, upd.p_tt)
     ptx = _num.where(alarm, 0.0 * upd.p_tx, upd.p_tx)
@@ -232,3 +236,8 @@ def finish(
         p_xx=px,
         r_meas=upd.r_meas,
     )
+
+
+def clip_xi(xi: _num.FloatOrArray, ctx: RecoveryContext) -> _num.FloatOrArray:
+    """xi within its physical range (NaN stays NaN: a diverged observer is caught upstream)."""
+    return _num.minimum(_num.maximum(xi, ctx.xi_min), XI_MAX)

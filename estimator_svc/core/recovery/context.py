@@ -6,6 +6,13 @@ from dataclasses import dataclass, field
 
 from ..params import QuarterVehicleParams
 
+MU_MAX = 2.0
+"""Largest friction coefficient a tyre on a road reaches [-] (racing slicks on dry asphalt
+approach 1.8): xi is never estimated below the value that would give more."""
+XI_MAX = 40.0
+"""Largest xi the estimate takes [-]: a friction level of h / 40, below 0.013 with the paper's
+tyre, is glare ice at its wettest (ice is about xi = 8)."""
+
 NOISE_ESTIMATE_TIME_S = 0.5
 """Time constant of the online noise estimates (wheel speed, slip and bristle moments) [s]."""
 
@@ -37,6 +44,8 @@ class RecoveryContext:
     """Design variance of one block mean of the integrated injection [m^2]."""
     block_steps: int
     """Observer steps per Kalman update."""
+    xi_min: float = field(init=False)
+    """Smallest physical xi [-]: the friction h(vr) / xi can reach at most `MU_MAX`."""
     smooth_gain: float = field(init=False)
     """Gain per step of the first-order smoothing of vr, z and the regressor [-]."""
     correction_gain: float = field(init=False)
@@ -54,6 +63,7 @@ class RecoveryContext:
         object.__setattr__(self, "correction_gain", h / (self.correction_smoothing_s + h))
         object.__setattr__(self, "noise_gain", h / (NOISE_ESTIMATE_TIME_S + h))
         object.__setattr__(self, "hp_gain", _hp_gain(a))
+        object.__setattr__(self, "xi_min", self.params.static_friction / MU_MAX)
 
 
 def _hp_gain(a: float) -> float:

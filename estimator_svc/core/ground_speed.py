@@ -1,0 +1,308 @@
+"""The car's ground speed from its accelerometer and its wheels: a three-state Kalman filter.
+
+Almost every car's "vehicle speed" signal is the ABS's reference, computed from the wheels:
+the slip against it is zero by construction. Without an independent speed (GNSS, an optical
+sensor, a test rig), the estimator needs its own. States ``[v, b, g_s]``: the speed [m/s], the
+accelerometer's bias and the road grade's share of gravity g sin(theta) [m/s^2]. The
+accelerometer reads the specific force f = dv/dt + g_s + b (+ noise), so::
+
+    v_k+1 = v_k + h (f_k - b_k - g_s,k) + process noise (the accelerometer's noise)
+    b, g_s: random walks (the bias slowly, the grade as the road goes)
+
+Measurements, each weighted by how likely it is to be off:
+
+* every wheel's surface speed r_i w_i. A wheel under torque slips (slower than the car under
+  a brake, faster under a drive torque) by about v mu_i / C with mu_i the friction it uses
+  and C the tyre's slip stiffness, with a conservative (low) C. That slip is unknown,
+  one-sided and lasts as long as the torque: it is no white noise that averaging removes.
+  Where that slip is small against the sensor's noise, it enters as measurement noise whose
+  information per second is fixed (its variance times the samples per
+  ``slip_correlation_s``). Where it is larger, the wheel is a bound, the way an ABS builds
+  its reference: a braked wheel says the car is at least as fast, a driven one that it is at
+  most as fast. A wheel on its expected side adds nothing; one on the other side pulls the
+  estimate toward it with a noise that includes its expected slip (the car may be faster
+  than a braked wheel by about that much), counted once per correlation time, so the
+  estimate does not claim to know the slip.
+  Free-rolling wheels (the
+  non-driven axle in traction) then carry the speed; under a brake the fastest wheel bounds
+  it from below; through hard braking, with every wheel slower than the car, the speed is
+  the accelerometer's integral and its uncertainty grows;
+* an independent speed (GNSS), where there is one, with its own noise.
+
+Only the sum b + g_s shows in the data over short times; their split rests on their priors
+and on how fast each may change.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class GroundSpeedConfig:
+    """Tuning of the ground-speed filter.
+
+    Parameters
+    ----------
+    accel_sigma_mps2 : float
+        White noise of the accelerometer per sample [m/s^2].
+    accel_rate_hz : float
+        Rate of independent accelerometer samples [Hz].
+    bias_walk_mps2_per_sqrt_s : float
+        Random-walk intensity of the accelerometer's bias [m/s^2/sqrt(s)].
+    grade_walk_mps2_per_sqrt_s : float
+        Random-walk intensity of g sin(grade) along the road [m/s^2/sqrt(s)].
+    bias_prior_mps2, grade_prior_mps2 : float
+        Prior standard deviations of the bias and of g sin(grade) [m/s^2].
+    wheel_sigma_mps : float
+        Noise of a wheel's surface speed [m/s].
+    slip_stiffness : float
+        Slip stiffness C of the tyres assumed for the wheels' slip noise [-] (low: a soft
+        tyre slips more, so its wheels are trusted less).
+    rolling_slip : float
+        Slip ratio of a wheel under no torque (rolling resistance, radius error) [-].
+    slip_correlation_s : float
+        How long a wheel's slip keeps its value [s]: the slip part of a wheel's noise counts
+        once per this time, not once per sample.
+    independent_sigma_mps : float
+        Noise of the independent speed sensor, if any [m/s].
+    """
+
+    accel_sigma_mps2: float
+    accel_rate_hz: float
+    bias_walk_mps2_per_sqrt_s: float
+    grade_walk_mps2_per_sqrt_s: float
+    bias_prior_mps2: float
+    grade_prior_mps2: float
+    wheel_sigma_mps: float
+    slip_stiffness: float
+    rolling_slip: float
+    slip_correlation_s: float
+    independent_sigma_mps: float
+
+    def __post_init__(self) -> None:
+        for name in (
+            "accel_sigma_mps2",
+            "accel_rate_hz",
+            "bias_walk_mps2_per_sqrt_s",
+            "grade_walk_mps2_per_sqrt_s",
+            "bias_prior_mps2",
+            "grade_prior_mps2",
+            "wheel_sigma_mps",
+            "slip_stiffness",
+            "slip_correlation_s",
+            "independent_sigma_mps",
+        ):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0.0):
+                raise ValueError(f"ground speed {name} must be finite and > 0, got {value!r}")
+        if not (math.isfinite(self.rolling_slip) and self.rolling_slip >= 0.0):
+            raise ValueError(f"ground speed rolling_slip must be >= 0, got {self.rolling_slip!r}")
+
+
+def default_ground_speed_config() -> GroundSpeedConfig:
+    """A passenger car's accelerometer and tyres."""
+    return GroundSpeedConfig(
+        accel_sigma_mps2=0.05,
+        accel_rate_hz=100.0,
+        bias_walk_mps2_per_sqrt_s=1e-3,
+        grade_walk_mps2_per_sqrt_s=0.05,
+        bias_prior_mps2=0.2,
+        grade_prior_mps2=0.3,
+        wheel_sigma_mps=0.01,
+        slip_stiffness=15.0,
+        rolling_slip=3e-4,
+        slip_correlation_s=1.0,
+        independent_sigma_mps=0.05,
+    )
+
+
+class GroundSpeedState(NamedTuple):
+    """The filter's estimate and covariance of [v, b, g_s]."""
+
+    x: np.ndarray
+    p: np.ndarray
+    specific_force_mps2: float
+    """The accelerometer's last reading [m/s^2]."""
+
+
+class GroundSpeed(NamedTuple):
+    """What the filter says after a step."""
+
+    speed_mps: float
+    sigma_mps: float
+    """Standard deviation of the speed [m/s]."""
+    accel_mps2: float
+    """dv/dt: the specific force less the bias and the grade [m/s^2]."""
+    specific_force_mps2: float
+    """The specific force less the bias [m/s^2] (what moves the load between the axles)."""
+    bias_mps2: float
+    grade_mps2: float
+    """g sin(grade) [m/s^2]."""
+
+
+def initial_state(
+    cfg: GroundSpeedConfig, speed_mps: float, speed_sigma_mps: float, specific_force_mps2: float
+) -> GroundSpeedState:
+    """The filter at its priors, the speed from a first measurement."""
+    p = np.diag([speed_sigma_mps**2, cfg.bias_prior_mps2**2, cfg.grade_prior_mps2**2])
+    return GroundSpeedState(np.array([speed_mps, 0.0, 0.0]), p, specific_force_mps2)
+
+
+class WheelWeights(NamedTuple):
+    """How each wheel's surface speed enters the filter (`wheel_weights`)."""
+
+    sigma_mps: np.ndarray
+    """Noise per sample [m/s]."""
+    bound: np.ndarray
+    """+1: a lower bound on the speed (a braked wheel, slower than the car); -1: an upper
+    bound (a driven wheel, faster); 0: a measurement."""
+
+
+SLIP_BOUND_SIGMAS = 2.0
+"""A wheel whose expected slip exceeds this many sensor deviations is used as a bound."""
+
+
+def wheel_weights(
+    cfg: GroundSpeedConfig,
+    speed_mps: float,
+    used_friction: np.ndarray,
+    torque_nm: np.ndarray,
+    sample_s: float,
+) -> WheelWeights:
+    """Each wheel's role and noise per sample taken every ``sample_s`` [s], from the friction
+    it uses and the sign of its net torque (brake minus drive) [N m]."""
+    slip = abs(speed_mps) * (used_friction / cfg.slip_stiffness + cfg.rolling_slip)
+    samples = max(1.0, cfg.slip_correlation_s / sample_s)
+    small = slip <= SLIP_BOUND_SIGMAS * cfg.wheel_sigma_mps
+    # A bound's noise: the sensor's, and a uniform spread over the expected slip (the car is
+    # somewhere between the wheel and the wheel plus about its slip); like a measurement's
+    # slip, it counts once per correlation time, however often the bound is violated.
+    spread = slip * slip * np.where(small, 1.0, 1.0 / 3.0)
+    sigma = np.sqrt(cfg.wheel_sigma_mps**2 + spread * samples)
+    bound = np.where(small, 0, np.sign(torque_nm) * math.copysign(1.0, speed_mps))
+    return WheelWeights(sigma, bound.astype(int))
+
+
+def step(
+    st: GroundSpeedState,
+    cfg: GroundSpeedConfig,
+    period_s: float,
+    specific_force_mps2: float,
+    wheel_speeds_mps: np.ndarray | None,
+    weights: WheelWeights | None,
+    independent_mps: float | None = None,
+) -> tuple[GroundSpeedState, GroundSpeed]:
+    """Predict over one period on the accelerometer's reading, then update on the wheels'
+    fresh surface speeds and the independent speed where given.
+
+    Parameters
+    ----------
+    st : GroundSpeedState
+        State before the period.
+    cfg : GroundSpeedConfig
+        Tuning.
+    period_s : float
+        Period [s].
+    specific_force_mps2 : float
+        The accelerometer's reading at the period's end [m/s^2] (its mean over the period
+        moves the speed).
+    wheel_speeds_mps : ndarray or None
+        Surface speeds r_i w_i of the wheels with a fresh sample [m/s]; None: no wheel this
+        period.
+    weights : WheelWeights or None
+        Their roles and noise (`wheel_weights`).
+    independent_mps : float, optional
+        A fresh sample of an independent speed [m/s].
+    """
+    h = period_s
+    x, p = st.x, st.p
+    f = 0.5 * (st.specific_force_mps2 + specific_force_mps2)
+    f_mat = np.array([[1.0, -h, -h], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
+    x = np.array([x[0] + h * (f - x[1] - x[2]), x[1], x[2]])
+    # The accelerometer's white noise, integrated over the period: its density is
+    # sigma^2 / rate; the bias and the grade walk.
+    q_v = h * h * cfg.accel_sigma_mps2**2 * max(1.0, 1.0 / (h * cfg.accel_rate_hz))
+    q = np.diag([q_v, cfg.bias_walk_mps2_per_sqrt_s**2 * h, cfg.grade_walk_mps2_per_sqrt_s**2 * h])
+    p = f_mat @ p @ f_mat.T + q
+    values: list[float] = []
+    sigmas: list[float] = []
+    bounds: list[int] = []
+    if wheel_speeds_mps is not None and weights is not None:
+        values += [float(u) for u in wheel_speeds_mps]
+        sigmas += [float(s) for s in weights.sigma_mps]
+        bounds += [int(b) for b in weights.bound]
+    if independent_mps is not None:
+        values.append(independent_mps)
+        sigmas.append(cfg.independent_sigma_mps)
+        bounds.append(0)
+    for z, s, b in zip(values, sigmas, bounds, strict=True):
+        # Scalar updates on the speed, one measurement at a time (independent noises).
+        innov = z - x[0]
+        if b * innov < 0.0:
+            continue  # a bound on its expected side: no information
+        s2 = p[0, 0] + s * s
+        k = p[:, 0] / s2
+        x = x + k * innov
+        p = p - np.outer(k, p[0, :])
+    p = 0.5 * (p + p.T)
+    new = GroundSpeedState(x, p, specific_force_mps2)
+    return new, GroundSpeed(
+        speed_mps=float(x[0]),
+        sigma_mps=math.sqrt(max(float(p[0, 0]), 0.0)),
+        accel_mps2=specific_force_mps2 - float(x[1]) - float(x[2]),
+        specific_force_mps2=specific_force_mps2 - float(x[1]),
+        bias_mps2=float(x[1]),
+        grade_mps2=float(x[2]),
+    )
+
+
+class DerivedCheck(NamedTuple):
+    """Whether a speed signal declared independent follows the wheels the way an ABS
+    reference does (`looks_wheel_derived`)."""
+
+    samples: int
+    """Periods with a clear wheel slip in which the signal was compared."""
+    agreeing: int
+    """Of those, the periods in which it agreed with a wheel combination within quantisation."""
+
+
+WHEEL_DERIVED_SAMPLES = 200
+"""Periods with a clear slip before the verdict."""
+WHEEL_DERIVED_FRACTION = 0.95
+"""Agreeing fraction of them that makes the signal wheel-derived."""
+
+
+def check_derived(
+    chk: DerivedCheck,
+    signal_mps: float,
+    wheel_speeds_mps: np.ndarray,
+    expected_slip_mps: np.ndarray,
+    quantum_mps: float,
+) -> DerivedCheck:
+    """One period of the test: where the wheels' expected slips differ by several quanta, a
+    ground-speed sensor should sit above the braked wheels or below the driven ones, while an
+    ABS reference equals one of them or their mean (within two quanta)."""
+    spread = float(np.max(expected_slip_mps) - np.min(expected_slip_mps))
+    if spread < 5.0 * quantum_mps:
+        return chk
+    combos = np.concatenate(
+        [wheel_speeds_mps, [np.mean(wheel_speeds_mps), np.max(wheel_speeds_mps)]]
+    )
+    front = np.mean(wheel_speeds_mps[:2])
+    rear = np.mean(wheel_speeds_mps[2:])
+    combos = np.concatenate([combos, [front, rear]])
+    agrees = bool(np.min(np.abs(combos - signal_mps)) <= 2.0 * quantum_mps)
+    return DerivedCheck(chk.samples + 1, chk.agreeing + int(agrees))
+
+
+def looks_wheel_derived(chk: DerivedCheck) -> bool:
+    """The verdict, once enough periods were compared."""
+    return (
+        chk.samples >= WHEEL_DERIVED_SAMPLES
+        and chk.agreeing >= WHEEL_DERIVED_FRACTION * chk.samples
+    )
