@@ -2,14 +2,18 @@
 # PID 1 of the user-mode-linux guest booted by tests/hil/systemd_uml.py, and the body of the
 # guest's test unit (hil-test.service).
 #
-#   /bin/sh systemd_init.sh JOB_DIR          PID 1: prepare the guest, then exec systemd
-#   /bin/sh systemd_init.sh --start JOB_DIR  ExecStart= of hil-test.service: run command.sh
-#   /bin/sh systemd_init.sh --finish JOB_DIR ExecStopPost= of hil-test.service: record the exit
-#                                            status, dump the journal, power off
+#   /bin/sh JOB_DIR/systemd_init.sh JOB_DIR          PID 1: prepare the guest, exec systemd
+#   /bin/sh JOB_DIR/systemd_init.sh --start JOB_DIR  ExecStart= of hil-test.service: run
+#                                                    command.sh
+#   /bin/sh JOB_DIR/systemd_init.sh --finish JOB_DIR ExecStopPost= of hil-test.service: record
+#                                                    the exit status, dump the journal, power
+#                                                    off
 #
-# JOB_DIR is the `_uml` folder of the host results directory: config.sh and command.sh come
-# from tests/hil/uml.py (as for uml_init.sh), the `_systemd` folder next to it from
-# systemd_uml.py (units/, files/, expose.list, systemd.sh).
+# JOB_DIR is the `_uml` folder of the host results directory (on the kernel command line its
+# host path, in the test unit its guest path): tests/hil/uml.py puts a copy of this script and
+# of uml_lib.sh there, and config.sh, keep.list and command.sh (as for uml_init.sh); the
+# `_systemd` folder next to it comes from systemd_uml.py (units/, files/, expose_tops.list,
+# expose_dirs.list, systemd.sh).
 #
 # SAFETY: the host root is mounted read-only (`ro` on the kernel command line) and must stay
 # so; nothing here remounts it.  systemd is exec'ed only after
@@ -20,14 +24,15 @@
 #   * an empty /etc/fstab in that overlay, so neither systemd-fstab-generator nor
 #     systemd-remount-fs can find an entry that would remount / read-write (the remount-fs unit
 #     is masked, too, and no generator runs at all: SYSTEMD_GENERATOR_PATH is an empty dir).
-# The only writable host folder is the results directory (hostfs).
+# The only writable host folder is the results directory (hostfs); the host directories of
+# keep.list are mounted read-only.
 # Nothing ever powers off or halts unless /proc/cpuinfo says this is the UML guest.
 
 PATH=/usr/sbin:/usr/bin:/sbin:/bin
 export PATH
-# Read now: the checkout may lie below /tmp, which a tmpfs covers further down.
-# shellcheck source=uml_modules.sh
-. "${0%/*}/uml_modules.sh"
+# Read now: the job folder may lie below /tmp, which a tmpfs covers further down.
+# shellcheck source=uml_lib.sh
+. "${0%/*}/uml_lib.sh"
 
 say() {
     echo "hil-uml: $*"
@@ -119,6 +124,8 @@ ro | ro,*) ;;
 esac
 
 mkdir -p /dev/shm /dev/pts || die "mkdir /dev/shm /dev/pts"
+# The tmpfs mounts from here to /etc/systemd/system are tests/hil/systemd_uml.py's
+# SYSTEMD_TMPFS.
 mount -t tmpfs -o mode=1777 tmpfs /dev/shm || die "mount /dev/shm"
 mount -t devpts -o newinstance,ptmxmode=0666 devpts /dev/pts || say "devpts not mounted"
 mount -t tmpfs -o mode=0755 tmpfs /run || die "mount /run"
@@ -133,6 +140,8 @@ done
 mkdir -p "$HIL_RESULTS" $HIL_RUNDIRS || die "mkdir $HIL_RESULTS $HIL_RUNDIRS"
 mount -t hostfs none "$HIL_RESULTS" -o "$HIL_RESULTS_HOST" || die "hostfs mount of results"
 [ -r "$SYSTEMD_JOB/systemd.sh" ] || die "systemd job dir $SYSTEMD_JOB not visible"
+# The checkout and the interpreter's directories, where a tmpfs covers them (as in uml_init.sh).
+mount_kept_dirs "$HIL_HARNESS/keep.list"
 mkdir -p "$HIL_RESULTS_HOST" && mount --bind "$HIL_RESULTS" "$HIL_RESULTS_HOST" \
     || die "bind mount of results at $HIL_RESULTS_HOST"
 # HIL_MACHINE_ID, HIL_SYSTEMD_ARGS, HIL_WRITABLE
@@ -166,31 +175,25 @@ mount -t tmpfs -o mode=0755 tmpfs /etc/systemd/system || die "tmpfs on /etc/syst
 cp -a "$SYSTEMD_JOB/units/." /etc/systemd/system/ || die "install units"
 
 # --- host directories made reachable for every guest user ------------------------------------
-# expose.list holds "TOP DIR" lines: TOP is a host directory others may not search (e.g. /root,
-# mode 0700, holding a pyenv interpreter), DIR a directory below it that services must reach.
-# TOP is replaced by a tmpfs (0755) holding just the DIRs, bind-mounted from the host.
-if [ -s "$SYSTEMD_JOB/expose.list" ]; then
+# expose_tops.list holds host directories others may not search (e.g. /root, mode 0700, holding
+# the checkout or a pyenv interpreter), expose_dirs.list the directories below them that
+# services must reach, one a line (paths may contain spaces). Each top is replaced by a tmpfs
+# (0755) holding just those directories, bind-mounted from the host.
+if [ -s "$SYSTEMD_JOB/expose_tops.list" ]; then
     n=0
-    while read -r top dir; do
+    while IFS= read -r dir; do
         n=$((n + 1))
         mkdir -p "/run/hil/expose/$n" && mount --bind "$dir" "/run/hil/expose/$n" \
             || die "bind $dir"
-    done <"$SYSTEMD_JOB/expose.list"
-    tops=
-    while read -r top dir; do
-        case " $tops " in
-        *" $top "*) ;;
-        *)
-            mount -t tmpfs -o mode=0755 tmpfs "$top" || die "tmpfs on $top"
-            tops="$tops $top"
-            ;;
-        esac
-    done <"$SYSTEMD_JOB/expose.list"
+    done <"$SYSTEMD_JOB/expose_dirs.list"
+    while IFS= read -r top; do
+        mount -t tmpfs -o mode=0755 tmpfs "$top" || die "tmpfs on $top"
+    done <"$SYSTEMD_JOB/expose_tops.list"
     n=0
-    while read -r top dir; do
+    while IFS= read -r dir; do
         n=$((n + 1))
         mkdir -p "$dir" && mount --move "/run/hil/expose/$n" "$dir" || die "expose $dir"
-    done <"$SYSTEMD_JOB/expose.list"
+    done <"$SYSTEMD_JOB/expose_dirs.list"
 fi
 
 # --- networking: loopback plus vcan (as in uml_init.sh) ---------------------------------------

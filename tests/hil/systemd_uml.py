@@ -3,9 +3,10 @@
 :mod:`tests.hil.uml` boots a UML kernel whose root file system is the host's ``/`` (hostfs,
 read-only) with a shell script as PID 1.  This module boots the same way -- it calls
 ``run_in_uml`` with ``init_script=systemd_init.sh``, so kernel command line, xstate shim,
-process-group handling and timeout are shared -- but its PID 1 prepares the guest for systemd
-and then replaces itself by ``/lib/systemd/systemd``.  A test can then ``systemctl start`` a
-service and look at it with ``systemctl show``/``status`` and ``journalctl`` as on a target.
+process-group handling, timeout and the checkout's place in the guest are shared -- but its
+PID 1 prepares the guest for systemd and then replaces itself by ``/lib/systemd/systemd``.  A
+test can then ``systemctl start`` a service and look at it with ``systemctl show``/``status``
+and ``journalctl`` as on a target.
 
 How a boot goes
 ---------------
@@ -13,12 +14,17 @@ How a boot goes
    ``units/`` (the caller's unit files and drop-ins, the harness's ``hil.target`` and
    ``hil-test.service``, a ``/dev/null`` symlink per masked unit), ``test.sh``, ``files/``
    (files for the guest's ``/etc``, e.g. ``/etc/passwd`` with a service user),
-   ``expose.list`` and ``systemd.sh`` (a fresh machine id, systemd options).  The guest
-   command given to ``run_in_uml`` is ``/bin/sh test.sh``.
+   ``expose_tops.list``, ``expose_dirs.list`` and ``systemd.sh`` (a fresh machine id, systemd
+   options).  The guest command given to ``run_in_uml`` is ``/bin/sh test.sh``; ``run_in_uml``
+   copies ``systemd_init.sh`` into the ``_uml`` folder, and the kernel and the test unit run
+   that copy.
 2. Guest PID 1 (``systemd_init.sh``) mounts ``/proc``, ``/sys``, ``/dev``; powers off unless
    ``/`` is mounted ``ro``; mounts tmpfs on ``/dev/shm`` (Zenoh), ``/run``, ``/tmp``,
    ``/var/tmp``, ``/var/lib``, ``/var/log`` and ``/var/cache``; mounts the results directory
-   read-write (hostfs) at ``/run/hil/results`` and at its host path; loads the ``overlay``
+   read-write (hostfs) at ``/run/hil/results``; mounts the checkout and the interpreter's
+   directories back at their host paths where those tmpfs cover them (read-only hostfs
+   mounts, e.g. of a checkout below ``/tmp``); mounts the results directory at its host path
+   too; loads the ``overlay``
    and CAN modules; puts an overlay on ``/etc`` (and ``writable_dirs``) whose upper layer is
    on the ``/run`` tmpfs and starts with ``files/`` and an empty ``fstab`` -- the guest's
    ``/etc`` is writable, the host's is never written; mounts a tmpfs on
@@ -54,10 +60,12 @@ The guest
 ---------
 * Users: ``useradd`` works in the test script; ``files=with_system_user(NAME)`` has the user
   before systemd starts (for ``boot_units``); ``DynamicUser=yes`` works too.
-* A non-root ``User=`` must be able to reach the interpreter: with a pyenv Python below
-  ``/root`` (0700) the default ``expose_dirs`` shows it in an otherwise empty ``/root``.  A
-  unit with ``ProtectHome=yes`` still cannot run it; a drop-in with ``ProtectHome=tmpfs`` and
-  ``BindReadOnlyPaths=`` of the interpreter's prefix can.
+* The checkout may lie anywhere, its path may contain spaces: a checkout (with its ``.venv``)
+  or a pyenv Python below ``/root`` (0700) is shown, by the default ``expose_dirs``, in an
+  otherwise empty ``/root`` that every user may search; one below ``/tmp`` is mounted back on
+  top of the guest's ``/tmp``.  A unit with ``ProtectHome=yes`` or ``PrivateTmp=yes`` still
+  cannot reach them; a drop-in with ``ProtectHome=tmpfs`` and ``BindReadOnlyPaths=`` of those
+  directories can (:func:`unit_path` quotes a path for it).
 * No udev: ``.device`` units of network links never appear (do not ``BindsTo=`` them).
 * Networking: ``lo`` (IPv4 only unless ``ipv6=True``) and the vcan links.
 * Sandboxing works as on a target (namespaces, seccomp ``SystemCallFilter=``,
@@ -87,6 +95,7 @@ from pathlib import Path, PurePosixPath
 
 from tests.hil.uml import (
     GUEST_RESULTS_DIR,
+    GUEST_TMPFS,
     HARNESS_SUBDIR,
     UML_MODULES_ROOT,
     UmlResult,
@@ -94,6 +103,8 @@ from tests.hil.uml import (
     _find_kernel,
     _kernel_version,
     _module_file,
+    guest_dirs,
+    interpreter_dirs,
     run_in_uml,
     uml_available,
 )
@@ -106,6 +117,7 @@ __all__ = [
     "interpreter_dirs",
     "run_systemd_in_uml",
     "systemd_available",
+    "unit_path",
     "with_system_user",
 ]
 
@@ -115,6 +127,15 @@ SYSTEMD_BINARY = Path("/lib/systemd/systemd")
 SYSTEMD_SUBDIR = "_systemd"
 GUEST_JOB_DIR = f"{GUEST_RESULTS_DIR}/{HARNESS_SUBDIR}"
 GUEST_SYSTEMD_DIR = f"{GUEST_RESULTS_DIR}/{SYSTEMD_SUBDIR}"
+#: Mount points ``systemd_init.sh`` covers with an empty tmpfs.
+SYSTEMD_TMPFS = (
+    *GUEST_TMPFS,
+    "/var/tmp",
+    "/var/lib",
+    "/var/log",
+    "/var/cache",
+    "/etc/systemd/system",
+)
 
 #: Units always masked, for safety: with a writable root they would change the host (remount it
 #: read-write, clean /tmp, add users, commit the machine id, run first-boot setup) or they
@@ -164,6 +185,10 @@ _UNIT_NAME = re.compile(
     r"[A-Za-z0-9:_.\\@-]+\.(service|socket|target|timer|path|mount|automount|swap|slice|scope|device)"
 )
 _UNSAFE = re.compile(r"[\s\"'\\]")
+# Characters that would break a line of expose_dirs.list or expose_tops.list.
+_UNSAFE_LINE = re.compile(r"[\x00-\x1f]")
+# Characters with a meaning inside a double-quoted word of a unit file (unit_path).
+_UNSAFE_UNIT = re.compile(r"[\x00-\x1f\"\\%$]")
 # Never replaced by a tmpfs for expose_dirs (the guest needs them as they are).
 _PROTECTED_TOPS = ("/usr", "/etc", "/bin", "/sbin", "/lib", "/lib64", "/var", "/run", "/dev")
 # Not allowed in writable_dirs, nor their ancestors: guest tmpfs/API mounts, and /etc (always an
@@ -287,25 +312,48 @@ def with_system_user(
     }
 
 
-def interpreter_dirs() -> list[str]:
-    """Directories the running Python needs: its environment and its base installation.
+def unit_path(path: str | Path) -> str:
+    """``path`` as one double-quoted word of a unit file setting.
 
-    The default ``expose_dirs`` of :func:`run_systemd_in_uml`, so that services running as
-    another user (``User=``, ``DynamicUser=``) can start the venv's interpreter and console
-    scripts even when the base interpreter lives below a private home (pyenv in ``/root``).
+    Fit for ``ExecStart=`` arguments and path lists such as ``BindReadOnlyPaths=``, also when
+    the path contains spaces or colons.
+
+    Parameters
+    ----------
+    path : str or Path
+        An absolute path.
+
+    Returns
+    -------
+    str
+        The path in double quotes.
+
+    Raises
+    ------
+    ValueError
+        For a path with quotes, backslashes, ``%`` (specifiers), ``$`` (variables in
+        ``ExecStart=``) or control characters.
     """
-    dirs = {sys.prefix, sys.base_prefix, str(Path(sys.executable).resolve().parent.parent)}
-    return sorted(str(Path(d).resolve()) for d in dirs)
+    text = str(path)
+    if not text.startswith("/") or _UNSAFE_UNIT.search(text):
+        raise ValueError(f"{text!r} cannot be written into a unit file as a path")
+    return f'"{text}"'
 
 
 def _expose_entries(dirs: Iterable[str]) -> list[tuple[str, str]]:
-    """``(top, dir)`` pairs: ``top`` is the first ancestor of ``dir`` others cannot search."""
+    """``(top, dir)`` pairs: ``top`` is the first ancestor of ``dir`` others cannot search.
+
+    Directories below a guest tmpfs are left out: the guest mounts them back at their host
+    paths (``keep.list``) in directories it creates, which everybody may search.
+    """
     wanted: list[Path] = []
     for d in sorted({Path(d).resolve() for d in dirs}):
         if not d.is_dir():
             raise ValueError(f"expose_dirs: {d} is not a directory")
-        if _UNSAFE.search(str(d)):
-            raise ValueError(f"expose_dirs: {d} contains whitespace or quotes")
+        if _UNSAFE_LINE.search(str(d)):
+            raise ValueError(f"expose_dirs: {d} contains control characters")
+        if any(d.is_relative_to(t) and str(d) != t for t in SYSTEMD_TMPFS):
+            continue
         if not any(d.is_relative_to(w) for w in wanted):  # nested ones come with their parent
             wanted.append(d)
     entries = []
@@ -343,7 +391,9 @@ def _writable_dirs(dirs: Iterable[str]) -> list[str]:
 
 def _test_unit(timeout_s: float) -> str:
     job = GUEST_JOB_DIR
-    init = str(SYSTEMD_INIT)
+    # run_in_uml's copy in the job folder: the checkout may not be where the test unit can
+    # reach it (e.g. below /root, which expose_dirs replaces by a tmpfs).
+    init = f"{job}/{SYSTEMD_INIT.name}"
     return (
         "# generated by tests/hil/systemd_uml.py\n"
         "[Unit]\n"
@@ -447,7 +497,10 @@ def _write_systemd_job(
         target.write_text(text)
         # A replaced host file keeps its mode (e.g. /etc/shadow 0640); new files get 0644.
         target.chmod(os.stat(guest_path).st_mode & 0o7777 if os.path.isfile(guest_path) else 0o644)
-    (job / "expose.list").write_text("".join(f"{top} {d}\n" for top, d in expose))
+    # One path a line (they may contain spaces), in the order the guest mounts them.
+    tops = sorted({top for top, _ in expose})
+    (job / "expose_tops.list").write_text("".join(f"{top}\n" for top in tops))
+    (job / "expose_dirs.list").write_text("".join(f"{d}\n" for _, d in expose))
 
     for arg in systemd_args:
         if not _SYSTEMD_ARG.fullmatch(arg):
@@ -513,8 +566,11 @@ def run_systemd_in_uml(
     expose_dirs : iterable of str, optional
         Host directories every guest user must reach although an ancestor is private (mode
         without ``o+x``, e.g. ``/root``): that ancestor becomes an empty tmpfs in the guest
-        with just these directories bind-mounted (read-only) inside.  Default:
-        :func:`interpreter_dirs`; pass ``()`` to keep the host's tree unchanged.
+        with just these directories bind-mounted (read-only) inside.  Those a guest tmpfs
+        covers are mounted back on top of it (``keep_dirs`` of
+        :func:`tests.hil.uml.run_in_uml`).  Default: :func:`tests.hil.uml.guest_dirs`, the
+        checkout and the interpreter's directories; pass ``()`` to keep the host's tree
+        unchanged but for those, which every guest keeps.
     writable_dirs : iterable of str
         Host directories made writable in the guest like ``/etc`` always is: an overlay whose
         upper layer is a tmpfs, so the host's directory is never written (e.g. ``/opt`` to
@@ -555,7 +611,8 @@ def run_systemd_in_uml(
     for d in writable:
         if results_dir.is_relative_to(d):
             raise ValueError(f"writable_dirs: {d} holds the results directory {results_dir}")
-    expose = _expose_entries(interpreter_dirs() if expose_dirs is None else expose_dirs)
+    wanted = guest_dirs() if expose_dirs is None else list(expose_dirs)
+    expose = _expose_entries(wanted)
     # A results directory below a hidden top must stay visible at its host path, too.
     expose += [
         (top, str(results_dir)) for top in {t for t, _ in expose} if results_dir.is_relative_to(top)
@@ -581,7 +638,9 @@ def run_systemd_in_uml(
         timeout_s=timeout_s,
         mem=mem,
         ipv6=ipv6,
+        keep_dirs=wanted,
         init_script=SYSTEMD_INIT,
+        tmpfs_dirs=SYSTEMD_TMPFS,
     )
     harness = results_dir / HARNESS_SUBDIR
     return SystemdUmlResult(

@@ -7,24 +7,42 @@ modules, so a throw-away guest with ``vcan0`` boots in about two seconds.
 
 Recipe
 ------
-1. ``linux.uml rootfstype=hostfs rootflags=/ ro init=/bin/sh ... -- uml_init.sh JOB_DIR`` boots
-   a kernel whose root file system *is the host's* ``/``, mounted **read-only** via hostfs, so
-   the host's Python, venv and tools are usable unchanged at their usual paths.
-2. ``uml_init.sh`` (PID 1) mounts ``/proc``, ``/sys``, ``/dev`` (devtmpfs), tmpfs on
+1. The host writes the job folder ``JOB_DIR`` (``_uml`` in the results directory): copies of
+   ``uml_init.sh`` and ``uml_lib.sh``, ``config.sh``, ``keep.list`` and ``command.sh``.
+2. ``linux.uml rootfstype=hostfs rootflags=/ ro init=/bin/sh ... -- JOB_DIR/uml_init.sh
+   JOB_DIR`` boots a kernel whose root file system *is the host's* ``/``, mounted
+   **read-only** via hostfs, so the host's Python, venv and tools are usable unchanged at their
+   usual paths.  The kernel command line holds only paths of the results directory, never one
+   of the checkout, which may contain spaces.
+3. ``uml_init.sh`` (PID 1) mounts ``/proc``, ``/sys``, ``/dev`` (devtmpfs), tmpfs on
    ``/dev/shm`` (Zenoh needs POSIX shared memory), ``/run`` and ``/tmp``; mounts the host
    results directory read-write at ``/run/hil/results`` (``mount -t hostfs none MP -o DIR``);
-   brings up ``lo``; ``insmod``s ``can``, ``can-raw``, ``can-dev``, ``vcan`` (plus ``can-bcm``
-   and ``can-gw`` when present) from ``/usr/lib/uml/modules/$(uname -r)``; creates ``vcan0`` ..
-   ``vcan{N-1}``; runs the command with its stdout/stderr redirected to files in the results
-   directory; records the exit status there; syncs and halts.
-3. The host waits for ``linux.uml`` to exit and reads those files.  The kernel console (the
+   mounts the directories of ``keep.list`` back at their host paths, read-only (the checkout,
+   the interpreter's directories and the command's working directory, where one of those
+   tmpfs covers them, e.g. a checkout below ``/tmp``); mounts the results directory at its
+   host path too; brings up ``lo``; ``insmod``s ``can``, ``can-raw``, ``can-dev``, ``vcan``
+   (plus ``can-bcm`` and ``can-gw`` when present) from ``/usr/lib/uml/modules/$(uname -r)``;
+   creates ``vcan0`` .. ``vcan{N-1}``; runs the command with its stdout/stderr redirected to
+   files in the results directory; records the exit status there; syncs and halts.
+4. The host waits for ``linux.uml`` to exit and reads those files.  The kernel console (the
    ``linux.uml`` stdout) is kept separately in :attr:`UmlResult.console`.
+
+Where the checkout lies
+-----------------------
+Anywhere, with the venv inside it as ``.venv`` or elsewhere: below a private home
+(``/root``, which the guest's root user may enter), below ``/tmp`` (mounted back on top of
+the guest's ``/tmp``), at a path with spaces.  A venv's scripts and ``pyvenv.cfg`` hold
+absolute paths, so the guest shows these directories at their host paths, not elsewhere.
+Kept directories below a guest tmpfs must not contain commas, quotes, ``\\`` or control
+characters: mount(8) would take their hostfs mount option apart.  The results directory
+(``tmp_path`` in the tests) must not contain whitespace either: it is on the kernel command
+line.
 
 Safety rules
 ------------
 * The host root stays **read-only**: the kernel gets ``ro`` and nothing ever remounts ``/``.
   All guest-side writes go to guest-private tmpfs mounts, except the one hostfs mount of the
-  results directory.
+  results directory; the kept directories are mounted ``ro``.
 * systemd (``/sbin/init``) is **never** started by this module.  With a writable host root
   its tmpfiles cleanup would wipe the host's ``/tmp``.  ``init=/bin/sh`` is used and, should
   exec of the requested init fail, the kernel panics instead of falling back to
@@ -70,22 +88,28 @@ import tempfile
 import threading
 import time
 import uuid
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import IO
 
 __all__ = [
+    "CHECKOUT",
     "GUEST_RESULTS_DIR",
     "UmlResult",
     "UmlUnavailableError",
     "default_guest_env",
+    "guest_dirs",
+    "interpreter_dirs",
     "run_in_uml",
     "uml_available",
 ]
 
 HERE = Path(__file__).resolve().parent
+CHECKOUT = HERE.parents[1]
+"""The checkout this harness belongs to; every guest shows it at its host path."""
 INIT_SCRIPT = HERE / "uml_init.sh"
+LIB_SCRIPT = HERE / "uml_lib.sh"
 SHIM_SOURCE = HERE / "uml_xstate_shim.c"
 
 UML_KERNEL_CANDIDATES = ("/usr/bin/linux.uml", "/usr/bin/linux")
@@ -115,9 +139,13 @@ GUEST_TMPDIR = "/run/hil/tmp"
 #: Sub-folder of the results directory used by the harness itself.
 HARNESS_SUBDIR = "_uml"
 START_MARKER = "hil-uml: command start"
+#: Mount points ``uml_init.sh`` covers with an empty tmpfs.
+GUEST_TMPFS = ("/dev/shm", "/run", "/tmp")
 
 # Characters that would break the kernel command line or the hostfs mount option.
 _UNSAFE_PATH = re.compile(r"[\s,\"'\\]")
+# Characters mount(8) would take apart in a hostfs mount option (the host path); spaces pass.
+_UNSAFE_HOSTFS = re.compile(r"[\x00-\x1f,\"'\\]")
 
 
 class UmlUnavailableError(RuntimeError):
@@ -260,10 +288,9 @@ def uml_available() -> str | None:
     for mount_point in ("/bin/sh", "/proc", "/sys", "/dev", "/run", "/tmp"):
         if not os.path.exists(mount_point):
             return f"{mount_point} missing on the host root (needed inside the guest)"
-    if not INIT_SCRIPT.is_file():
-        return f"init script {INIT_SCRIPT} missing"
-    if _UNSAFE_PATH.search(str(INIT_SCRIPT)):
-        return f"init script path {INIT_SCRIPT} contains characters unusable on a kernel cmdline"
+    for script in (INIT_SCRIPT, LIB_SCRIPT):
+        if not script.is_file():
+            return f"init script {script} missing"
     if _cpu_has_amx() and _c_compiler() is None:
         return "CPU has AMX: a C compiler is needed to build the UML xstate ptrace shim"
     return None
@@ -345,9 +372,75 @@ def default_guest_env() -> dict[str, str]:
     }
 
 
+def interpreter_dirs() -> list[str]:
+    """Directories the running Python needs: its environment, its base installation and the
+    package directories on its path.
+
+    The package directories (``site-packages``, ``dist-packages``) are those of the
+    environment and any a ``.pth`` file adds from elsewhere.
+
+    Returns
+    -------
+    list of str
+        Resolved absolute paths, sorted.
+    """
+    dirs = {sys.prefix, sys.base_prefix, str(Path(sys.executable).resolve().parent.parent)}
+    dirs.update(
+        entry
+        for entry in sys.path
+        if Path(entry).name in ("site-packages", "dist-packages") and Path(entry).is_dir()
+    )
+    return sorted(str(Path(d).resolve()) for d in dirs)
+
+
+def guest_dirs() -> list[str]:
+    """Host directories every guest shows at their own paths, read-only.
+
+    The checkout (:data:`CHECKOUT`, which usually holds the venv as ``.venv``) and
+    :func:`interpreter_dirs`.  Through hostfs the guest's root is the host's, so they are
+    there anyway, unless they lie below a mount point the guest covers with a tmpfs (a
+    checkout below ``/tmp``); :func:`run_in_uml` mounts those back on top.
+
+    Returns
+    -------
+    list of str
+        Resolved absolute paths, sorted, none inside another.
+    """
+    outermost: list[Path] = []
+    for d in sorted({CHECKOUT, *map(Path, interpreter_dirs())}):
+        if not any(d.is_relative_to(o) for o in outermost):
+            outermost.append(d)
+    return [str(d) for d in outermost]
+
+
 def _check_path(path: Path, what: str) -> None:
     if _UNSAFE_PATH.search(str(path)):
         raise ValueError(f"{what} {path} must not contain whitespace, quotes, commas or '\\'")
+
+
+def _kept_dirs(
+    dirs: Iterable[str | Path], results_dir: Path, tmpfs_dirs: Sequence[str]
+) -> list[str]:
+    """Those of ``dirs`` the guest's tmpfs mounts would hide, outermost first, one per tree.
+
+    Directories in the results directory are left out: it is mounted at its host path anyway.
+    """
+    covered = [Path(t) for t in tmpfs_dirs]
+    kept: list[Path] = []
+    for d in sorted({Path(d).resolve() for d in dirs}):
+        if not any(d.is_relative_to(t) and d != t for t in covered):
+            continue  # visible through the root's hostfs (or a guest mount point itself)
+        if d.is_relative_to(results_dir) or any(d.is_relative_to(k) for k in kept):
+            continue
+        if not d.is_dir():
+            raise ValueError(f"{d} is not a directory")
+        if _UNSAFE_HOSTFS.search(str(d)):
+            raise ValueError(
+                f"{d} lies below a guest tmpfs and must be mounted back with hostfs, whose "
+                "mount option cannot hold control characters, commas, quotes or '\\'"
+            )
+        kept.append(d)
+    return [str(d) for d in kept]
 
 
 def _write_job(
@@ -358,6 +451,7 @@ def _write_job(
     env: Mapping[str, str],
     vcan: int,
     ipv6: bool,
+    kept: Sequence[str],
 ) -> None:
     wanted = {GUEST_HOME, GUEST_TMPDIR, env.get("HOME", ""), env.get("TMPDIR", "")}
     rundirs = sorted(
@@ -374,12 +468,11 @@ def _write_job(
     (harness / "config.sh").write_text(
         "".join(f"{key}={shlex.quote(value)}\n" for key, value in config.items())
     )
+    # One path a line (they may contain spaces): the init script reads them with read -r.
+    (harness / "keep.list").write_text("".join(f"{d}\n" for d in kept))
     assignments = " ".join(shlex.quote(f"{key}={value}") for key, value in env.items())
     command = " ".join(shlex.quote(arg) for arg in argv)
-    cd_error = (
-        f"hil-uml: cannot cd to {cwd} (the host's /tmp, /run and /dev/shm are replaced by "
-        "guest tmpfs mounts; only the results directory is shared from there)"
-    )
+    cd_error = f"hil-uml: cannot cd to {cwd} in the guest"
     (harness / "command.sh").write_text(
         "# generated by tests/hil/uml.py\n"
         f"cd {shlex.quote(str(cwd))} || {{ echo {shlex.quote(cd_error)} >&2; exit 125; }}\n"
@@ -486,7 +579,9 @@ def run_in_uml(
     timeout_s: float = 600.0,
     mem: str = "1G",
     ipv6: bool = False,
+    keep_dirs: Iterable[str | Path] = (),
     init_script: Path | None = None,
+    tmpfs_dirs: Sequence[str] = GUEST_TMPFS,
 ) -> UmlResult:
     """Boot a UML guest with SocketCAN, run ``argv`` in it and return its outcome.
 
@@ -500,10 +595,8 @@ def run_in_uml(
         scripts, ``stdout.txt``, ``stderr.txt``, ``rc``, ``console.txt``) in the ``_uml``
         sub-folder.  Use a distinct directory per concurrent call.
     cwd : Path, optional
-        Working directory of the command (default: the host's current directory).  It is seen
-        read-only inside the guest at the same path -- unless it lies below ``/tmp``, ``/run``
-        or ``/dev/shm``, which the guest replaces by empty tmpfs mounts (the results directory
-        is the exception: it is also mounted, writable, at its host path).
+        Working directory of the command (default: the host's current directory).  The guest
+        shows it read-only at the same path, like the host directories of ``keep_dirs``.
     env : dict of str to str, optional
         The command's complete environment (default: :func:`default_guest_env`).
         ``HIL_RESULTS`` is always set.
@@ -517,12 +610,25 @@ def run_in_uml(
     ipv6 : bool
         Load the guest's ``ipv6`` module (``::1`` on ``lo``).  Without it only IPv4 exists, so
         e.g. Zenoh peers need explicit ``tcp/127.0.0.1:PORT`` listen endpoints.
+    keep_dirs : iterable of str or Path
+        Host directories the command needs at their host paths besides ``cwd`` and
+        :func:`guest_dirs` (the checkout and the interpreter's), which are always kept.  The
+        guest's root is the host's, read-only, so they are there already, unless a guest tmpfs
+        covers them (below ``/tmp``, ``/run``, ``/dev/shm``): those are mounted back on top of
+        it, read-only, with hostfs (their paths must not contain commas, quotes, ``\\`` or
+        control characters; spaces are fine).
     init_script : Path, optional
         PID-1 shell script to boot instead of ``uml_init.sh`` (hook for other harnesses such
-        as :mod:`tests.hil.systemd_uml`).  It is run as ``/bin/sh SCRIPT JOB_DIR``, gets the
-        same ``config.sh`` and ``command.sh`` and must leave ``stdout.txt``, ``stderr.txt``
-        and ``rc`` in ``JOB_DIR`` and print :data:`START_MARKER` on the console when the
-        command starts.
+        as :mod:`tests.hil.systemd_uml`).  It is copied into ``JOB_DIR`` (the ``_uml``
+        folder) with ``uml_lib.sh``, which it may source from its own folder, and run as
+        ``/bin/sh JOB_DIR/NAME JOB_DIR``; so the kernel command line holds no path of the
+        checkout, which may contain spaces.  It gets the same ``config.sh``, ``command.sh``
+        and ``keep.list`` (the directories to mount back, one a line) and must leave
+        ``stdout.txt``, ``stderr.txt`` and ``rc`` in ``JOB_DIR`` and print
+        :data:`START_MARKER` on the console when the command starts.
+    tmpfs_dirs : sequence of str
+        Mount points the init script covers with tmpfs (for ``init_script``): the kept
+        directories below them go to ``keep.list``.
 
     Returns
     -------
@@ -549,7 +655,6 @@ def run_in_uml(
     if not re.fullmatch(r"\d+[KkMmGg]?", mem):
         raise ValueError(f"bad mem value {mem!r}")
     init = INIT_SCRIPT if init_script is None else Path(init_script).resolve()
-    _check_path(init, "init_script")
     if not init.is_file():
         raise ValueError(f"init_script {init} is not a file")
 
@@ -561,13 +666,17 @@ def run_in_uml(
     if harness.exists():
         shutil.rmtree(harness)
     harness.mkdir()
+    # The guest boots the copies: the job folder's path is safe on the kernel command line.
+    for script in (init, LIB_SCRIPT):
+        shutil.copyfile(script, harness / script.name)
+    kept = _kept_dirs([*guest_dirs(), cwd, *keep_dirs], results_dir, tmpfs_dirs)
 
     guest_env = dict(default_guest_env() if env is None else env)
     guest_env["HIL_RESULTS"] = GUEST_RESULTS_DIR
     for key in guest_env:
         if not re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]*", key):
             raise ValueError(f"bad environment variable name {key!r}")
-    _write_job(harness, results_dir, argv, cwd, guest_env, vcan, ipv6)
+    _write_job(harness, results_dir, argv, cwd, guest_env, vcan, ipv6, kept)
 
     kernel = _find_kernel()
     assert kernel is not None  # checked by uml_available()
@@ -593,7 +702,7 @@ def run_in_uml(
         "con0=fd:0,fd:1",
         "init=/bin/sh",  # SAFETY: never systemd; a failing init= panics, it does not fall back
         "--",
-        str(init),
+        str(harness / init.name),
         str(harness),
     ]
     timed_out = False

@@ -1,22 +1,25 @@
 #!/bin/sh
 # PID 1 inside the user-mode-linux guest started by tests/hil/uml.py.
 #
-# Invoked by the kernel as `/bin/sh uml_init.sh JOB_DIR`.  JOB_DIR is the harness folder inside
-# the host results directory, seen here read-only through the hostfs root; it holds config.sh
-# (shell variable assignments) and command.sh (cd + exec of the caller's command).
+# Invoked by the kernel as `/bin/sh JOB_DIR/uml_init.sh JOB_DIR`.  JOB_DIR is the harness folder
+# inside the host results directory, seen here read-only through the hostfs root; it holds a
+# copy of this script and of uml_lib.sh, config.sh (shell variable assignments), keep.list
+# (host directories to mount back on top of the tmpfs mounts) and command.sh (cd + exec of the
+# caller's command).
 #
 # SAFETY: the host root is mounted read-only (`ro` on the kernel command line) and must stay so.
 # Never remount / read-write and never exec systemd or /sbin/init from here.  Every writable
-# location is a guest-private tmpfs, except the single hostfs mount of the results directory.
+# location is a guest-private tmpfs, except the single hostfs mount of the results directory;
+# the host directories of keep.list are mounted read-only.
 #
 # Every exec costs ~0.1 s under UML (each guest syscall is a ptrace round trip), so shell
 # built-ins are preferred and the ip(8) calls are batched.
 
 PATH=/usr/sbin:/usr/bin:/sbin:/bin
 export PATH
-# Read now: the checkout may lie below /tmp, which a tmpfs covers further down.
-# shellcheck source=uml_modules.sh
-. "${0%/*}/uml_modules.sh"
+# Read now: the job folder may lie below /tmp, which a tmpfs covers further down.
+# shellcheck source=uml_lib.sh
+. "${0%/*}/uml_lib.sh"
 
 say() {
     echo "hil-uml: $*"
@@ -48,6 +51,7 @@ mount -t sysfs sysfs /sys || die "mount /sys"
 # CONFIG_DEVTMPFS_MOUNT normally mounted /dev already.
 [ -c /dev/null ] || mount -t devtmpfs devtmpfs /dev || die "mount /dev"
 mkdir -p /dev/shm /dev/pts || die "mkdir /dev/shm /dev/pts"
+# The tmpfs mounts on /dev/shm, /run and /tmp are tests/hil/uml.py's GUEST_TMPFS.
 mount -t tmpfs -o mode=1777 tmpfs /dev/shm || die "mount /dev/shm"
 mount -t devpts -o newinstance,ptmxmode=0666 devpts /dev/pts || say "devpts not mounted"
 mount -t tmpfs -o mode=0755 tmpfs /run || die "mount /run"
@@ -58,8 +62,12 @@ mount -t tmpfs -o mode=1777 tmpfs /tmp || die "mount /tmp"
 mkdir -p "$HIL_RESULTS" $HIL_RUNDIRS || die "mkdir $HIL_RESULTS $HIL_RUNDIRS"
 mount -t hostfs none "$HIL_RESULTS" -o "$HIL_RESULTS_HOST" || die "hostfs mount of results"
 [ -r "$HIL_HARNESS/command.sh" ] || die "harness dir $HIL_HARNESS not visible"
-# Also make it writable at its host path (which may lie below the guest's fresh /tmp tmpfs), so
-# absolute paths into the results directory mean the same inside and outside.
+
+# --- the checkout and the interpreter's directories, where a tmpfs covers them ---------------
+mount_kept_dirs "$HIL_HARNESS/keep.list"
+# The results directory also goes to its host path, writable (it may lie below the guest's
+# fresh /tmp tmpfs, or inside a kept directory, hence after those), so that absolute paths into
+# it mean the same inside and outside.
 mkdir -p "$HIL_RESULTS_HOST" && mount --bind "$HIL_RESULTS" "$HIL_RESULTS_HOST" \
     || die "bind mount of results at $HIL_RESULTS_HOST"
 

@@ -1,8 +1,9 @@
 # shellcheck shell=sh
 # Sourced by the UML guests' PID-1 scripts (uml_init.sh, systemd_init.sh) before they mount
-# anything (the checkout may lie below /tmp, which the guest then covers with a tmpfs):
-# functions that load the kernel modules the guest needs from the user-mode-linux package's
-# module tree. They need die() and a mounted /proc.
+# anything (the job folder, where tests/hil/uml.py puts copies of all three, may lie below
+# /tmp, which the guest then covers with a tmpfs): functions that load the kernel modules the
+# guest needs from the user-mode-linux package's module tree, and that mount host directories
+# back on top of the guest's tmpfs mounts. They need die() and a mounted /proc.
 
 load_module() {
     # $1: path below $MODDIR without suffix, $2: "required" or "optional"
@@ -34,4 +35,17 @@ load_can_modules() {
         load_module lib/crc-ccitt required
         load_module net/ipv6/ipv6 required
     fi
+}
+
+mount_kept_dirs() {
+    # $1: keep.list, the host directories (the checkout, the interpreter's, the command's
+    # working directory) that lie below a mount point the guest has just covered with a
+    # tmpfs, one a line, outermost first. Each is mounted back at its host path, read-only,
+    # straight from the host with hostfs, so that the paths the checkout's venv has written
+    # into its scripts and pyvenv.cfg hold in the guest. Paths may contain spaces.
+    while IFS= read -r dir; do
+        [ -n "$dir" ] || continue
+        mkdir -p "$dir" && mount -t hostfs -o ro none "$dir" -o "$dir" \
+            || die "hostfs mount of $dir"
+    done <"$1"
 }
