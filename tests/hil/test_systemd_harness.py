@@ -34,6 +34,7 @@ from tests.hil.systemd_uml import (
     SystemdUmlResult,
     run_systemd_in_uml,
     systemd_available,
+    unit_path,
     with_system_user,
 )
 
@@ -55,6 +56,8 @@ WATCHDOG_PY = textwrap.dedent(
         time.sleep(period)
     """
 )
+
+WHOAMI_PY = "import os, pwd; print(pwd.getpwuid(os.getuid()).pw_name)"
 
 
 def units(results: Path) -> dict[str, str]:
@@ -79,7 +82,7 @@ def units(results: Path) -> dict[str, str]:
             Description=WatchdogSec= demo (Python pinging WATCHDOG=1)
             [Service]
             Type=notify
-            ExecStart={sys.executable} {results / "watchdog_demo.py"}
+            ExecStart={unit_path(sys.executable)} {unit_path(results / "watchdog_demo.py")}
             WatchdogSec=3
             Restart=on-failure
             RestartSec=200ms
@@ -95,7 +98,7 @@ def units(results: Path) -> dict[str, str]:
             Type=oneshot
             RemainAfterExit=yes
             User=hildemo
-            ExecStart={sys.executable} -c "import os, pwd; print(pwd.getpwuid(os.getuid()).pw_name)"
+            ExecStart={unit_path(sys.executable)} -c "{WHOAMI_PY}"
             """
         ),
     }

@@ -48,8 +48,19 @@ from mcap.summary import Summary
 
 from sim_ecu.ecu import cached_truth
 from sim_ecu.scenarios import get_scenario
-from tests.hil.systemd_uml import SystemdUmlResult, run_systemd_in_uml, systemd_available
-from tests.hil.uml import GUEST_RESULTS_DIR, UML_CYCLE_MS, UML_PERIOD_MS, default_guest_env
+from tests.hil.systemd_uml import (
+    SystemdUmlResult,
+    run_systemd_in_uml,
+    systemd_available,
+    unit_path,
+)
+from tests.hil.uml import (
+    GUEST_RESULTS_DIR,
+    UML_CYCLE_MS,
+    UML_PERIOD_MS,
+    default_guest_env,
+    guest_dirs,
+)
 
 REPO = Path(__file__).resolve().parents[2]
 UNIT_NAME = "estimator-svc.service"
@@ -64,6 +75,10 @@ PERIOD_MS = UML_PERIOD_MS
 CYCLE_MS = UML_CYCLE_MS
 INPUT_TIMEOUT_MS = 10 * CYCLE_MS
 BAD_KEY = "loop.perod_ms"
+HOMES = (Path("/root"), Path("/home"), Path("/run/user"))
+"""What the unit's ProtectHome=yes hides from the service."""
+PRIVATE_TMP = (Path("/tmp"), Path("/var/tmp"))
+"""What the unit's PrivateTmp=yes replaces for the service."""
 
 TIMEOUT_S = 360.0
 """Host-side limit of the boot.  The whole run took 35-55 s on a 2-CPU machine at ~50 us a
@@ -104,28 +119,33 @@ def seconds(value: str) -> float:
 
 
 def drop_in() -> str:
-    """The only change to the shipped unit, for this test machine.
+    """The only change to the shipped unit, for where this checkout and its Python lie.
 
-    The venv's interpreter is a pyenv build below ``/root`` (mode 0700).  The harness shows
-    it in an otherwise empty ``/root`` (``expose_dirs``), but the unit's ``ProtectHome=yes``
-    makes ``/root`` inaccessible to the service, which then cannot exec its interpreter.
-    ``ProtectHome=tmpfs`` keeps homes hidden (an empty tmpfs instead) and
-    ``BindReadOnlyPaths=`` puts just the interpreter's prefix back, read-only.  A gateway's
-    venv is built from /usr/bin/python3 (install.sh) and needs none of this.
+    The service runs this checkout's venv (``/opt/estimator-svc/venv`` is a symlink to it), the
+    package the venv has from the checkout (an editable install) and the venv's base
+    interpreter.  The unit hides the homes (``ProtectHome=yes``) and ``/tmp`` and ``/var/tmp``
+    (``PrivateTmp=yes``) from the service, but the checkout may lie below ``/root`` or
+    ``/tmp``, and this machine's interpreter is a pyenv build below ``/root``.  The harness
+    shows them all in the guest (:func:`tests.hil.uml.guest_dirs`); for the service,
+    ``ProtectHome=tmpfs`` keeps the homes hidden (an empty tmpfs instead of an inaccessible
+    directory) and ``BindReadOnlyPaths=`` puts just those directories back, read-only.  A
+    gateway's venv is built from /usr/bin/python3 below /opt (install.sh) and needs none of
+    this.
     """
-    base = Path(sys.base_prefix).resolve()
-    homes = [Path("/root"), Path("/home"), Path("/run/user")]
-    if not any(base.is_relative_to(h) for h in homes):
+    dirs = [Path(d) for d in guest_dirs()]
+    in_home = [d for d in dirs if any(d.is_relative_to(h) for h in HOMES)]
+    in_tmp = [d for d in dirs if any(d.is_relative_to(t) for t in PRIVATE_TMP)]
+    if not in_home and not in_tmp:
         return ""
-    return textwrap.dedent(
-        f"""\
-        # tests/hil/test_systemd_service.py: this machine's Python lives below a home
-        # directory ({base}); see drop_in() there. Not needed on a gateway.
-        [Service]
-        ProtectHome=tmpfs
-        BindReadOnlyPaths={base}
-        """
-    )
+    lines = [
+        "# tests/hil/test_systemd_service.py: the checkout or its Python lies where the unit",
+        "# hides it from the service; see drop_in() there. Not needed on a gateway.",
+        "[Service]",
+    ]
+    if in_home:
+        lines.append("ProtectHome=tmpfs")
+    lines.append("BindReadOnlyPaths=" + " ".join(unit_path(d) for d in sorted(in_home + in_tmp)))
+    return "\n".join(lines) + "\n"
 
 
 def guest_config() -> str:
