@@ -33,6 +33,7 @@ import pytest
 
 from estimator_svc.cli import main as cli_main
 from estimator_svc.config import load
+from tests.hil.systemd_uml import unit_path
 
 REPO = Path(__file__).resolve().parents[1]
 DEPLOY = REPO / "deploy"
@@ -140,7 +141,8 @@ def test_verify_is_clean(tmp_path: Path) -> None:
     text = UNIT.read_text()
     assert text.count(SHIPPED_EXEC) == 1
     copy = tmp_path / UNIT.name
-    copy.write_text(text.replace(SHIPPED_EXEC, str(venv_exec)))
+    # Quoted: the checkout, which holds the venv, may lie at a path with spaces.
+    copy.write_text(text.replace(SHIPPED_EXEC, unit_path(venv_exec)))
     res = _run([analyze, "verify", "--man=no", str(copy)])
     lines = (res.stdout + res.stderr).splitlines()
     ours = [ln for ln in lines if str(copy) in ln or UNIT.name in ln]
