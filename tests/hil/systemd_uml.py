@@ -24,16 +24,16 @@ How a boot goes
    read-write (hostfs) at ``/run/hil/results``; mounts the checkout and the interpreter's
    directories back at their host paths where those tmpfs cover them (read-only hostfs
    mounts, e.g. of a checkout below ``/tmp``); mounts the results directory at its host path
-   too; loads the ``overlay``
-   and CAN modules; puts an overlay on ``/etc`` (and ``writable_dirs``) whose upper layer is
-   on the ``/run`` tmpfs and starts with ``files/`` and an empty ``fstab`` -- the guest's
-   ``/etc`` is writable, the host's is never written; mounts a tmpfs on
-   ``/etc/systemd/system`` (hides the host's enabled units) and copies ``units/`` there;
-   makes ``expose_dirs`` reachable; brings up ``lo`` and ``vcan0``...; then runs ``exec
-   /lib/systemd/systemd --unit=hil.target --machine-id=ID`` with ``SYSTEMD_GENERATOR_PATH``
-   set to an empty directory (no generator runs: nothing is derived from the host's fstab,
-   crypttab or init scripts) and ``container=`` set empty (else a ``/.dockerenv`` on the host
-   root makes systemd believe it runs in docker; it detects ``uml`` instead).
+   too; loads the ``overlay`` and CAN modules; puts an overlay on ``/etc`` (and
+   ``writable_dirs``) whose upper layer is on the ``/run`` tmpfs and starts with ``files/``
+   and an empty ``fstab`` -- the guest's ``/etc`` is writable, the host's is never written;
+   mounts a tmpfs on ``/etc/systemd/system`` (hides the host's enabled units) and copies
+   ``units/`` there; makes ``expose_dirs`` reachable; brings up ``lo`` and ``vcan0``...; then
+   runs ``exec /lib/systemd/systemd --unit=hil.target --machine-id=ID`` with
+   ``SYSTEMD_GENERATOR_PATH`` set to an empty directory (no generator runs: nothing is derived
+   from the host's fstab, crypttab or init scripts) and ``container=`` set empty (else a
+   ``/.dockerenv`` on the host root makes systemd believe it runs in docker; it detects
+   ``uml`` instead).
 3. systemd: ``hil.target`` wants ``basic.target``, ``hil-test.service`` and ``boot_units``.
    Units that would change the host were its root writable, or that manage disks, are always
    masked (:data:`SAFETY_MASKED_UNITS`); units that only cost boot time or fail for lack of
