@@ -199,7 +199,7 @@ def handover(log_dir: Path, n: int = 20000) -> dict[str, dict[str, float]]:
                 if mcap is not None:
                     for msg in frames:
                         mcap.record(mlog.RX, 0, frame_values(msg))
-                    svc.outputs.record_period(0, result, svc.state)
+                    svc.outputs.record_period(0, result, svc.state, svc.cfg.corners)
                     mcap.record(mlog.LOOP, 0, (1, 10.0, 1, 0))
                 if zen is not None:
                     zen.publish_estimate(0, svc.published)

@@ -62,12 +62,15 @@ ZERO_MEANS_SOMETHING = {
     "plausibility.stuck_frames",  # off
     "plausibility.standstill_mps",
     "vehicle.air_drag_kg_per_m",
+    "car.brake_front_share",  # a rear brake only
+    "car.rolling_resistance",
+    "car.air_drag_kg_per_m",
 }
 """Numeric keys for which default.toml documents 0 as a valid setting."""
 
 CHOICES = re.compile(
     r"bus\.interface|e2e\.algorithm|e2e\.messages\.[^.]+\.algorithm|loop\.output_worker"
-    r"|estimator\.(kind|corner)|zenoh\.mode"
+    r"|estimator\.(kind|corner)|zenoh\.mode|reference\.vehicle_speed|car\.driven_axle"
 )
 """String keys with a fixed set of values."""
 EMPTY_IS_BROKEN = re.compile(
@@ -258,7 +261,9 @@ def _strings(dotted: str, value: str, effective: dict[str, Any]) -> list[tuple[s
             ("signal not in the DBC", f"{message}.NoSuchSignal"),
         ]
     m = re.fullmatch(r"outputs\.([^.]+)\.(message|signals\.[^.]+)", dotted)
-    if m and _get(effective, ("outputs", m.group(1), "message")):  # "" disables the frame
+    # "" disables a frame; a car's frames are resolved only where corners are estimated.
+    used = m and (m.group(1) in ("estimate", "status") or effective["estimator"]["corners"])
+    if m and used and _get(effective, ("outputs", m.group(1), "message")):
         out.append(("name not in the DBC", "NoSuchName"))
     if re.fullmatch(r"e2e\.messages\.[^.]+\.(counter|checksum)", dotted):
         out.append(("signal not in the DBC", "NoSuchSignal"))
@@ -279,6 +284,8 @@ def _lists(dotted: str) -> list[tuple[str, Any]]:
         ]
     if dotted in ("zenoh.listen", "zenoh.connect"):
         return [("number", [5]), ("empty string", [""]), ("not an endpoint", ["localhost"])]
+    if dotted == "estimator.corners":
+        return [("number", [1]), ("unknown corner", ["XX"]), ("twice", ["FL", "FL"])]
     assert dotted == "dbc.files", dotted
     return [
         ("empty", []),

@@ -259,5 +259,5 @@ def test_the_worker_polls_once_a_period_of_a_slow_loop(
 
 
 def test_the_worker_of_a_fast_loop_polls_at_poll_s() -> None:
-    worker = ow.OutputWorker(None, {}, 0, None, "FL", {}, poll_s=0.001)
+    worker = ow.OutputWorker(None, {}, 0, None, ("FL",), {}, poll_s=0.001)
     assert pickle.loads(worker._setup)["poll_s"] == ow.POLL_S

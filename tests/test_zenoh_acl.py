@@ -97,7 +97,7 @@ def test_the_secure_config_is_tls_only_loopback_deny_by_default(
     assert extra["transport/auth/usrpwd/password"] not in repr(zc)
     # Even a tcp endpoint added by mistake does not open: the session allows TLS links only.
     tcp = dataclasses.replace(zc, listen=(f"tcp/127.0.0.1:{_free_port()}",))
-    out = ZenohOutput(tcp, "FL", cfg.raw)
+    out = ZenohOutput(tcp, ("FL",), cfg.raw)
     with pytest.raises(Exception, match="(?i)unsupported protocol: tcp"):
         try:
             out.open()
@@ -224,7 +224,7 @@ def test_only_the_authenticated_reader_receives_and_nobody_else_gets_in(
     reader_cert = cert(d, "estimator-reader")
     creds = ("--user", "reader", "--password", READER_PASSWORD)
     svc_id = (*cert(d, "service"), "--user", "estimator-svc", "--password", svc_password)
-    out = ZenohOutput(zc, "FL", cfg.raw)
+    out = ZenohOutput(zc, ("FL",), cfg.raw)
     out.open()
     stop = threading.Event()
     feeder = threading.Thread(target=_feed, args=(out, stop), daemon=True)

@@ -98,6 +98,7 @@ TOPICS: dict[str, dict[str, Any]] = {
             **_bool("observable", "valid"),
             "surface": {"type": "integer"},
             "state": {"type": "string"},
+            "corner": {"type": "string"},
         },
     ),
     "/observer": _schema(
@@ -128,8 +129,41 @@ TOPICS: dict[str, dict[str, Any]] = {
         },
     ),
 }
+_ARRAY = {"type": "array", "items": {"type": ["number", "null"]}}
+TOPICS.update(
+    {
+        "/car/inputs": _schema(
+            "friction_estimator.CarInputs",
+            {
+                "wheel_radps": _ARRAY,
+                "brake_nm": _ARRAY,
+                **_num("drive_nm", "accel_mps2", "speed_mps"),
+                "valid": {"type": "boolean"},
+            },
+        ),
+        "/reference": _schema(
+            "friction_estimator.GroundSpeed",
+            _num(
+                "speed_mps",
+                "sigma_mps",
+                "accel_mps2",
+                "specific_force_mps2",
+                "bias_mps2",
+                "grade_mps2",
+            ),
+        ),
+        "/vehicle": _schema(
+            "friction_estimator.Vehicle",
+            {
+                **_num("xi_front", "xi_rear", "xi_lowest", "band_lowest"),
+                **_bool("valid_front", "valid_rear", "valid_lowest"),
+                "lowest_corner": {"type": ["string", "null"]},
+            },
+        ),
+    }
+)
 TOPIC_IDS = {name: i for i, name in enumerate(TOPICS)}
-RX, TX, INPUTS, ESTIMATE, OBSERVER, LOOP, LOG = range(len(TOPICS))
+RX, TX, INPUTS, ESTIMATE, OBSERVER, LOOP, LOG, CAR_INPUTS, REFERENCE, VEHICLE = range(len(TOPICS))
 _FOXGLOVE_LEVEL = {logging.DEBUG: 1, logging.INFO: 2, logging.WARNING: 3, logging.ERROR: 4}
 
 
@@ -167,7 +201,7 @@ def _encode(topic: int, values: tuple[Any, ...]) -> dict[str, Any]:
             "fresh_wheel": fresh,
         }
     if topic == ESTIMATE:
-        xi, mu, conf, band, obs, valid, surface, state = values
+        xi, mu, conf, band, obs, valid, surface, state, corner = values
         return {
             "xi": _clean(xi),
             "mu": _clean(mu),
@@ -177,6 +211,26 @@ def _encode(topic: int, values: tuple[Any, ...]) -> dict[str, Any]:
             "valid": valid,
             "surface": surface,
             "state": state,
+            "corner": corner,
+        }
+    if topic == CAR_INPUTS:
+        wheel, brake, drive, accel, speed, valid = values
+        return {
+            "wheel_radps": [_clean(w) for w in wheel],
+            "brake_nm": [_clean(b) for b in brake],
+            "drive_nm": _clean(drive),
+            "accel_mps2": _clean(accel),
+            "speed_mps": _clean(speed),
+            "valid": valid,
+        }
+    if topic == REFERENCE:
+        names = TOPICS["/reference"]["properties"]
+        return {k: _clean(v) for k, v in zip(names, values, strict=True)}
+    if topic == VEHICLE:
+        names = TOPICS["/vehicle"]["properties"]
+        return {
+            k: (_clean(v) if isinstance(v, float) else v)
+            for k, v in zip(names, values, strict=True)
         }
     if topic == OBSERVER:
         x, e, nu, f3 = values

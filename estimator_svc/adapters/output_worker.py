@@ -49,6 +49,8 @@ log = logging.getLogger("estimator_svc.outputs")
 
 PUB_ESTIMATE = 100
 PUB_STATUS = 101
+PUB_VEHICLE = 102
+PUB_REFERENCE = 103
 """Record kinds after the MCAP topics (`mcap_log.RX` .. `mcap_log.LOG`)."""
 PENDING_LIMIT = 8 << 20
 """Bytes held for a stalled worker before periods are dropped (~20 s of records)."""
@@ -108,7 +110,7 @@ class OutputWorker:
     ----------
     log_cfg, metadata, clock_offset_ns
         As for `McapLogger` (``log_cfg`` None: no log).
-    zenoh_cfg, corner, effective_config
+    zenoh_cfg, corners, effective_config
         As for `ZenohOutput` (``zenoh_cfg`` None: no Zenoh).
     loop_cpus
         The control loop's CPUs, which the worker leaves alone.
@@ -123,7 +125,7 @@ class OutputWorker:
         metadata: dict[str, dict[str, str]],
         clock_offset_ns: int,
         zenoh_cfg: ZenohConfig | None,
-        corner: str,
+        corners: tuple[str, ...],
         effective_config: dict[str, Any],
         loop_cpus: tuple[int, ...] = (),
         poll_s: float = POLL_S,
@@ -136,7 +138,7 @@ class OutputWorker:
                 "metadata": metadata,
                 "offset_ns": clock_offset_ns,
                 "zenoh": zenoh_cfg,
-                "corner": corner,
+                "corners": corners,
                 "config": effective_config,
             }
         )
@@ -389,6 +391,12 @@ class WorkerZenoh:
     def publish_status(self, t_mono_ns: int, fields: dict[str, Any]) -> None:
         self.worker.put(PUB_STATUS, t_mono_ns, fields)
 
+    def publish_vehicle(self, t_mono_ns: int, fields: dict[str, Any]) -> None:
+        self.worker.put(PUB_VEHICLE, t_mono_ns, dict(fields))
+
+    def publish_reference(self, t_mono_ns: int, fields: dict[str, Any]) -> None:
+        self.worker.put(PUB_REFERENCE, t_mono_ns, dict(fields))
+
     def close(self) -> None:
         self.is_open = False
 
@@ -502,7 +510,7 @@ def worker_main(data_fd: int, back_fd: int) -> int:
             logger = mlog.McapLogger(setup["log"], setup["metadata"], setup["offset_ns"])
             logger.start()
         if setup["zenoh"] is not None:
-            zen = ZenohOutput(setup["zenoh"], setup["corner"], setup["config"])
+            zen = ZenohOutput(setup["zenoh"], setup["corners"], setup["config"])
             zen.open()
     except Exception as exc:  # reported to the service, which fails its start with it
         os.write(back_fd, _frame({"error": f"{type(exc).__name__}: {exc}"}))
@@ -538,10 +546,13 @@ def worker_main(data_fd: int, back_fd: int) -> int:
                         if record is not None:
                             record(kind, t_ns, tuple(values))
                     elif zen is not None:
-                        if kind == PUB_ESTIMATE:
-                            zen.publish_estimate(t_ns, values)
-                        else:
-                            zen.publish_status(t_ns, values)
+                        publish = {
+                            PUB_ESTIMATE: zen.publish_estimate,
+                            PUB_STATUS: zen.publish_status,
+                            PUB_VEHICLE: zen.publish_vehicle,
+                            PUB_REFERENCE: zen.publish_reference,
+                        }[kind]
+                        publish(t_ns, values)
         if logger is not None:
             queue_peak = max(queue_peak, logger.queued)
         now = time.monotonic()

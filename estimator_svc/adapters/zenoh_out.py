@@ -2,11 +2,13 @@
 
 Key space, under ``<prefix>/<vehicle_id>``:
 
-* ``friction/<corner>``: every estimate (JSON, schema `ESTIMATE_SCHEMA`);
+* ``friction/<corner>``: every estimate of each corner (JSON, schema `ESTIMATE_SCHEMA`);
+* ``friction/vehicle``: a car's friction per axle and the lowest (`VEHICLE_SCHEMA`);
+* ``reference``: the ground speed a car's corners use (`REFERENCE_SCHEMA`);
 * ``status``: the service's health at the status period (schema `STATUS_SCHEMA`);
 * ``alive``: a liveliness token while the service runs;
-* a queryable on ``friction/<corner>``, ``status`` and ``config`` answers the latest
-  estimate, the latest status and the effective configuration (passwords and inline private
+* a queryable on every key answers its latest payload, and ``config`` the effective
+  configuration (passwords and inline private
   keys redacted, `redact_secrets`).
 
 Payloads carry their schema name and version and two times: ``t_mono_ns`` (the
@@ -38,6 +40,10 @@ log = logging.getLogger("estimator_svc.zenoh")
 
 ESTIMATE_SCHEMA = "friction_estimator.Estimate"
 STATUS_SCHEMA = "friction_estimator.Status"
+VEHICLE_SCHEMA = "friction_estimator.Vehicle"
+REFERENCE_SCHEMA = "friction_estimator.GroundSpeed"
+CORNER_NAMES = ("FL", "FR", "RL", "RR")
+"""Corner names by their code in the estimate's ``corner`` field."""
 SCHEMA_VERSION = 1
 QUERY_QUEUE = 64
 PUBLISH_INTERVAL_S = 0.005
@@ -113,10 +119,16 @@ def _payload(schema: str, t_mono_ns: int, fields: dict[str, Any]) -> bytes:
 class ZenohOutput:
     """Publishers, liveliness token and queryable of one service."""
 
-    def __init__(self, zc: ZenohConfig, corner: str, effective_config: dict[str, Any]) -> None:
+    def __init__(
+        self, zc: ZenohConfig, corners: tuple[str, ...], effective_config: dict[str, Any]
+    ) -> None:
         self.zc = zc
         base = f"{zc.prefix}/{zc.vehicle_id}"
-        self.key_estimate = f"{base}/friction/{corner}"
+        self.corners = corners
+        self.key_corner = {c: f"{base}/friction/{c}" for c in corners}
+        self.key_estimate = self.key_corner[corners[0]]
+        self.key_vehicle = f"{base}/friction/vehicle"
+        self.key_reference = f"{base}/reference"
         self.key_status = f"{base}/status"
         self.key_config = f"{base}/config"
         self.key_alive = f"{base}/alive"
@@ -128,8 +140,8 @@ class ZenohOutput:
             },
             default=str,
         ).encode()
-        self.latest_estimate: bytes | None = None
-        self.latest_status: bytes | None = None
+        self.latest: dict[str, bytes] = {}
+        """The latest payload of each key, which the queryable answers."""
         self.published = 0
         self.dropped = 0
         self.queries = 0
@@ -161,7 +173,10 @@ class ZenohOutput:
         # BLOCK: only the publisher thread waits for a slow subscriber; the loop never does
         # (the outbox is bounded and drops, counted, if the thread falls behind).
         block = zenoh.CongestionControl.BLOCK
-        for key in (self.key_estimate, self.key_status):
+        keys = [*self.key_corner.values(), self.key_status]
+        if len(self.corners) > 1:
+            keys += [self.key_vehicle, self.key_reference]
+        for key in keys:
             self._pubs[key] = self._session.declare_publisher(
                 key, congestion_control=block, express=True
             )
@@ -183,10 +198,7 @@ class ZenohOutput:
         while box:
             key, schema, t_mono_ns, fields = box.popleft()
             payload = _payload(schema, t_mono_ns, fields)
-            if key == self.key_estimate:
-                self.latest_estimate = payload
-            else:
-                self.latest_status = payload
+            self.latest[key] = payload
             self._put(key, payload)
 
     def _on_query(self, query: Any) -> None:
@@ -203,14 +215,10 @@ class ZenohOutput:
             except queue.Empty:
                 continue
             self.queries += 1
-            answers = {
-                self.key_estimate: self.latest_estimate,
-                self.key_status: self.latest_status,
-                self.key_config: self._config_payload,
-            }
+            answers = {**self.latest, self.key_config: self._config_payload}
             try:
                 for key, payload in answers.items():
-                    if payload is not None and query.key_expr.intersects(key):
+                    if query.key_expr.intersects(key):
                         query.reply(key, payload)
             except Exception as exc:  # a query whose peer went away
                 log.debug("query not answered: %s", exc)
@@ -231,8 +239,21 @@ class ZenohOutput:
         self._outbox.append((key, schema, t_mono_ns, dict(fields)))
 
     def publish_estimate(self, t_mono_ns: int, fields: dict[str, Any]) -> None:
-        """Queue one estimate for publishing (field names of ``outputs.estimate``)."""
-        self._offer(self.key_estimate, ESTIMATE_SCHEMA, t_mono_ns, fields)
+        """Queue one corner's estimate for publishing (field names of ``outputs.estimate``;
+        its ``corner`` code picks the key)."""
+        code = fields.get("corner")
+        key = self.key_estimate
+        if code is not None and 0 <= int(code) < len(CORNER_NAMES):
+            key = self.key_corner.get(CORNER_NAMES[int(code)], key)
+        self._offer(key, ESTIMATE_SCHEMA, t_mono_ns, fields)
+
+    def publish_vehicle(self, t_mono_ns: int, fields: dict[str, Any]) -> None:
+        """Queue the car's friction per axle and the lowest."""
+        self._offer(self.key_vehicle, VEHICLE_SCHEMA, t_mono_ns, fields)
+
+    def publish_reference(self, t_mono_ns: int, fields: dict[str, Any]) -> None:
+        """Queue the ground speed the corners use."""
+        self._offer(self.key_reference, REFERENCE_SCHEMA, t_mono_ns, fields)
 
     def publish_status(self, t_mono_ns: int, fields: dict[str, Any]) -> None:
         """Queue the service's health for publishing."""

@@ -18,7 +18,7 @@ import re
 import shutil
 import sys
 import tomllib
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -38,8 +38,9 @@ from estimator_svc.adapters.can.spec import (
 from estimator_svc.adapters.mcap_log import LogConfig
 from estimator_svc.adapters.zenoh_out import ZenohConfig
 from estimator_svc.core.estimator import EstimatorKind
+from estimator_svc.core.ground_speed import GroundSpeedConfig, default_ground_speed_config
 from estimator_svc.core.params import QuarterVehicleParams, paper_parameters
-from estimator_svc.core.vehicle import CORNERS
+from estimator_svc.core.vehicle import CORNERS, CornerParams, VehicleParams
 from estimator_svc.errors import ConfigError
 
 BUILTIN_PREFIX = "builtin:"
@@ -54,7 +55,32 @@ ESTIMATE_FIELDS = (
     "xi_band",
 )
 STATUS_FIELDS = ("state", "loop_lag_max", "loop_overruns", "input_timeouts", "bad_frames")
+VEHICLE_FIELDS = (
+    "xi_front",
+    "xi_rear",
+    "xi_lowest",
+    "lowest_corner",
+    "valid_front",
+    "valid_rear",
+    "valid_lowest",
+    "band_lowest",
+)
+GROUND_SPEED_FIELDS = ("speed", "sigma", "valid", "accel_bias")
 INPUT_NAMES = ("vehicle_speed", "wheel_speed", "brake")
+"""The inputs of a one-corner configuration (``estimator.corners`` empty)."""
+CAR_BRAKES = ("brake_front", "brake_rear", "brake_total")
+"""Brake inputs that several corners share: an axle's total, the car's total."""
+CAR_INPUTS = (
+    "vehicle_speed",
+    *(f"wheel_speed_{c.lower()}" for c in CORNERS),
+    *(f"brake_{c.lower()}" for c in CORNERS),
+    *CAR_BRAKES,
+    "long_accel",
+    "drive_torque",
+)
+"""The inputs of a configuration that estimates several corners."""
+REFERENCES = ("independent", "wheel-derived")
+DRIVEN_AXLES = ("front", "rear", "all")
 
 VEHICLE_RANGES: dict[str, tuple[float, float, bool]] = {
     "mass_kg": (0.0, 10_000.0, True),
@@ -123,8 +149,32 @@ class LoopConfig:
 class EstimatorSection:
     kind: EstimatorKind
     corner: str
+    """The corner of a one-corner configuration."""
+    corners: tuple[str, ...]
+    """The corners estimated in one loop (empty: ``corner`` alone, the one-corner model)."""
     speed_sigma_mps: float
     wheel_sigma_radps: float
+
+
+@dataclass(frozen=True)
+class ReferenceSection:
+    """What the vehicle-speed input is (``[reference]``), and the ground-speed filter."""
+
+    vehicle_speed: str
+    """``independent`` (a ground speed: GNSS, optical, a test rig) or ``wheel-derived``
+    (computed from the wheels, as an ABS's reference is)."""
+    ground_speed: GroundSpeedConfig
+
+
+@dataclass(frozen=True)
+class CarSection:
+    """The car around the estimated corners (``[car]``)."""
+
+    params: VehicleParams
+    brake_front_share: float
+    """Share of a total brake torque on the front axle [-]."""
+    drive_ratio: float
+    """Torque at the driven wheels per unit of the drive-torque input [-]."""
 
 
 @dataclass(frozen=True)
@@ -138,32 +188,31 @@ class ServiceConfig:
     inputs: dict[str, InputSource]
     estimate: OutputMessage | None
     status: OutputMessage | None
+    vehicle_output: OutputMessage | None
+    """The car's friction per axle and the lowest (a car only)."""
+    ground_speed_output: OutputMessage | None
+    """The ground speed the corners use (a car only)."""
     loop: LoopConfig
     estimator: EstimatorSection
     vehicle: QuarterVehicleParams
     zenoh: ZenohConfig
     log: LogConfig
     plausibility: PlausibilityConfig
+    reference: ReferenceSection
+    car: CarSection
+    """The car around the corners (used when ``estimator.corners`` lists several)."""
     source: str = "<defaults>"
     raw: dict[str, Any] = field(default_factory=dict, repr=False, compare=False)
     """The merged TOML tables, for logging the effective configuration."""
 
+    @property
+    def corners(self) -> tuple[str, ...]:
+        """The estimated corners: several (a car) or ``estimator.corner`` alone."""
+        return self.estimator.corners or (self.estimator.corner,)
+
     def can_spec(self) -> CanSpec:
         """What the CAN mapping is resolved from."""
-        quantity = {
-            "vehicle_speed": (Measured.SPEED, 0.0, self.estimator.speed_sigma_mps),
-            "wheel_speed": (
-                Measured.WHEEL_SPEED,
-                self.vehicle.wheel_radius_m,
-                self.estimator.wheel_sigma_radps,
-            ),
-            "brake": (Measured.TORQUE, 0.0, 0.0),
-        }
-        inputs = tuple(
-            InputSpec(name, measured, src, radius, sigma)
-            for name, src in self.inputs.items()
-            for measured, radius, sigma in (quantity[name],)
-        )
+        inputs = tuple(self._input_spec(name, src) for name, src in self.inputs.items())
         return CanSpec(
             dbc_files=self.dbc_files,
             e2e=self.e2e,
@@ -171,8 +220,26 @@ class ServiceConfig:
             inputs=inputs,
             estimate=self.estimate,
             status=self.status,
+            vehicle=self.vehicle_output if self.estimator.corners else None,
+            ground_speed=self.ground_speed_output if self.estimator.corners else None,
             plausibility=self.plausibility,
         )
+
+    def _input_spec(self, name: str, src: InputSource) -> InputSpec:
+        """An input's quantity, and for a wheel its radius and noise."""
+        if name == "vehicle_speed":
+            return InputSpec(name, Measured.SPEED, src, 0.0, self.estimator.speed_sigma_mps)
+        if name.startswith("wheel_speed"):
+            radius = self.vehicle.wheel_radius_m
+            if self.estimator.corners:
+                corner = CORNERS.index(name.rsplit("_", 1)[1].upper())
+                radius = self.car.params.corners[corner].wheel_radius_m
+            return InputSpec(
+                name, Measured.WHEEL_SPEED, src, radius, self.estimator.wheel_sigma_radps
+            )
+        if name == "long_accel":
+            return InputSpec(name, Measured.ACCELERATION, src)
+        return InputSpec(name, Measured.TORQUE, src, pressure_ok=name.startswith("brake"))
 
 
 def default_tables() -> dict[str, Any]:
@@ -544,14 +611,140 @@ def _loop(t: _Table) -> LoopConfig:
 
 
 def _estimator(t: _Table) -> EstimatorSection:
+    corners = t.raw("corners")
+    if not isinstance(corners, list) or not all(isinstance(c, str) for c in corners):
+        raise ConfigError(t.key("corners"), f"must be a list of corner names, got {corners!r}")
+    for c in corners:
+        if c not in CORNERS:
+            raise ConfigError(t.key("corners"), f"must name corners of {CORNERS}, got {c!r}")
+    if len(set(corners)) != len(corners):
+        raise ConfigError(t.key("corners"), f"lists a corner twice: {corners!r}")
     es = EstimatorSection(
         kind=EstimatorKind(t.string("kind", choices=tuple(k.value for k in EstimatorKind))),
         corner=t.string("corner", choices=CORNERS),
+        corners=tuple(c for c in CORNERS if c in corners),
         speed_sigma_mps=t.number("speed_sigma_mps", lo=0.0, lo_open=True, hi=10.0),
         wheel_sigma_radps=t.number("wheel_sigma_radps", lo=0.0, lo_open=True, hi=10.0),
     )
     t.done()
     return es
+
+
+def _reference(t: _Table) -> ReferenceSection:
+    base = default_ground_speed_config()
+    gs = replace(
+        base,
+        accel_sigma_mps2=t.number("accel_sigma_mps2", lo=0.0, lo_open=True, hi=10.0),
+        slip_stiffness=t.number("slip_stiffness", lo=1.0, hi=1000.0),
+        independent_sigma_mps=t.number("independent_sigma_mps", lo=0.0, lo_open=True, hi=10.0),
+    )
+    ref = ReferenceSection(
+        vehicle_speed=t.string("vehicle_speed", choices=REFERENCES), ground_speed=gs
+    )
+    t.done()
+    return ref
+
+
+def _car(t: _Table, model: QuarterVehicleParams) -> CarSection:
+    """The ``[car]`` table: the whole car, and each corner where it differs."""
+    front = t.number("front_load_share", lo=0.05, hi=0.95)
+    driven_axle = t.string("driven_axle", choices=DRIVEN_AXLES)
+    ct = t.table("corners")
+    corners = []
+    for c in CORNERS:
+        share = 0.5 * (front if c.startswith("F") else 1.0 - front)
+        if c in ct.data:
+            k = ct.table(c)
+            radius = k.number("wheel_radius_m", model.wheel_radius_m, lo=0.1, hi=2.0)
+            share = k.number("load_share", share, lo=0.0, lo_open=True, hi=1.0)
+            gain = k.number("brake_gain", 1.0, lo=0.0, lo_open=True, hi=100.0)
+            k.done()
+        else:
+            ct.seen.add(c)
+            radius, gain = model.wheel_radius_m, 1.0
+        corners.append(CornerParams(wheel_radius_m=radius, load_share=share, brake_gain=gain))
+    ct.done()
+    total = sum(cp.load_share for cp in corners)
+    if not math.isclose(total, 1.0, abs_tol=1e-6):
+        raise ConfigError(
+            t.key("corners"), f"the corners' load_share must add up to 1, got {total:g}"
+        )
+    driven = tuple(
+        driven_axle == "all" or (c.startswith("F") == (driven_axle == "front")) for c in CORNERS
+    )
+    params = VehicleParams(
+        mass_kg=t.number("mass_kg", lo=100.0, hi=100_000.0),
+        wheelbase_m=t.number("wheelbase_m", lo=0.5, hi=20.0),
+        cg_height_m=t.number("cg_height_m", lo=0.05, hi=5.0),
+        corners=(corners[0], corners[1], corners[2], corners[3]),
+        driven=(driven[0], driven[1], driven[2], driven[3]),
+        rolling_resistance=t.number("rolling_resistance", lo=0.0, hi=0.2),
+        air_drag_kg_per_m=t.number("air_drag_kg_per_m", lo=0.0, hi=20.0),
+    )
+    car = CarSection(
+        params=params,
+        brake_front_share=t.number("brake_front_share", lo=0.0, hi=1.0),
+        drive_ratio=t.number("drive_ratio", lo=0.0, lo_open=True, hi=1000.0),
+    )
+    t.done()
+    return car
+
+
+def _inputs(
+    t: _Table, estimator: EstimatorSection, reference: ReferenceSection
+) -> dict[str, InputSource]:
+    """The mapped inputs the configuration's mode uses: one corner's (vehicle speed, wheel
+    speed, brake), or a car's (its corners' wheel speeds, one kind of brake input, the
+    acceleration, the drive torque and vehicle speed where given)."""
+    tables = {name: _input(t.table(name)) for name in list(t.data) if name != "timeout_factor"}
+    for name in tables:
+        if name not in INPUT_NAMES and name not in CAR_INPUTS:
+            known = ", ".join(dict.fromkeys((*INPUT_NAMES, *CAR_INPUTS)))
+            raise ConfigError(t.key(name), f"unknown input (known: {known})")
+    corners = estimator.corners
+    if not corners:
+        for name in tables:
+            if name not in INPUT_NAMES:
+                raise ConfigError(
+                    t.key(name), "is a car's input: list the corners in estimator.corners"
+                )
+        for name in INPUT_NAMES:
+            if name not in tables:
+                raise ConfigError(t.key(name), "is required")
+        return {name: tables[name] for name in INPUT_NAMES}
+    needed = [f"wheel_speed_{c.lower()}" for c in corners] + ["long_accel"]
+    if reference.vehicle_speed == "independent":
+        needed.append("vehicle_speed")
+    for name in needed:
+        if name not in tables:
+            raise ConfigError(t.key(name), f"is required to estimate {', '.join(corners)}")
+    per_corner = [f"brake_{c.lower()}" for c in corners]
+    axles = [
+        a
+        for a, side in (("brake_front", "F"), ("brake_rear", "R"))
+        if any(c.startswith(side) for c in corners)
+    ]
+    kinds = {
+        "per corner": [n for n in tables if n.startswith("brake_") and n not in CAR_BRAKES],
+        "per axle": [n for n in tables if n in ("brake_front", "brake_rear")],
+        "total": [n for n in tables if n == "brake_total"],
+    }
+    given = [k for k, names in kinds.items() if names]
+    if len(given) > 1:
+        raise ConfigError(
+            t.key(kinds[given[1]][0]),
+            f"one kind of brake input, not both {given[0]} and {given[1]}",
+        )
+    brake = {"per corner": per_corner, "per axle": axles, "total": ["brake_total"]}
+    wanted = brake[given[0]] if given else per_corner
+    for name in wanted:
+        if name not in tables:
+            raise ConfigError(t.key(name), f"is required to estimate {', '.join(corners)}")
+    active = [*needed, *wanted]
+    for name in ("vehicle_speed", "drive_torque"):
+        if name in tables and name not in active:
+            active.append(name)
+    return {name: tables[name] for name in active}
 
 
 def _log(t: _Table) -> LogConfig:
@@ -576,17 +769,21 @@ def from_tables(tables: dict[str, Any], base_dir: Path, source: str = "<tables>"
     bus = _bus(top.table("bus"))
     dbc_files = _dbc_files(top.table("dbc"), base_dir)
     e2e = _e2e(top.table("e2e"))
+    estimator = _estimator(top.table("estimator"))
+    reference = _reference(top.table("reference"))
     i = top.table("inputs")
     timeout_factor = i.number("timeout_factor", lo=1.0, hi=1000.0)
-    inputs = {name: _input(i.table(name)) for name in INPUT_NAMES}
+    inputs = _inputs(i, estimator, reference)
     i.done()
     o = top.table("outputs")
     estimate = _output(o.table("estimate"), ESTIMATE_FIELDS)
     status = _output(o.table("status"), STATUS_FIELDS)
+    vehicle_out = _output(o.table("vehicle"), VEHICLE_FIELDS)
+    ground_out = _output(o.table("ground_speed"), GROUND_SPEED_FIELDS)
     o.done()
     loop = _loop(top.table("loop"))
-    estimator = _estimator(top.table("estimator"))
     vehicle = _vehicle(top.table("vehicle"))
+    car = _car(top.table("car"), vehicle)
     zenoh = _zenoh(top.table("zenoh"))
     log_cfg = _log(top.table("log"))
     plausibility = _plausibility(top.table("plausibility"))
@@ -599,12 +796,16 @@ def from_tables(tables: dict[str, Any], base_dir: Path, source: str = "<tables>"
         inputs=inputs,
         estimate=estimate,
         status=status,
+        vehicle_output=vehicle_out,
+        ground_speed_output=ground_out,
         loop=loop,
         estimator=estimator,
         vehicle=vehicle,
         zenoh=zenoh,
         log=log_cfg,
         plausibility=plausibility,
+        reference=reference,
+        car=car,
         source=source,
         raw=tables,
     )

@@ -17,7 +17,7 @@ of periods since the last call, and publishes the `PeriodResult` wherever it wan
 from __future__ import annotations
 
 import math
-from typing import NamedTuple
+from typing import Any, NamedTuple, Protocol
 
 import numpy as np
 
@@ -91,18 +91,66 @@ class ObserverView(NamedTuple):
     f3: float
 
 
+class VehicleEstimate(NamedTuple):
+    """The car's friction from its corners: per axle, and the lowest.
+
+    Each is the corner of lowest friction (highest xi) among the valid ones of its set, with
+    that corner's band: the conservative reading of a split road. None where no corner of the
+    set is valid.
+    """
+
+    front: Published | None
+    rear: Published | None
+    lowest: Published | None
+    lowest_corner: str | None
+
+
 class PeriodResult(NamedTuple):
     """What one period did."""
 
-    inputs: Inputs
-    estimate: Published
+    inputs: Any
+    """The period's `Inputs` (one corner) or `car_pipeline.CarInputs` (a car)."""
+    estimates: tuple[Published, ...]
+    """The published estimate of each corner, in the configuration's corner order."""
     stepped: bool
     """Whether the observer stepped (a new estimate) in this period."""
     observer: ObserverView | None
+    """The first corner's observer internals, where it stepped."""
     restarted: bool
     """Whether the observer (re)started from the measurements in this period."""
     diverged: np.ndarray | None
     """The state that diverged, if the observer was re-initialised in this period."""
+    reference: Any = None
+    """The ground speed the corners used (`core.ground_speed.GroundSpeed`), for a car."""
+    vehicle: VehicleEstimate | None = None
+
+    @property
+    def estimate(self) -> Published:
+        """The first (or only) corner's estimate."""
+        return self.estimates[0]
+
+
+class PeriodPipeline(Protocol):
+    """What the service and playback need of a pipeline (`Pipeline`, `CarPipeline`)."""
+
+    restarts: int
+    observer_resets: int
+    estimates: int
+
+    @property
+    def started(self) -> bool: ...
+
+    @property
+    def published_corners(self) -> tuple[Published, ...]: ...
+
+    def step(self, inputs: Any, periods: int) -> PeriodResult: ...
+
+
+def lowest_friction(pubs: list[tuple[str, Published]]) -> tuple[str, Published] | None:
+    """The valid estimate of highest xi (lowest friction), with its corner; None if none is
+    valid."""
+    valid = [(c, p) for c, p in pubs if p.valid]
+    return max(valid, key=lambda cp: cp[1].xi) if valid else None
 
 
 def _healthy(out: est_mod.EstimatorOutput) -> bool:
@@ -162,6 +210,11 @@ class Pipeline:
     def started(self) -> bool:
         return self.state is not None
 
+    @property
+    def published_corners(self) -> tuple[Published, ...]:
+        """The last published estimate of each corner (this one's alone)."""
+        return (self.published,)
+
     def step(self, inputs: Inputs, periods: int) -> PeriodResult:
         """Run one period on its inputs; ``periods`` have elapsed since the last call."""
         est = self.estimator
@@ -199,7 +252,7 @@ class Pipeline:
             pub = self.published
         else:
             pub = self.published = self.published.held()
-        return PeriodResult(inputs, pub, out is not None, view, restarted, diverged)
+        return PeriodResult(inputs, (pub,), out is not None, view, restarted, diverged)
 
 
 def _measurement(inputs: Inputs, fresh: bool) -> obs.Measurement:

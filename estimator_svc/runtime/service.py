@@ -26,6 +26,7 @@ import sys
 import threading
 import time
 from collections.abc import Callable
+from dataclasses import replace
 from typing import Any, NamedTuple
 
 import can
@@ -33,7 +34,7 @@ import numpy as np
 
 from estimator_svc.adapters import mcap_log as mlog
 from estimator_svc.adapters.can.link import BusLink
-from estimator_svc.adapters.can.mapping import Mapping, resolve
+from estimator_svc.adapters.can.mapping import Mapping, TxMessage, resolve
 from estimator_svc.adapters.can.rx import InputParser
 from estimator_svc.adapters.can.tx import FrameEncoder
 from estimator_svc.adapters.output_worker import OutputWorker, WorkerLog, WorkerZenoh
@@ -41,12 +42,15 @@ from estimator_svc.adapters.sdnotify import Notifier, WatchdogPinger, watchdog_p
 from estimator_svc.adapters.zenoh_out import ZenohOutput, redact_secrets
 from estimator_svc.core import estimator as est_mod
 from estimator_svc.core.design import declared_noise
+from estimator_svc.core.ground_speed import GroundSpeed
+from estimator_svc.core.model import ModelKind
 from estimator_svc.core.recovery import SurfaceClass
 from estimator_svc.core.vehicle import CORNERS
 
+from .car_pipeline import CarInputs, CarPipeline
 from .config import ServiceConfig
-from .inputs import WHEEL_SPEED, InputReader
-from .pipeline import PeriodResult, Pipeline, Published
+from .inputs import WHEEL_SPEED, CarInputReader, InputReader
+from .pipeline import PeriodPipeline, PeriodResult, Pipeline, Published, VehicleEstimate
 from .ratekeeper import Ratekeeper, Tick, set_realtime, set_timer_slack_ns
 
 log = logging.getLogger("estimator_svc")
@@ -166,14 +170,50 @@ def run_metadata(cfg: ServiceConfig) -> dict[str, dict[str, str]]:
     }
 
 
+REFERENCE_JITTER_MPS = 0.005
+"""White noise of the ground-speed estimate a car's corners read their slip against [m/s]:
+its error is slow (its standard deviation comes with each period), so the corner model
+follows it closely."""
+
+
 def build_estimator(cfg: ServiceConfig) -> est_mod.Estimator:
-    """The estimator a configuration asks for, at its loop rate and declared noise."""
+    """The estimator a configuration asks for, at its loop rate and declared noise: the
+    quarter car's for one corner, the corner model's (the speed following the car's
+    acceleration) for a car."""
+    if not cfg.estimator.corners:
+        noise = declared_noise(cfg.estimator.speed_sigma_mps, cfg.estimator.wheel_sigma_radps)
+        ecfg = est_mod.default_config(cfg.estimator.kind, 1.0 / cfg.loop.period_s, noise)
+        return est_mod.build_estimator(ecfg, cfg.vehicle)
+    noise = replace(
+        declared_noise(REFERENCE_JITTER_MPS, cfg.estimator.wheel_sigma_radps),
+        accel_sigma_mps2=cfg.reference.ground_speed.accel_sigma_mps2,
+    )
     ecfg = est_mod.default_config(
-        cfg.estimator.kind,
-        1.0 / cfg.loop.period_s,
-        declared_noise(cfg.estimator.speed_sigma_mps, cfg.estimator.wheel_sigma_radps),
+        cfg.estimator.kind, 1.0 / cfg.loop.period_s, noise, ModelKind.CORNER
     )
     return est_mod.build_estimator(ecfg, cfg.vehicle)
+
+
+def build_pipeline(
+    cfg: ServiceConfig, estimator: est_mod.Estimator | None = None
+) -> PeriodPipeline:
+    """The pipeline of a configuration: one corner's, or a car's."""
+    est = estimator if estimator is not None else build_estimator(cfg)
+    if not cfg.estimator.corners:
+        return Pipeline(est, cfg.loop.max_catch_up)
+    return CarPipeline(
+        est,
+        cfg.car.params,
+        cfg.estimator.corners,
+        cfg.reference.ground_speed,
+        cfg.reference.vehicle_speed == "independent",
+        cfg.loop.max_catch_up,
+    )
+
+
+def build_reader(cfg: ServiceConfig, parser: InputParser) -> InputReader | CarInputReader:
+    """What reads a period's inputs for the configuration's pipeline."""
+    return CarInputReader(parser, cfg) if cfg.estimator.corners else InputReader(parser)
 
 
 def service_state(started: bool, inputs_valid: bool, degraded: bool) -> ServiceState:
@@ -206,6 +246,48 @@ def status_every(cfg: ServiceConfig, mapping: Mapping) -> int:
     if status_s <= 0.0 and mapping.status is not None:
         status_s = mapping.status.cycle_s or 0.1
     return max(1, round(status_s / cfg.loop.period_s)) if status_s > 0 else 0
+
+
+def _frame_every(cfg: ServiceConfig, tx: TxMessage | None) -> int:
+    """Periods between frames of an output sent at its DBC cycle time (0: not sent)."""
+    if tx is None:
+        return 0
+    return max(1, round((tx.cycle_s or cfg.loop.period_s) / cfg.loop.period_s))
+
+
+def vehicle_fields(v: VehicleEstimate) -> dict[str, float]:
+    """The vehicle-level frame's fields: NaN (the signal's invalid value) where no corner of a
+    set is valid."""
+
+    def xi(p: Published | None) -> float:
+        return p.xi if p is not None else math.nan
+
+    low = v.lowest
+    return {
+        "xi_front": xi(v.front),
+        "xi_rear": xi(v.rear),
+        "xi_lowest": xi(low),
+        "lowest_corner": CORNERS.index(v.lowest_corner) if v.lowest_corner else 0,
+        "valid_front": int(v.front is not None),
+        "valid_rear": int(v.rear is not None),
+        "valid_lowest": int(low is not None),
+        "band_lowest": low.xi_band if low is not None else math.nan,
+    }
+
+
+def ground_speed_fields(g: GroundSpeed) -> dict[str, float]:
+    """The ground-speed frame's fields [m/s, m/s^2]."""
+    return {
+        "speed": g.speed_mps * KMH_PER_MPS,
+        "sigma": g.sigma_mps,
+        "valid": int(g.sigma_mps < GROUND_SPEED_VALID_SIGMA_MPS),
+        "accel_bias": g.bias_mps2,
+    }
+
+
+KMH_PER_MPS = 3.6
+GROUND_SPEED_VALID_SIGMA_MPS = 0.5
+"""A ground speed more uncertain than this is flagged not valid in its frame [m/s]."""
 
 
 class HealthWindow:
@@ -244,7 +326,7 @@ class Warnings:
 class Outputs:
     """The MCAP log and Zenoh, in the output worker process or in threads of the service."""
 
-    def __init__(self, cfg: ServiceConfig, corner: str) -> None:
+    def __init__(self, cfg: ServiceConfig, corners: tuple[str, ...]) -> None:
         self.zenoh: ZenohOutput | WorkerZenoh | None = None
         self.mcap: mlog.McapLogger | WorkerLog | None = None
         self.worker: OutputWorker | None = None
@@ -256,7 +338,7 @@ class Outputs:
                 run_metadata(cfg) if cfg.log.enabled else {},
                 offset,
                 cfg.zenoh if cfg.zenoh.enabled else None,
-                corner,
+                corners,
                 cfg.raw,
                 cfg.loop.cpu_affinity,
                 poll_s=cfg.loop.period_s,
@@ -265,7 +347,7 @@ class Outputs:
             self.mcap = WorkerLog(self.worker) if cfg.log.enabled else None
         else:
             if cfg.zenoh.enabled:
-                self.zenoh = ZenohOutput(cfg.zenoh, corner, cfg.raw)
+                self.zenoh = ZenohOutput(cfg.zenoh, corners, cfg.raw)
             if cfg.log.enabled:
                 self.mcap = mlog.McapLogger(cfg.log, run_metadata(cfg), offset)
         self._switch_set = False
@@ -286,32 +368,71 @@ class Outputs:
             self._log_handler = mlog.McapLogHandler(self.mcap)
             log.addHandler(self._log_handler)
 
-    def record_period(self, now_ns: int, result: PeriodResult, state: ServiceState) -> None:
-        """A period's inputs, estimate and observer internals, to the MCAP log."""
+    def record_period(
+        self, now_ns: int, result: PeriodResult, state: ServiceState, corners: tuple[str, ...]
+    ) -> None:
+        """A period's inputs, estimates and observer internals, to the MCAP log."""
         rec = self.mcap.record  # type: ignore[union-attr]
-        inp, pub = result.inputs, result.estimate
-        rec(
-            mlog.INPUTS,
-            now_ns,
-            (inp.v_mps, inp.wheel_radps, inp.brake_nm, inp.valid, inp.fresh_wheel),
-        )
-        rec(
-            mlog.ESTIMATE,
-            now_ns,
-            (
-                pub.xi,
-                pub.mu,
-                pub.confidence,
-                pub.xi_band,
-                pub.observable,
-                pub.valid,
-                int(pub.surface),
-                state.name.lower(),
-            ),
-        )
+        inp = result.inputs
+        if isinstance(inp, CarInputs):
+            rec(
+                mlog.CAR_INPUTS,
+                now_ns,
+                (
+                    inp.wheel_radps.tolist(),
+                    inp.brake_nm.tolist(),
+                    inp.drive_nm,
+                    inp.accel_mps2,
+                    inp.speed_mps,
+                    inp.valid,
+                ),
+            )
+        else:
+            rec(
+                mlog.INPUTS,
+                now_ns,
+                (inp.v_mps, inp.wheel_radps, inp.brake_nm, inp.valid, inp.fresh_wheel),
+            )
+        name = state.name.lower()
+        for corner, pub in zip(corners, result.estimates, strict=True):
+            rec(
+                mlog.ESTIMATE,
+                now_ns,
+                (
+                    pub.xi,
+                    pub.mu,
+                    pub.confidence,
+                    pub.xi_band,
+                    pub.observable,
+                    pub.valid,
+                    int(pub.surface),
+                    name,
+                    corner,
+                ),
+            )
         ob = result.observer
         if ob is not None:
             rec(mlog.OBSERVER, now_ns, (tuple(ob.x.tolist()), ob.e_sliding, ob.nu, ob.f3))
+        ref = result.reference
+        if ref is not None:
+            rec(mlog.REFERENCE, now_ns, tuple(float(v) for v in ref))
+        veh = result.vehicle
+        if veh is not None:
+            f = vehicle_fields(veh)
+            rec(
+                mlog.VEHICLE,
+                now_ns,
+                (
+                    f["xi_front"],
+                    f["xi_rear"],
+                    f["xi_lowest"],
+                    f["band_lowest"],
+                    bool(f["valid_front"]),
+                    bool(f["valid_rear"]),
+                    bool(f["valid_lowest"]),
+                    veh.lowest_corner,
+                ),
+            )
 
     def close(self) -> None:
         if self.zenoh is not None:
@@ -349,16 +470,16 @@ class Service:
         bus: can.BusABC | None = None,
         mapping: Mapping | None = None,
         estimator: est_mod.Estimator | None = None,
-        pipeline: Pipeline | None = None,
+        pipeline: PeriodPipeline | None = None,
     ) -> None:
         self.cfg = cfg
         self.mapping = mapping if mapping is not None else resolve(cfg.can_spec())
-        if pipeline is None:
-            est = estimator if estimator is not None else build_estimator(cfg)
-            pipeline = Pipeline(est, cfg.loop.max_catch_up)
-        self.pipeline = pipeline
+        self.pipeline: PeriodPipeline = (
+            pipeline if pipeline is not None else build_pipeline(cfg, estimator)
+        )
         self.parser = InputParser(self.mapping)
-        self.reader = InputReader(self.parser)
+        self.reader = build_reader(cfg, self.parser)
+        self.wheel_input = WHEEL_SPEED if not cfg.estimator.corners else self.reader.wheels[0]
         self.warn = Warnings()
         mapping_ = self.mapping  # not `self`: a cycle would leave the bus to the collector
         self.link = BusLink(
@@ -374,9 +495,15 @@ class Service:
         self.enc_estimate = FrameEncoder(self.mapping.estimate) if self.mapping.estimate else None
         self.enc_status = FrameEncoder(self.mapping.status) if self.mapping.status else None
         self.status_every = status_every(cfg, self.mapping)
-        self.corner = CORNERS.index(cfg.estimator.corner)
+        self.corner_codes = [CORNERS.index(c) for c in cfg.corners]
+        self.enc_vehicle = FrameEncoder(self.mapping.vehicle) if self.mapping.vehicle else None
+        self.enc_ground = (
+            FrameEncoder(self.mapping.ground_speed) if self.mapping.ground_speed else None
+        )
+        self.vehicle_every = _frame_every(cfg, self.mapping.vehicle)
+        self.ground_every = _frame_every(cfg, self.mapping.ground_speed)
         self.state = ServiceState.STARTING
-        self.outputs = Outputs(cfg, cfg.estimator.corner)
+        self.outputs = Outputs(cfg, cfg.corners)
         self.on_tick: Callable[[TickRecord], None] | None = None
         self.stop_event = threading.Event()
         self._lag_ns = 0
@@ -414,7 +541,7 @@ class Service:
     @property
     def published(self) -> dict[str, float]:
         """The fields of the estimate frame as last published."""
-        return estimate_fields(self.pipeline.published, self.corner)
+        return estimate_fields(self.pipeline.published_corners[0], self.corner_codes[0])
 
     # -- one period -------------------------------------------------------------------------
 
@@ -424,17 +551,18 @@ class Service:
         mcap = self.mcap
         link = self.link
         bus_off = parser.stats.bus_off
-        wheel_seq = parser.seq(WHEEL_SPEED)
+        wheel = self.wheel_input
+        wheel_seq = parser.seq(wheel)
         for msg in link.receive(now_ns, MAX_FRAMES_PER_PERIOD):
             if mcap is not None:
                 mcap.record(mlog.RX, now_ns, frame_values(msg))
             if link.foreign(msg):
                 continue
             feed(msg, now_ns)
-            seq = parser.seq(WHEEL_SPEED)
+            seq = parser.seq(wheel)
             if seq != wheel_seq:
                 wheel_seq = seq
-                self._pending_sources.append(parser.source_timestamp(WHEEL_SPEED))
+                self._pending_sources.append(parser.source_timestamp(wheel))
         if parser.stats.bus_off != bus_off:
             self.warn(now_ns, "bus-off", "bus-off reported: inputs invalid until fresh frames")
 
@@ -473,12 +601,29 @@ class Service:
         k = self.keeper.index
         zenoh, outputs = self.zenoh, self.outputs
         if k % self.cfg.loop.publish_divisor == 0:
-            fields = estimate_fields(result.estimate, self.corner)
-            if self.enc_estimate is not None and self._send(self.enc_estimate.frame(fields)):
+            sent = False
+            for code, pub in zip(self.corner_codes, result.estimates, strict=True):
+                fields = estimate_fields(pub, code)
+                if self.enc_estimate is not None and self._send(self.enc_estimate.frame(fields)):
+                    sent = True
+                if zenoh is not None:
+                    zenoh.publish_estimate(now_ns, fields)
+            if sent:
                 self._record_latency()
             self._pending_sources.clear()
+        if result.vehicle is not None and self.vehicle_every and k % self.vehicle_every == 0:
+            fields = vehicle_fields(result.vehicle)
+            if self.enc_vehicle is not None:
+                self._send(self.enc_vehicle.frame(fields))
             if zenoh is not None:
-                zenoh.publish_estimate(now_ns, fields)
+                zenoh.publish_vehicle(now_ns, fields)
+        ref = result.reference
+        if ref is not None and self.ground_every and k % self.ground_every == 0:
+            fields = ground_speed_fields(ref)
+            if self.enc_ground is not None:
+                self._send(self.enc_ground.frame(fields))
+            if zenoh is not None:
+                zenoh.publish_reference(now_ns, fields)
         if self.status_every and k % self.status_every == 0:
             status = self.status_fields()
             if self.enc_status is not None:
@@ -488,7 +633,7 @@ class Service:
             if zenoh is not None:
                 zenoh.publish_status(now_ns, self.health(status))
         if outputs.mcap is not None:
-            outputs.record_period(now_ns, result, self.state)
+            outputs.record_period(now_ns, result, self.state, self.cfg.corners)
         if outputs.worker is not None:
             outputs.worker.flush()
 
@@ -571,7 +716,7 @@ class Service:
 
     def status_text(self) -> str:
         """One line on the service's health (systemd's STATUS=, `systemctl status`)."""
-        pub = self.pipeline.published
+        pub = self.pipeline.published_corners[0]
         rx = self.parser.stats
         parts = [
             self.state.name.lower(),

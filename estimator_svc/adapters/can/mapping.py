@@ -134,12 +134,14 @@ class Mapping:
     plausibility: PlausibilityConfig
     vehicle_speed: str | None
     """The input the wheel speeds are compared with (None: no wheel-against-vehicle check)."""
+    vehicle: TxMessage | None = None
+    """The car's friction per axle and the lowest."""
+    ground_speed: TxMessage | None = None
 
     def output_ids(self) -> frozenset[tuple[int, bool]]:
         """(frame ID, extended) of the frames the service sends."""
-        return frozenset(
-            (m.frame_id, m.is_extended) for m in (self.estimate, self.status) if m is not None
-        )
+        outputs = (self.estimate, self.status, self.vehicle, self.ground_speed)
+        return frozenset((m.frame_id, m.is_extended) for m in outputs if m is not None)
 
     def can_filters(self, outputs: bool = False) -> list[dict[str, int | bool]]:
         """Kernel filters that pass exactly the mapped input frames, and with ``outputs`` the
@@ -302,7 +304,7 @@ def _binding(inp: InputSpec, msg: DbcMessage) -> Binding:
     key = f"inputs.{name}"
     sig = _signal(msg, src.signal, f"{key}.signal")
     unit = sig.unit or ""
-    if src.gain_nm_per_bar is not None and inp.measured is not Measured.TORQUE:
+    if src.gain_nm_per_bar is not None and not inp.pressure_ok:
         raise ConfigError(f"{key}.gain_nm_per_bar", "only applies to a brake input")
     if src.scale is not None:
         # A factor given by hand replaces the unit lookup (DBCs often leave units empty).
@@ -337,6 +339,10 @@ def _unit_factor(inp: InputSpec, unit: str, msg: DbcMessage, sig: DbcSignal, key
                 f"nor a linear speed "
                 f"({', '.join(units.known_units(units.Quantity.LINEAR_SPEED))})"
             )
+        if inp.measured is Measured.ACCELERATION:
+            return units.factor(unit, units.Quantity.ACCELERATION)
+        if not inp.pressure_ok:
+            return units.factor(unit, units.Quantity.TORQUE)
         return _brake_factor(unit, inp.source, key)
     except units.UnitError as exc:
         raise ConfigError(
@@ -449,10 +455,26 @@ def resolve(spec: CanSpec, db: Database | None = None) -> Mapping:
         status = tx_message(
             db, spec.status.message, spec.e2e, spec.status.signals, "outputs.status"
         )
-    for which, tx in (("estimate", estimate), ("status", status)):
+    vehicle = ground = None
+    if spec.vehicle is not None:
+        vehicle = tx_message(
+            db, spec.vehicle.message, spec.e2e, spec.vehicle.signals, "outputs.vehicle"
+        )
+    if spec.ground_speed is not None:
+        ground = tx_message(
+            db,
+            spec.ground_speed.message,
+            spec.e2e,
+            spec.ground_speed.signals,
+            "outputs.ground_speed",
+        )
+    outs = (("estimate", estimate), ("status", status), ("vehicle", vehicle))
+    for which, tx in (*outs, ("ground_speed", ground)):
         if tx is not None and (tx.frame_id, tx.is_extended) in rx:
             raise ConfigError(
                 f"outputs.{which}.message", f"{tx.db.name} is also mapped as an input"
             )
     speed = spec.vehicle_speed if spec.vehicle_speed in inputs else None
-    return Mapping(db, rx, inputs, input_message, estimate, status, spec.plausibility, speed)
+    return Mapping(
+        db, rx, inputs, input_message, estimate, status, spec.plausibility, speed, vehicle, ground
+    )

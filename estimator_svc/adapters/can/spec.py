@@ -20,7 +20,9 @@ class Measured(enum.Enum):
     WHEEL_SPEED = "wheel speed"
     """A wheel's angular speed [rad/s]; a circumferential speed is divided by the radius."""
     TORQUE = "torque"
-    """A torque [N m]; a brake pressure times its configured gain."""
+    """A torque [N m]; for a brake, a pressure times its configured gain."""
+    ACCELERATION = "acceleration"
+    """A linear acceleration [m/s^2]."""
 
 
 @dataclass(frozen=True)
@@ -49,6 +51,8 @@ class InputSpec:
     """Rolling radius of a wheel-speed input [m] (surface speed = radius x angular speed)."""
     sigma: float = 0.0
     """Declared noise of the input in its unit (the gradient check's allowance)."""
+    pressure_ok: bool = False
+    """Whether the signal may be a pressure (a brake), converted with ``gain_nm_per_bar``."""
 
 
 @dataclass(frozen=True)
@@ -107,5 +111,7 @@ class CanSpec:
     estimate: OutputMessage | None
     status: OutputMessage | None
     plausibility: PlausibilityConfig
+    vehicle: OutputMessage | None = None
+    ground_speed: OutputMessage | None = None
     vehicle_speed: str = "vehicle_speed"
     """The input the wheel speeds' surface speeds are compared with (mismatch check)."""

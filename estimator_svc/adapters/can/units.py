@@ -19,6 +19,7 @@ class Quantity(enum.Enum):
     ANGULAR_SPEED = "angular speed"
     TORQUE = "torque"
     PRESSURE = "pressure"
+    ACCELERATION = "acceleration"
     DIMENSIONLESS = "dimensionless"
 
 
@@ -49,6 +50,14 @@ _FACTORS: dict[Quantity, dict[str, float]] = {
         "pa": 1e-5,
         "psi": 0.0689475729,
     },
+    Quantity.ACCELERATION: {
+        "m/s^2": 1.0,
+        "m/s2": 1.0,
+        "m/s²": 1.0,
+        "mps2": 1.0,
+        "m/s/s": 1.0,
+        "g": 9.80665,
+    },
     Quantity.DIMENSIONLESS: {"": 1.0, "-": 1.0, "1": 1.0, "%": 0.01},
 }
 """Factor from each unit to the observer's unit of the quantity (pressure: to bar)."""
@@ -58,6 +67,7 @@ SI_UNIT = {
     Quantity.ANGULAR_SPEED: "rad/s",
     Quantity.TORQUE: "N m",
     Quantity.PRESSURE: "bar",
+    Quantity.ACCELERATION: "m/s^2",
     Quantity.DIMENSIONLESS: "1",
 }
 

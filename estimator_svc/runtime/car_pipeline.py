@@ -1,0 +1,305 @@
+"""The period of a car: its corners in one batch step, on a ground speed it estimates itself.
+
+`CarPipeline.step` is `Pipeline.step` for several corners (``estimator.corners``), with the
+same rules for catch-up, restart, divergence and holding. Per period, on the decoded
+`CarInputs`:
+
+1. the ground speed (`core.ground_speed`): the accelerometer's reading, the corners' fresh
+   wheel speeds (each weighted by the friction it uses, from its torque and load), and the
+   independent speed where there is one;
+2. each corner's normal load (`core.vehicle.normal_loads_n`, under the specific force less
+   the accelerometer's bias) and net torque (brake minus its share of the drive torque);
+3. every corner mapped onto the one observer design (`core.vehicle.CornerMap`) and stepped
+   in one batch (the corner model: the speed follows the car's acceleration, the slip is read
+   against the ground speed, whose standard deviation widens each corner's band);
+4. each corner's estimate published only where it is consistent: a friction level mu_hat
+   below the friction the tyre is using (|F_x| / F_z from its torque) is not valid;
+5. the car's friction per axle and the lowest (`pipeline.VehicleEstimate`).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import numpy as np
+
+from estimator_svc.core import estimator as est_mod
+from estimator_svc.core import ground_speed as gs
+from estimator_svc.core import observer as obs
+from estimator_svc.core.recovery import Estimate, SurfaceClass
+from estimator_svc.core.vehicle import (
+    CORNERS,
+    FRONT,
+    CornerMap,
+    VehicleParams,
+    drive_torque_from_forces_nm,
+    net_torques_nm,
+    normal_loads_n,
+    used_friction,
+)
+
+from .pipeline import (
+    NOTHING_YET,
+    STATE_LIMIT,
+    ObserverView,
+    PeriodResult,
+    Published,
+    VehicleEstimate,
+    lowest_friction,
+    published_of,
+)
+
+INITIAL_SPEED_SIGMA_MPS = 0.5
+"""Uncertainty of the first ground speed, taken from the fastest wheel [m/s]."""
+
+
+class CarInputs(NamedTuple):
+    """One period's decoded inputs of a car (SI units), the corners in configuration order."""
+
+    wheel_radps: np.ndarray
+    """Each estimated corner's wheel speed [rad/s]."""
+    fresh: np.ndarray
+    """Whether each wheel speed has a sample the pipeline has not seen."""
+    brake_nm: np.ndarray
+    """Each corner's brake torque, its share of a shared brake input and its gain applied [N m]."""
+    drive_nm: float
+    """Total torque at the driven wheels [N m] (NaN: not on the bus, from the force balance)."""
+    accel_mps2: float
+    """The longitudinal accelerometer's reading (the specific force) [m/s^2]."""
+    speed_mps: float
+    """The vehicle-speed input [m/s] (NaN where none is mapped)."""
+    speed_fresh: bool
+    valid: bool
+    """Whether every input the car needs is valid now."""
+
+
+def _vehicle_estimate(corners: tuple[str, ...], pubs: tuple[Published, ...]) -> VehicleEstimate:
+    pairs = list(zip(corners, pubs, strict=True))
+    front = lowest_friction([(c, p) for c, p in pairs if c.startswith("F")])
+    rear = lowest_friction([(c, p) for c, p in pairs if c.startswith("R")])
+    low = lowest_friction(pairs)
+    return VehicleEstimate(
+        front=front[1] if front else None,
+        rear=rear[1] if rear else None,
+        lowest=low[1] if low else None,
+        lowest_corner=low[0] if low else None,
+    )
+
+
+class CarPipeline:
+    """Several corners of one car stepped period by period on decoded inputs.
+
+    Parameters
+    ----------
+    estimator : Estimator
+        The corner model's estimator (`core.model.ModelKind.CORNER`), shared by every corner.
+    vehicle : VehicleParams
+        The car.
+    corners : tuple of str
+        The estimated corners.
+    ground_speed : GroundSpeedConfig
+        The ground-speed filter's tuning.
+    independent : bool
+        Whether the vehicle-speed input is a ground speed (used in the filter) or an ABS's
+        reference (checked only: it is the wheels again).
+    max_catch_up : int
+        As for `Pipeline`.
+    """
+
+    def __init__(
+        self,
+        estimator: est_mod.Estimator,
+        vehicle: VehicleParams,
+        corners: tuple[str, ...],
+        ground_speed: gs.GroundSpeedConfig,
+        independent: bool,
+        max_catch_up: int,
+    ) -> None:
+        self.estimator = estimator
+        self.vehicle = vehicle
+        self.corners = corners
+        self.index = np.array([CORNERS.index(c) for c in corners])
+        self.front = FRONT[self.index]
+        self.ground_speed = ground_speed
+        self.independent = independent
+        self.max_catch_up = max_catch_up
+        self.period_s = estimator.config.period_s
+        self.cmap = CornerMap.of(vehicle, estimator.params)
+        self.radius = vehicle.radius_m[self.index]
+        self.state: est_mod.EstimatorState | None = None
+        self.gs_state: gs.GroundSpeedState | None = None
+        self.reference: gs.GroundSpeed | None = None
+        self.derived = gs.DerivedCheck(0, 0)
+        """The wheel-derived test of a speed declared independent."""
+        self.published: tuple[Published, ...] = (NOTHING_YET,) * len(corners)
+        self.invalid_periods = 0
+        self.restarts = 0
+        self.observer_resets = 0
+        self.estimates = 0
+
+    @property
+    def started(self) -> bool:
+        return self.state is not None
+
+    @property
+    def published_corners(self) -> tuple[Published, ...]:
+        return self.published
+
+    def _all(self, values: np.ndarray) -> np.ndarray:
+        """Per-corner values of the whole car (FL, FR, RL, RR) for the estimated corners."""
+        return values[self.index]
+
+    def _reference(self, inp: CarInputs, h: float, torque: np.ndarray, load: np.ndarray) -> None:
+        """Step the ground speed over ``h`` [s] on this period's inputs."""
+        cfg = self.ground_speed
+        surface = inp.wheel_radps * self.radius
+        if self.gs_state is None:
+            v0 = inp.speed_mps if self.independent else float(np.max(surface))
+            self.gs_state = gs.initial_state(cfg, v0, INITIAL_SPEED_SIGMA_MPS, inp.accel_mps2)
+        accel = self.reference.accel_mps2 if self.reference is not None else inp.accel_mps2
+        used = used_friction(
+            self.vehicle, self._full(torque), self._full(load), accel, self._inertia
+        )[self.index]
+        weights = gs.wheel_weights(cfg, float(self.gs_state.x[0]), used, torque, h)
+        fresh = inp.fresh
+        wheels = gs.WheelWeights(weights.sigma_mps[fresh], weights.bound[fresh])
+        independent = inp.speed_mps if (self.independent and inp.speed_fresh) else None
+        self.gs_state, self.reference = gs.step(
+            self.gs_state, cfg, h, inp.accel_mps2, surface[fresh], wheels, independent
+        )
+
+    @property
+    def _inertia(self) -> float:
+        return self.estimator.params.wheel_inertia_kgm2
+
+    def _full(self, values: np.ndarray) -> np.ndarray:
+        """The estimated corners' values in a four-corner array (the others at zero)."""
+        out = np.zeros(len(CORNERS))
+        out[self.index] = values
+        return out
+
+    def _measurement(
+        self, inp: CarInputs, torque: np.ndarray, load: np.ndarray, fresh: bool | np.ndarray
+    ) -> obs.Measurement:
+        ref = self.reference
+        assert ref is not None
+        n = len(self.corners)
+        loads = self._full(load)
+        mapped = self.cmap.torque(self._full(torque), loads, ref.accel_mps2)[self.index]
+        wheel = self.cmap.wheel(self._full(inp.wheel_radps))[self.index]
+        return obs.Measurement(
+            v_mps=np.full(n, ref.speed_mps),
+            wr_radps=wheel,
+            tb_nm=mapped,
+            fresh_sliding=np.broadcast_to(fresh, (n,)).copy(),
+            ax_mps2=np.full(n, ref.accel_mps2),
+            v_sigma_mps=np.full(n, ref.sigma_mps),
+        )
+
+    def _loads_and_torques(self, inp: CarInputs) -> tuple[np.ndarray, np.ndarray]:
+        vp = self.vehicle
+        bias = self.reference.bias_mps2 if self.reference is not None else 0.0
+        force = inp.accel_mps2 - bias
+        load = normal_loads_n(vp, force)[self.index]
+        drive = inp.drive_nm
+        if not math.isfinite(drive):
+            speed = self.reference.speed_mps if self.reference is not None else 0.0
+            drive = drive_torque_from_forces_nm(vp, force, speed, self._full(inp.brake_nm))
+        torque = net_torques_nm(vp, self._full(inp.brake_nm), drive)[self.index]
+        return load, torque
+
+    def step(self, inputs: CarInputs, periods: int) -> PeriodResult:
+        """Run one period on its inputs; ``periods`` have elapsed since the last call."""
+        est = self.estimator
+        out = None
+        restarted = False
+        diverged = None
+        load = torque = None
+        if inputs.valid:
+            gap = periods + self.invalid_periods
+            load, torque = self._loads_and_torques(inputs)
+            if self.state is None or gap > self.max_catch_up + 1:
+                if self.state is not None:
+                    self.restarts += 1
+                self.gs_state = None
+                self.reference = None
+                self._reference(inputs, gap * self.period_s, torque, load)
+                self.state = est_mod.initial_state(
+                    est, self._measurement(inputs, torque, load, True)
+                )
+                restarted = True
+            else:
+                self._reference(inputs, gap * self.period_s, torque, load)
+                stale = self._measurement(inputs, torque, load, False)
+                for _ in range(gap - 1):
+                    self.state, out = est_mod.step(self.state, stale, est)
+                meas = self._measurement(inputs, torque, load, inputs.fresh)
+                self.state, out = est_mod.step(self.state, meas, est)
+                if not _healthy(out):
+                    diverged = out.x
+                    self.observer_resets += 1
+                    self.state = est_mod.initial_state(
+                        est, self._measurement(inputs, torque, load, True)
+                    )
+                    out = None
+            self.invalid_periods = 0
+        elif self.state is not None:
+            self.invalid_periods += periods
+        view = None
+        if out is not None and load is not None and torque is not None:
+            self.published = self._publish(out.estimate, torque, load)
+            self.estimates += 1
+            view = ObserverView(
+                out.x[0],
+                float(np.asarray(out.e_sliding)[0]),
+                float(np.asarray(out.nu)[0]),
+                float(np.asarray(out.estimate.f3)[0]),
+            )
+        else:
+            self.published = tuple(p.held() for p in self.published)
+        pubs = self.published
+        return PeriodResult(
+            inputs,
+            pubs,
+            out is not None,
+            view,
+            restarted,
+            diverged,
+            reference=self.reference,
+            vehicle=_vehicle_estimate(self.corners, pubs),
+        )
+
+    def _publish(self, e: Estimate, torque: np.ndarray, load: np.ndarray) -> tuple[Published, ...]:
+        """Each corner's estimate, valid only where mu_hat covers the friction in use."""
+        ref = self.reference
+        assert ref is not None
+        used = used_friction(
+            self.vehicle, self._full(torque), self._full(load), ref.accel_mps2, self._inertia
+        )[self.index]
+        pubs = []
+        for i in range(len(self.corners)):
+            p = published_of(_one(e, i))
+            if p.valid and p.mu < used[i]:
+                # The tyre uses more friction than the estimate says it has: the model does
+                # not explain these data, whatever its band says.
+                p = p._replace(valid=False, surface=SurfaceClass.UNKNOWN)
+            pubs.append(p)
+        return tuple(pubs)
+
+
+def _one(e: Estimate, i: int) -> Estimate:
+    """Corner i of a batch estimate."""
+    return Estimate(*(np.asarray(f)[i] for f in e))
+
+
+def _healthy(out: est_mod.EstimatorOutput) -> bool:
+    """Whether every corner's state and estimate are finite and within physical bounds."""
+    e = out.estimate
+    valid = np.asarray(e.valid)
+    xi = np.asarray(e.xi)
+    return bool(
+        np.abs(out.x).max() < STATE_LIMIT
+        and np.all(np.isfinite(np.asarray(out.nu)))
+        and np.all(~valid | np.isfinite(xi))
+    )
