@@ -28,12 +28,11 @@ import can
 from estimator_svc.adapters.can.mapping import resolve
 from estimator_svc.adapters.can.rx import InputParser
 from estimator_svc.runtime.config import ServiceConfig
-from estimator_svc.runtime.inputs import InputReader
-from estimator_svc.runtime.pipeline import Pipeline
 from estimator_svc.runtime.service import (
     HealthWindow,
     TickRecord,
-    build_estimator,
+    build_pipeline,
+    build_reader,
     service_state,
     status_every,
 )
@@ -116,25 +115,25 @@ def replay(
     times_ns: list[int] | None = None,
     progress: Any = None,
 ) -> list[TickRecord]:
-    """Run the service's pipeline over recorded periods; the per-period records.
+    """Run the service's pipeline over recorded periods; the records, one per period and
+    corner (in the configuration's corner order).
 
     The frames of each period go through the service's receive path and the pipeline at
     the period's time, exactly as the live loop drains and steps them (the output frames
     are not built: only the estimates matter here).
 
-    ``times_ns``, if given, receives each period's time (wall clock for a CAN log, the
-    logged time for a service MCAP); ``progress`` is called with 1000 every 1000 periods.
+    ``times_ns``, if given, receives each record's period time (wall clock for a CAN log,
+    the logged time for a service MCAP); ``progress`` is called with 1000 every 1000 periods.
     """
     mapping = resolve(cfg.can_spec())
     parser = InputParser(mapping)
-    reader = InputReader(parser)
-    pipeline = Pipeline(build_estimator(cfg), cfg.loop.max_catch_up)
+    reader = build_reader(cfg, parser)
+    pipeline = build_pipeline(cfg)
     every = status_every(cfg, mapping)
     window = HealthWindow()
+    corners = cfg.corners
     records: list[TickRecord] = []
-    for p in periods:
-        if times_ns is not None:
-            times_ns.append(p.now_ns)
+    for done, p in enumerate(periods, start=1):
         for msg in p.frames:
             parser.feed(msg, p.now_ns)
         parser.update(p.now_ns)
@@ -144,8 +143,11 @@ def replay(
         state = service_state(pipeline.started, result.inputs.valid, degraded)
         if every and p.index % every == 0:
             window.restart(p.overruns, bad)
-        records.append(TickRecord.of(p.index * cfg.loop.period_s, p.periods, state, result))
-        if progress is not None and len(records) % 1000 == 0:
+        rows = TickRecord.rows(p.index * cfg.loop.period_s, p.periods, state, result, corners)
+        records += rows
+        if times_ns is not None:
+            times_ns += [p.now_ns] * len(rows)
+        if progress is not None and done % 1000 == 0:
             progress(1000)
     return records
 
@@ -175,8 +177,8 @@ def compare_with_log(path: Path, records: list[TickRecord]) -> int:
     return differ
 
 
-def summarise(path: Path, cfg: ServiceConfig, records: list[TickRecord]) -> dict[str, Any]:
-    """Duration, validity, and xi/mu statistics per surface class of one played-back input."""
+def _corner_summary(records: list[TickRecord], period: float) -> dict[str, Any]:
+    """Validity and xi/mu statistics per surface class of one corner's records."""
     import numpy as np
 
     from estimator_svc.core.recovery import SurfaceClass
@@ -215,23 +217,40 @@ def summarise(path: Path, cfg: ServiceConfig, records: list[TickRecord]) -> dict
             seen_valid = True
         else:
             run += 1
-    period = cfg.loop.period_s
-    out: dict[str, Any] = {
-        "input": str(path),
-        "periods": n,
-        "duration_s": n * period,
+    return {
         "observable_fraction": float(observable.mean()) if n else 0.0,
         "valid_fraction": float(valid.mean()) if n else 0.0,
         "validity_gaps": {"count": len(gaps), "longest_s": max(gaps, default=0) * period},
         "per_surface": per_class,
     }
+
+
+def summarise(path: Path, cfg: ServiceConfig, records: list[TickRecord]) -> dict[str, Any]:
+    """Duration, validity, and xi/mu statistics per surface class of one played-back input:
+    for its first (or only) corner at the top, and for every corner under ``per_corner``."""
+    period = cfg.loop.period_s
+    corners = cfg.corners
+    by_corner = {c: [r for r in records if r.corner == c] for c in corners}
+    first = _corner_summary(by_corner[corners[0]], period)
+    n = len(by_corner[corners[0]])
+    out: dict[str, Any] = {
+        "input": str(path),
+        "periods": n,
+        "duration_s": n * period,
+        **first,
+    }
+    if len(corners) > 1:
+        out["per_corner"] = {c: _corner_summary(rs, period) for c, rs in by_corner.items()}
+        out["valid_fraction"] = sum(v["valid_fraction"] for v in out["per_corner"].values()) / (
+            len(corners)
+        )
     if path.suffix == ".mcap":
         out["replay_differs_from_log"] = compare_with_log(path, records)
     return out
 
 
 def write_estimates_csv(path: Path, records: list[TickRecord]) -> None:
-    """One row per period."""
+    """One row per period and corner."""
     import csv
 
     with path.open("w", newline="") as f:
@@ -239,6 +258,7 @@ def write_estimates_csv(path: Path, records: list[TickRecord]) -> None:
         w.writerow(
             [
                 "t_s",
+                "corner",
                 "v_mps",
                 "wr_radps",
                 "tb_nm",
@@ -250,12 +270,14 @@ def write_estimates_csv(path: Path, records: list[TickRecord]) -> None:
                 "observable",
                 "surface",
                 "state",
+                "v_sigma_mps",
             ]
         )
         for r in records:
             w.writerow(
                 [
                     f"{r.t_s:.6f}",
+                    r.corner,
                     f"{r.v_mps:.9g}",
                     f"{r.wr_radps:.9g}",
                     f"{r.tb_nm:.9g}",
@@ -267,13 +289,41 @@ def write_estimates_csv(path: Path, records: list[TickRecord]) -> None:
                     int(r.observable),
                     r.surface.name.lower(),
                     r.state.name.lower(),
+                    f"{r.v_sigma_mps:.9g}",
                 ]
             )
 
 
-def plot_report(path: Path, records: list[TickRecord]) -> bool:
-    """Inputs, slip, xi_hat and mu_hat with validity shading, surface class; False (and
-    nothing written) without matplotlib."""
+CORNER_COLOURS = {"FL": "tab:blue", "FR": "tab:orange", "RL": "tab:green", "RR": "tab:purple"}
+
+
+def corner_radii(cfg: ServiceConfig) -> dict[str, float]:
+    """Each estimated corner's rolling radius, as the configuration says [m]."""
+    if cfg.estimator.corners:
+        corners = cfg.car.params.corners
+        from estimator_svc.core.vehicle import CORNERS
+
+        return {c: corners[CORNERS.index(c)].wheel_radius_m for c in cfg.corners}
+    return {cfg.corners[0]: cfg.vehicle.wheel_radius_m}
+
+
+def plot_report(
+    path: Path, records: list[TickRecord], radii: dict[str, float], title: str = ""
+) -> bool:
+    """Speeds and torques, slip, xi_hat and mu_hat of every corner, each corner's valid
+    stretches drawn bold over its whole trace; False (and nothing written) without matplotlib.
+
+    Parameters
+    ----------
+    path : Path
+        The PNG to write.
+    records : list of TickRecord
+        One per period and corner.
+    radii : dict of str to float
+        Each corner's rolling radius [m] (the slip is v - r w).
+    title : str
+        What was played back (the file's name if empty).
+    """
     import numpy as np
 
     from estimator_svc.analysis.plotting import pyplot
@@ -281,38 +331,46 @@ def plot_report(path: Path, records: list[TickRecord]) -> bool:
     plt = pyplot()
     if plt is None:
         return False
-
-    t = np.array([r.t_s for r in records])
-    valid = np.array([r.valid for r in records])
-    fig, axes = plt.subplots(4, 1, figsize=(10, 9), sharex=True, constrained_layout=True)
+    corners = list(dict.fromkeys(r.corner for r in records)) or list(radii)
+    fig, axes = plt.subplots(4, 1, figsize=(11, 11), sharex=True, constrained_layout=True)
+    first = [r for r in records if r.corner == corners[0]]
+    t0 = np.array([r.t_s for r in first])
+    v = np.array([r.v_mps for r in first])
     ax = axes[0]
-    ax.plot(t, [r.v_mps for r in records], label="v [m/s]")
-    ax.plot(t, [0.3 * r.wr_radps for r in records], label="r wr [m/s]", lw=0.8)
+    ax.plot(t0, v, color="k", lw=1.2, label="v (ground)" if len(corners) > 1 else "v")
+    sigma = np.array([r.v_sigma_mps for r in first])
+    if np.isfinite(sigma).any():
+        ax.fill_between(t0, v - 2 * sigma, v + 2 * sigma, color="k", alpha=0.15, lw=0)
     ax2 = ax.twinx()
-    ax2.plot(t, [r.tb_nm for r in records], color="tab:red", lw=0.8, label="brake [N m]")
+    for c in corners:
+        rs = [r for r in records if r.corner == c]
+        t = np.array([r.t_s for r in rs])
+        colour = CORNER_COLOURS.get(c)
+        w = np.array([r.wr_radps for r in rs])
+        ax.plot(t, radii[c] * w, lw=0.6, color=colour, label=f"r w {c}")
+        ax2.plot(t, [r.tb_nm for r in rs], lw=0.6, ls="--", color=colour)
+        vr = np.array([r.v_mps for r in rs]) - radii[c] * w
+        axes[1].plot(t, vr, lw=0.7, color=colour, label=c)
+        for ax_k, name in ((axes[2], "xi"), (axes[3], "mu")):
+            y = np.array([getattr(r, name) for r in rs])
+            ok = np.array([r.valid for r in rs])
+            ax_k.plot(t, y, lw=0.5, color=colour, alpha=0.35)
+            ax_k.plot(t, np.where(ok, y, np.nan), lw=1.6, color=colour, label=f"{c} valid")
+        lo = np.array([r.xi_lo for r in rs])
+        hi = np.array([r.xi_hi for r in rs])
+        ok = np.array([r.valid for r in rs])
+        axes[2].fill_between(t, lo, hi, where=ok, color=colour, alpha=0.15, lw=0)
     ax.set_ylabel("speed [m/s]")
-    ax2.set_ylabel("brake torque [N m]")
-    ax.legend(loc="upper right")
-    axes[1].plot(t, [r.v_mps - 0.3 * r.wr_radps for r in records], lw=0.8)
-    axes[1].set_ylabel("slip v - r wr [m/s]")
-    for ax, name in ((axes[2], "xi"), (axes[3], "mu")):
-        ax.plot(t, [getattr(r, name) for r in records], lw=0.9)
-        ax.fill_between(
-            t,
-            0,
-            1,
-            where=valid,
-            transform=ax.get_xaxis_transform(),
-            color="tab:green",
-            alpha=0.12,
-            lw=0,
-            label="valid",
-        )
-        ax.set_ylabel(f"{name}_hat")
-    axes[2].legend(loc="upper right")
+    ax2.set_ylabel("brake torque, dashed [N m]")
+    ax.legend(loc="upper right", fontsize=8)
+    axes[1].set_ylabel("slip v - r w [m/s]")
+    axes[1].legend(loc="upper right", fontsize=8)
+    axes[2].set_ylabel("xi_hat (band where valid)")
+    axes[3].set_ylabel("mu_hat")
+    axes[2].legend(loc="upper right", fontsize=8)
     axes[3].set_xlabel("time [s]")
     classes = sorted({r.surface.name.lower() for r in records if r.valid})
-    fig.suptitle(f"{path.name}: surfaces seen {', '.join(classes) or 'none'}")
+    fig.suptitle(f"{title or path.name}: surfaces seen {', '.join(classes) or 'none'}")
     fig.savefig(path.with_suffix(".png") if path.suffix != ".png" else path, dpi=100)
     plt.close(fig)
     return True
@@ -399,6 +457,8 @@ RESULT_SCHEMA = {
         **{name: {"type": "boolean"} for name in ("inputs_valid", "valid", "observable")},
         "surface": {"type": "string"},
         "state": {"type": "string"},
+        "corner": {"type": "string"},
+        "v_sigma_mps": {"type": ["number", "null"]},
     },
 }
 
@@ -406,7 +466,8 @@ RESULT_SCHEMA = {
 def write_results_mcap(
     path: Path, source: Path, records: list[TickRecord], times_ns: list[int]
 ) -> None:
-    """The played-back estimates as an MCAP (one message per period at its recorded time)."""
+    """The played-back estimates as an MCAP (one message per period and corner at the period's
+    recorded time)."""
     from mcap.writer import CompressionType, Writer
 
     def num(x: float) -> float | None:
@@ -435,6 +496,8 @@ def write_results_mcap(
                 "observable": r.observable,
                 "surface": r.surface.name.lower(),
                 "state": r.state.name.lower(),
+                "corner": r.corner,
+                "v_sigma_mps": num(r.v_sigma_mps),
             }
             w.add_message(cid, log_time=t_ns, data=json.dumps(body).encode(), publish_time=t_ns)
         w.finish()
@@ -477,7 +540,7 @@ def play_one(
         summary["report"] = f"not drawn: matplotlib is missing ({EXTRA_HINT})"
     else:
         with atomic_path(out / "report.png") as tmp:
-            plot_report(tmp, records)
+            plot_report(tmp, records, corner_radii(cfg), path.name)
     with atomic_path(out / "summary.json") as tmp:
         tmp.write_text(json.dumps(summary, indent=2) + "\n")
     return summary

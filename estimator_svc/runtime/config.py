@@ -577,6 +577,7 @@ def _e2e(t: _Table) -> E2EConfig:
             algorithm=o.string("algorithm", None, algos) if "algorithm" in o.data else None,
             counter=o.string("counter") if "counter" in o.data else None,
             checksum=o.string("checksum") if "checksum" in o.data else None,
+            protected=_strings(o, "protected") if "protected" in o.data else None,
         )
         o.done()
     msgs.done()

@@ -98,26 +98,56 @@ class TickRecord(NamedTuple):
     surface: SurfaceClass
     state: ServiceState
     periods: int
+    corner: str = "FL"
+    v_sigma_mps: float = math.nan
+    """Standard deviation of the ground speed v_mps is (NaN: a measured speed)."""
 
     @classmethod
     def of(cls, t_s: float, periods: int, state: ServiceState, result: PeriodResult) -> TickRecord:
-        inp, pub = result.inputs, result.estimate
-        return cls(
-            t_s,
-            inp.valid,
-            inp.v_mps,
-            inp.wheel_radps,
-            inp.brake_nm,
-            pub.xi,
-            pub.xi_lo,
-            pub.xi_hi,
-            pub.mu,
-            pub.valid,
-            pub.observable,
-            pub.surface,
-            state,
-            periods,
-        )
+        """The record of the first (or only) corner."""
+        return cls.rows(t_s, periods, state, result, ("FL",))[0]
+
+    @classmethod
+    def rows(
+        cls,
+        t_s: float,
+        periods: int,
+        state: ServiceState,
+        result: PeriodResult,
+        corners: tuple[str, ...],
+    ) -> list[TickRecord]:
+        """One record per corner; for a car, the speed is the ground speed it used."""
+        inp = result.inputs
+        out = []
+        for i, (corner, pub) in enumerate(zip(corners, result.estimates, strict=False)):
+            if isinstance(inp, CarInputs):
+                ref = result.reference
+                v = ref.speed_mps if ref is not None else inp.speed_mps
+                sigma = ref.sigma_mps if ref is not None else math.nan
+                wheel, torque = float(inp.wheel_radps[i]), float(inp.brake_nm[i])
+            else:
+                v, sigma, wheel, torque = inp.v_mps, math.nan, inp.wheel_radps, inp.brake_nm
+            out.append(
+                cls(
+                    t_s,
+                    inp.valid,
+                    v,
+                    wheel,
+                    torque,
+                    pub.xi,
+                    pub.xi_lo,
+                    pub.xi_hi,
+                    pub.mu,
+                    pub.valid,
+                    pub.observable,
+                    pub.surface,
+                    state,
+                    periods,
+                    corner,
+                    sigma,
+                )
+            )
+        return out
 
 
 def open_bus(cfg: ServiceConfig, mapping: Mapping) -> can.BusABC:
@@ -592,7 +622,7 @@ class Service:
         self._publish(now_ns, result)
         if self.on_tick is None:
             return None
-        rec = TickRecord.of(t_s, periods, self.state, result)
+        rec = TickRecord.rows(t_s, periods, self.state, result, self.cfg.corners)[0]
         self.on_tick(rec)
         return rec
 

@@ -12,16 +12,20 @@ in the configuration (the way opendbc keeps one function per vehicle make):
     The same CRC without the frame ID byte.
 ``xor8``
     XOR of the payload bytes that do not hold the checksum.
+``signal-sum``
+    0xFF minus the sum of the low and high bytes of the raw values of the
+    protected signals (named per message), modulo 256: what Ford's chassis
+    messages carry (opendbc's ``ford_compute_checksum``).
 ``none``
     No checksum.
 
-Checksums must be 8-bit signals on a byte boundary; the algorithms work on
-bytes and a frame's other bits are not reordered.
+Checksums must be 8-bit signals on a byte boundary; the byte algorithms work
+on bytes and a frame's other bits are not reordered.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 
 CRC8_J1850_POLY = 0x1D
 CRC8_J1850_INIT = 0xFF
@@ -73,13 +77,26 @@ def _xor8(data: bytes | bytearray, frame_id: int, skip: int) -> int:
     return acc
 
 
+SIGNAL_SUM = "signal-sum"
+
 CHECKSUMS: dict[str, ChecksumFn | None] = {
     "crc8-j1850-id": _crc8_j1850_id,
     "crc8-j1850": _crc8_j1850_plain,
     "xor8": _xor8,
+    SIGNAL_SUM: None,
     "none": None,
 }
-"""Checksum algorithms by their configuration names."""
+"""Checksum algorithms by their configuration names (the byte ones with their function; the
+signal sum works on decoded signals, `signal_sum`)."""
+
+
+def signal_sum(raw: Mapping[str, float], names: Sequence[str]) -> int:
+    """The signal-sum checksum of the raw values of ``names`` in a decoded frame."""
+    acc = 0
+    for name in names:
+        r = int(raw[name])
+        acc += (r & 0xFF) + ((r >> 8) & 0xFF)
+    return (0xFF - acc) & 0xFF
 
 
 def next_counter(counter: int, bits: int) -> int:

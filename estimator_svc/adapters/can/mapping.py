@@ -11,6 +11,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import math
+import re
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -27,6 +28,12 @@ from .spec import CanSpec, E2EConfig, InputSource, InputSpec, Measured, Plausibi
 
 CYCLE_TIME_ATTRIBUTE = "GenMsgCycleTime"
 INVALID_VALUE_ATTRIBUTE = "GenSigInvalidValue"
+UNAVAILABLE = re.compile(
+    r"fault|faulty|invalid|unknown|no.?data|not.?avail|signal.?not|\bsna\b|error|initiali[sz]",
+    re.IGNORECASE,
+)
+"""Names a DBC's value table gives the raw codes that carry no value (Ford's ``Fault``,
+``Unknown``, ``NoDataExists``; ``SNA``, ``Invalid``, ``Init`` elsewhere)."""
 FALLBACK_CYCLE_S = 0.01
 """Cycle time assumed for a message whose DBC gives none [s]."""
 
@@ -41,6 +48,8 @@ class Protection:
     checksum_byte: int
     checksum_fn: e2e.ChecksumFn | None
     algorithm: str
+    protected: tuple[str, ...] = ()
+    """The signals a signal-sum checksum covers (empty for the byte algorithms)."""
 
 
 @dataclass(frozen=True)
@@ -51,8 +60,11 @@ class SignalCheck:
     scale: float
     offset: float
     invalid_raw: int | None
+    """The DBC's ``GenSigInvalidValue`` (None: none given)."""
     minimum: float | None
     maximum: float | None
+    unavailable_raw: frozenset[int] = frozenset()
+    """Raw codes the signal's value table names as no value (a fault, no data, unknown)."""
 
     def physical(self, raw: float) -> float:
         return raw * self.scale + self.offset
@@ -256,6 +268,9 @@ def _check_of(sig: DbcSignal) -> SignalCheck:
         scale=float(sig.scale),
         offset=float(sig.offset),
         invalid_raw=None if invalid is None else int(invalid),
+        unavailable_raw=frozenset(
+            int(raw) for raw, label in (sig.choices or {}).items() if UNAVAILABLE.search(str(label))
+        ),
         minimum=None if lo is None else float(lo),
         maximum=None if hi is None else float(hi),
     )
@@ -292,6 +307,17 @@ def protection_of(msg: DbcMessage, cfg: E2EConfig) -> Protection:
     counter_bits = _signal(msg, counter, f"{key}.counter").length if counter else 0
     fn = e2e.CHECKSUMS[algorithm]
     byte = -1
+    if algorithm == e2e.SIGNAL_SUM:
+        protected = override.protected if override and override.protected else ()
+        if checksum is None or not protected:
+            raise ConfigError(
+                f"{key}.protected",
+                "a signal-sum checksum needs its checksum signal and the protected signals",
+            )
+        for name in protected:
+            _signal(msg, name, f"{key}.protected")
+        _signal(msg, checksum, f"{key}.checksum")
+        return Protection(counter, counter_bits, checksum, byte, None, algorithm, protected)
     if checksum is not None and fn is not None:
         byte = _byte_of(_signal(msg, checksum, f"{key}.checksum"), f"{key}.checksum")
     else:

@@ -62,6 +62,8 @@ class E2EOverride:
     algorithm: str | None
     counter: str | None
     checksum: str | None
+    protected: tuple[str, ...] | None = None
+    """The signals a signal-sum checksum covers."""
 
 
 @dataclass(frozen=True)

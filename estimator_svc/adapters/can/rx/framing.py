@@ -88,6 +88,12 @@ def accept(ms: MessageState, msg: can.Message, now_ns: int, stats: RxStats) -> A
         return None
     # Raw decoding without choices gives a flat signal -> integer mapping.
     raw = cast(collections.abc.Mapping[str, float], decoded)
+    if prot.protected:
+        cs = prot.checksum
+        whole = cs is not None and cs in raw and all(n in raw for n in prot.protected)
+        if not whole or int(raw[cs]) != e2e.signal_sum(raw, prot.protected):  # type: ignore[index]
+            stats.bad_checksum += 1
+            return None
     advance = 1
     fresh_link = ms.last_ns is not None and not ms.timed_out
     if prot.counter is not None:
