@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+import math
 import os
 import threading
 import time
@@ -10,6 +11,7 @@ from collections.abc import Callable
 
 import pytest
 
+from sim_ecu.car_scenarios import CarTruth
 from sim_ecu.ecu import SAMPLE_RATE_HZ, cached_truth
 from sim_ecu.scenarios import Truth, get_scenario, run_plant
 
@@ -63,3 +65,30 @@ def returns(call: Callable[[], None]) -> None:
     assert not t.is_alive(), f"{call} did not return within {DEADLINE_S:g} s"
     if failed:
         raise failed[0]
+
+
+CAR_TEST_DRIVE_S = 3.0
+
+
+@functools.cache
+def car_test_drive() -> CarTruth:
+    """A short drive of the whole car at 1 kHz that passes through every ABS mode: cruise,
+    full throttle, coasting, braking hard enough to slip, on split mu (dry left, snow right)
+    and a grade rising from 0 to 3%."""
+    from sim_ecu.car import cruise_torque_nm, default_car_params
+    from sim_ecu.car_scenarios import DRY_XI, SNOW_XI, CarScenario, run_car, split_road
+
+    params = default_car_params()
+    cruise = cruise_torque_nm(params, 20.0, 0.0)
+    scenario = CarScenario(
+        name="test-drive",
+        description="",
+        duration_s=CAR_TEST_DRIVE_S,
+        initial_speed_mps=20.0,
+        road=(split_road(0.0, DRY_XI, SNOW_XI, "dry left, snow right"),),
+        brake_points=((0.0, 0.0), (1.6, 0.0), (1.9, 700.0), (2.7, 700.0), (2.8, 0.0)),
+        drive_points=((0.0, cruise), (0.5, cruise), (0.7, 600.0), (1.2, 600.0), (1.3, 0.0)),
+        grade_points=((0.0, 0.0), (CAR_TEST_DRIVE_S, math.atan(0.03))),
+        params=params,
+    )
+    return run_car(scenario, 1000.0)
