@@ -53,20 +53,24 @@ from . import plant as plant_mod
 from . import scenarios as sc_mod
 from .scenarios import TRUTH_COLUMNS, Scenario, SensorSpec, Truth, run_plant
 from .sensors import Measurements, measure
+from .truth_log import TRUTH_SCHEMA, TRUTH_TOPIC
 
 SAMPLE_RATE_HZ = 1000.0
 """Rate of the precomputed trajectory and sensor samples [Hz]."""
 
 DEFAULT_BRAKE_GAIN_NM_PER_BAR = 25.0
 SENSORS = ("vehicle-speed", "wheel-speed", "brake-torque")
+"""The sensors of a one-corner ECU; a fault on one names it."""
+CAR_ONLY_SENSORS = ("long-accel", "drive-torque", "gnss-speed")
+"""Sensors only the whole car sends (`sim_ecu.car_ecu`)."""
 CORRUPTIONS = ("invalid", "out-of-range")
 """A corrupt sensor sends its signal's GenSigInvalidValue, or a value past its DBC range."""
 
-# Which signal of the project's DBC carries each sensor of the simulated corner.
-_SENSOR_SIGNAL = {
-    "vehicle-speed": ("VehicleSpeed", "VehicleSpeed"),
-    "wheel-speed": ("WheelSpeedsFront", "WheelSpeed_{c}"),
-    "brake-torque": ("BrakeTorqueFront", "BrakeTorque_{c}"),
+# Which signals of the project's DBC carry each sensor of the simulated corner ("{c}").
+_SENSOR_SIGNAL: dict[str, tuple[tuple[str, str], ...]] = {
+    "vehicle-speed": (("VehicleSpeed", "VehicleSpeed"),),
+    "wheel-speed": (("WheelSpeedsFront", "WheelSpeed_{c}"),),
+    "brake-torque": (("BrakeTorqueFront", "BrakeTorque_{c}"),),
 }
 DEFAULT_DBC = "friction_estimator.dbc"
 ECU_E2E = E2EConfig("crc8-j1850-id", "_Counter", "_Checksum", {})
@@ -111,12 +115,17 @@ class Faults:
             raise ValueError(f"jitter must be in [0, 1) s, got {self.jitter_s}")
         if not (0.0 <= self.drop_probability <= 1.0):
             raise ValueError(f"drop probability must be in [0, 1], got {self.drop_probability}")
-        for sensor in [s for s, _ in self.stuck] + [s for s, _, _ in self.corrupt]:
-            if sensor not in SENSORS:
-                raise ValueError(f"unknown sensor {sensor!r}; known: {', '.join(SENSORS)}")
+        known = SENSORS + CAR_ONLY_SENSORS
+        for sensor in self.sensors():
+            if sensor not in known:
+                raise ValueError(f"unknown sensor {sensor!r}; known: {', '.join(known)}")
         for _, kind, _ in self.corrupt:
             if kind not in CORRUPTIONS:
                 raise ValueError(f"unknown corruption {kind!r}; known: {', '.join(CORRUPTIONS)}")
+
+    def sensors(self) -> list[str]:
+        """Every sensor a stuck or corrupt fault names."""
+        return [s for s, _ in self.stuck] + [s for s, _, _ in self.corrupt]
 
 
 @dataclass(frozen=True)
@@ -203,104 +212,94 @@ class EcuStats:
     lateness_max_us: float = 0.0
 
 
-class SimulatedEcu:
-    """Sends the plant's frames for one scenario.
+class FrameSender:
+    """Sends a set of the project's DBC messages in real time, with counters, checksums and
+    faults; a subclass says what each message carries (`values`).
 
     Parameters
     ----------
-    cfg : EcuConfig
-        Scenario, sensors, faults.
-    truth : Truth, optional
-        Precomputed trajectory at 1 kHz (`cached_truth` if omitted).
+    message_names : sequence of str
+        The messages sent, in the order that breaks ties in the schedule.
+    cycle_s : dict of str to float
+        Cycle-time overrides by message name [s]; the others take the DBC's.
+    faults : Faults
+        Faults to inject.
+    corner : str
+        The corner whose signals a stuck or corrupt wheel-speed or brake-torque fault hits.
+    duration_s : float
+        Run length [s].
+    dbc : Path, optional
+        The DBC (the project's by default).
+    sensor_signals : dict
+        For each sensor, the (message, signal) pairs that carry it, "{c}" for the corner.
     """
 
-    def __init__(self, cfg: EcuConfig, truth: Truth | None = None) -> None:
-        self.cfg = cfg
-        self.truth = truth if truth is not None else cached_truth(cfg.scenario)
-        self.meas: Measurements = measure(self.truth, cfg.sensors, SAMPLE_RATE_HZ)
-        db = load_databases((cfg.dbc or builtin_dbc_dir() / DEFAULT_DBC,))
+    def __init__(
+        self,
+        message_names: tuple[str, ...],
+        cycle_s: dict[str, float],
+        faults: Faults,
+        corner: str,
+        duration_s: float,
+        dbc: Path | None,
+        sensor_signals: dict[str, tuple[tuple[str, str], ...]],
+    ) -> None:
+        db = load_databases((dbc or builtin_dbc_dir() / DEFAULT_DBC,))
         self.messages: dict[str, TxMessage] = {
-            name: tx_message(db, name, ECU_E2E) for name in PLANT_MESSAGES
+            name: tx_message(db, name, ECU_E2E) for name in message_names
         }
         self.encoders = {name: FrameEncoder(spec) for name, spec in self.messages.items()}
         self.cycle_s = {
-            name: cfg.cycle_s.get(name, cycle_time_s(spec.db) or 0.01)
+            name: cycle_s.get(name, cycle_time_s(spec.db) or 0.01)
             for name, spec in self.messages.items()
         }
-        unknown = set(cfg.cycle_s) - set(self.messages)
+        unknown = set(cycle_s) - set(self.messages)
         if unknown:
             raise ValueError(f"no such plant message: {', '.join(sorted(unknown))}")
-        self.radius_m = cfg.scenario.plant_params().radius_m
-        self.duration_s = cfg.duration_s if cfg.duration_s is not None else cfg.scenario.duration_s
+        unsent = set(faults.sensors()) - set(sensor_signals)
+        if unsent:
+            raise ValueError(f"this ECU sends no {', '.join(sorted(unsent))} sensor")
+        self.faults = faults
+        self.corner = corner
+        self.sensor_signals = sensor_signals
+        self.duration_s = duration_s
         self.stats = EcuStats(sent={name: 0 for name in self.messages})
-        self._rng = np.random.default_rng(cfg.faults.seed)
-        self._n = self.truth.t_s.shape[0]
+        self._rng = np.random.default_rng(faults.seed)
         self.t0_wall_ns = 0
         self.t0_mono_ns = 0
 
-    # -- values ---------------------------------------------------------------------------
-
-    def _index(self, t_s: float) -> int:
-        """Sample index at scenario time t (the latest sample at or before it)."""
-        k = int(math.floor(t_s * SAMPLE_RATE_HZ + 1e-9))
-        period = self._n - 1
-        return k % period if k >= period else k
-
-    def sensor(self, name: str, t_s: float) -> float:
-        """A sensor's reading at time t, with a stuck fault applied."""
-        for sensor, win in self.cfg.faults.stuck:
-            if sensor == name and win.contains(t_s):
-                t_s = win.start_s
-        k = self._index(t_s)
-        if name == "vehicle-speed":
-            return float(self.meas.v_mps[k])
-        if name == "wheel-speed":
-            return float(self.meas.wr_radps[k])
-        return float(self.meas.tb_nm[k])
-
     def values(self, message: str, t_s: float) -> dict[str, float]:
-        """Signal values of a plant message at time t (signal names of the project's DBC)."""
-        v = self.sensor("vehicle-speed", t_s)
-        corner = self.cfg.corner
-        free = v / self.radius_m
-        wheel = {c: free for c in CORNERS}
-        wheel[corner] = self.sensor("wheel-speed", t_s)
-        torque = {c: 0.0 for c in CORNERS}
-        torque[corner] = self.sensor("brake-torque", t_s)
-        if message == "VehicleSpeed":
-            return {"VehicleSpeed": v * 3.6}
-        if message == "WheelSpeedsFront":
-            return {"WheelSpeed_FL": wheel["FL"], "WheelSpeed_FR": wheel["FR"]}
-        if message == "WheelSpeedsRear":
-            return {"WheelSpeed_RL": wheel["RL"], "WheelSpeed_RR": wheel["RR"]}
-        if message == "BrakeTorqueFront":
-            return {"BrakeTorque_FL": torque["FL"], "BrakeTorque_FR": torque["FR"]}
-        if message == "BrakeTorqueRear":
-            return {"BrakeTorque_RL": torque["RL"], "BrakeTorque_RR": torque["RR"]}
-        gain = self.cfg.brake_gain_nm_per_bar
-        return {f"BrakePressure_{c}": torque[c] / gain for c in CORNERS}
+        """Signal values of a message at time t (signal names of the project's DBC)."""
+        raise NotImplementedError
 
     def frame(self, message: str, t_s: float) -> can.Message:
         """The protected frame of a message at time t (advances its counter)."""
         values = self.values(message, t_s)
         unclamped: set[str] = set()
-        for sensor, kind, win in self.cfg.faults.corrupt:
-            msg_name, sig_name = _SENSOR_SIGNAL[sensor]
-            sig_name = sig_name.format(c=self.cfg.corner)
-            if msg_name != message or sig_name not in values or not win.contains(t_s):
-                continue
-            sig = self.messages[message].db.get_signal_by_name(sig_name)
-            if kind == "invalid":
-                raw = attribute(sig, INVALID_VALUE_ATTRIBUTE)
-                if raw is None:
+        for sensor, kind, win in self.faults.corrupt:
+            for msg_name, sig_pattern in self.sensor_signals[sensor]:
+                sig_name = sig_pattern.format(c=self.corner)
+                if msg_name != message or sig_name not in values or not win.contains(t_s):
                     continue
-                values[sig_name] = raw * sig.scale + sig.offset
-            elif sig.maximum is not None:
-                values[sig_name] = float(sig.maximum) + 10.0 * sig.scale
-            else:
-                continue  # no range, nothing to exceed
-            unclamped.add(sig_name)
+                sig = self.messages[message].db.get_signal_by_name(sig_name)
+                if kind == "invalid":
+                    raw = attribute(sig, INVALID_VALUE_ATTRIBUTE)
+                    if raw is None:
+                        continue
+                    values[sig_name] = raw * sig.scale + sig.offset
+                elif sig.maximum is not None:
+                    values[sig_name] = float(sig.maximum) + 10.0 * sig.scale
+                else:
+                    continue  # no range, nothing to exceed
+                unclamped.add(sig_name)
         return self.encoders[message].frame(values, frozenset(unclamped))
+
+    def stuck_time(self, sensor: str, t_s: float) -> float:
+        """The time whose value a sensor shows at time t: a stuck sensor's window start."""
+        for name, win in self.faults.stuck:
+            if name == sensor and win.contains(t_s):
+                t_s = win.start_s
+        return t_s
 
     # -- real time ------------------------------------------------------------------------
 
@@ -320,7 +319,7 @@ class SimulatedEcu:
     ) -> EcuStats:
         """Send the frames in real time until the run ends or ``stop`` is set."""
         set_timer_slack_ns(1)
-        faults = self.cfg.faults
+        faults = self.faults
         stop = stop or threading.Event()
         nominal = self.schedule()
         queue: list[tuple[float, int, can.Message, str]] = []
@@ -362,8 +361,80 @@ class SimulatedEcu:
                     self.stats.send_errors += 1
         return self.stats
 
+
+class SimulatedEcu(FrameSender):
+    """Sends the plant's frames for one scenario.
+
+    Parameters
+    ----------
+    cfg : EcuConfig
+        Scenario, sensors, faults.
+    truth : Truth, optional
+        Precomputed trajectory at 1 kHz (`cached_truth` if omitted).
+    """
+
+    truth_topic = TRUTH_TOPIC
+    truth_schema = TRUTH_SCHEMA
+
+    def __init__(self, cfg: EcuConfig, truth: Truth | None = None) -> None:
+        self.cfg = cfg
+        self.truth = truth if truth is not None else cached_truth(cfg.scenario)
+        self.meas: Measurements = measure(self.truth, cfg.sensors, SAMPLE_RATE_HZ)
+        super().__init__(
+            PLANT_MESSAGES,
+            cfg.cycle_s,
+            cfg.faults,
+            cfg.corner,
+            cfg.duration_s if cfg.duration_s is not None else cfg.scenario.duration_s,
+            cfg.dbc,
+            _SENSOR_SIGNAL,
+        )
+        self.radius_m = cfg.scenario.plant_params().radius_m
+        self._n = self.truth.t_s.shape[0]
+
+    # -- values ---------------------------------------------------------------------------
+
+    def _index(self, t_s: float) -> int:
+        """Sample index at scenario time t (the latest sample at or before it)."""
+        k = int(math.floor(t_s * SAMPLE_RATE_HZ + 1e-9))
+        period = self._n - 1
+        return k % period if k >= period else k
+
+    def sensor(self, name: str, t_s: float) -> float:
+        """A sensor's reading at time t, with a stuck fault applied."""
+        k = self._index(self.stuck_time(name, t_s))
+        if name == "vehicle-speed":
+            return float(self.meas.v_mps[k])
+        if name == "wheel-speed":
+            return float(self.meas.wr_radps[k])
+        return float(self.meas.tb_nm[k])
+
+    def values(self, message: str, t_s: float) -> dict[str, float]:
+        """Signal values of a plant message at time t (signal names of the project's DBC)."""
+        v = self.sensor("vehicle-speed", t_s)
+        corner = self.cfg.corner
+        free = v / self.radius_m
+        wheel = {c: free for c in CORNERS}
+        wheel[corner] = self.sensor("wheel-speed", t_s)
+        torque = {c: 0.0 for c in CORNERS}
+        torque[corner] = self.sensor("brake-torque", t_s)
+        if message == "VehicleSpeed":
+            return {"VehicleSpeed": v * 3.6}
+        if message == "WheelSpeedsFront":
+            return {"WheelSpeed_FL": wheel["FL"], "WheelSpeed_FR": wheel["FR"]}
+        if message == "WheelSpeedsRear":
+            return {"WheelSpeed_RL": wheel["RL"], "WheelSpeed_RR": wheel["RR"]}
+        if message == "BrakeTorqueFront":
+            return {"BrakeTorque_FL": torque["FL"], "BrakeTorque_FR": torque["FR"]}
+        if message == "BrakeTorqueRear":
+            return {"BrakeTorque_RL": torque["RL"], "BrakeTorque_RR": torque["RR"]}
+        gain = self.cfg.brake_gain_nm_per_bar
+        return {f"BrakePressure_{c}": torque[c] / gain for c in CORNERS}
+
+    # -- truth ----------------------------------------------------------------------------
+
     def truth_rows(self) -> np.ndarray:
-        """The ground truth over the run as rows of `TRUTH_FIELDS`."""
+        """The ground truth over the run as rows of `truth_fields`."""
         n = int(math.floor(self.duration_s * SAMPLE_RATE_HZ + 1e-9)) + 1
         t = np.arange(n) / SAMPLE_RATE_HZ
         k = np.array([self._index(x) for x in t])
@@ -380,6 +451,22 @@ class SimulatedEcu:
                 tr.friction_force_n[k],
             ]
         )
+
+    @property
+    def truth_fields(self) -> tuple[str, ...]:
+        """Columns of `truth_rows`."""
+        return TRUTH_FIELDS
+
+    def truth_metadata(self) -> dict[str, str]:
+        """What a truth log records about the run."""
+        return {
+            "scenario": self.cfg.scenario.name,
+            "corner": self.cfg.corner,
+            "noise": self.cfg.sensors.model.value,
+            "seed": str(self.cfg.sensors.seed),
+            "t0_wall_ns": str(self.t0_wall_ns),
+            "t0_monotonic_ns": str(self.t0_mono_ns),
+        }
 
 
 TRUTH_FIELDS = ("t_s", "t_wall_s", *TRUTH_COLUMNS[1:])
