@@ -2,12 +2,16 @@
 
 Sub-commands:
 
-* ``list``: the built-in scenarios, one line each;
-* ``record``: run the plant through a scenario and write its ground truth
-  (states, brake torque command and actuator output, xi, f3, mu, friction
-  force) as CSV, for scoring an estimator run;
+* ``list``: the built-in scenarios, one line each: the one-corner ones, then the
+  whole-car ones (``car-...``);
+* ``record``: run the plant through a scenario and write its ground truth as CSV,
+  for scoring an estimator run (one corner: states, brake torque command and
+  actuator output, xi, f3, mu, friction force; a whole car: the vehicle's speed,
+  acceleration, grade, commands, engine torque and gear, and each corner's states,
+  xi, loads, forces, mu, torques and slip);
 * ``run``: send the scenario's sensor frames on a CAN bus in real time, with
-  optional faults, and record the ground truth it used (CSV or MCAP).
+  optional faults, and record the ground truth it used (CSV or MCAP). A whole
+  car sends every wheel and, with ``--gnss``, a GNSS speed.
 """
 
 from __future__ import annotations
@@ -18,18 +22,32 @@ import signal
 import sys
 import threading
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
+from .car_scenarios import (
+    CAR_SCENARIOS,
+    CAR_TRUTH_COLUMNS,
+    CarScenario,
+    CarTruth,
+    car_truth_table,
+    run_car,
+)
 from .scenarios import (
     SCENARIOS,
     TRUTH_COLUMNS,
     NoiseModel,
+    Scenario,
     Truth,
     default_sensors,
-    get_scenario,
     run_plant,
 )
+
+if TYPE_CHECKING:
+    # The ECUs import python-can; only ``run`` needs them.
+    from .car_ecu import CarEcu
+    from .ecu import Faults, SimulatedEcu
 
 
 def write_truth_csv(path: Path, truth: Truth) -> None:
@@ -46,6 +64,46 @@ def write_truth_csv(path: Path, truth: Truth) -> None:
         ]
     )
     np.savetxt(path, data, delimiter=",", header=",".join(TRUTH_COLUMNS), comments="", fmt="%.9g")
+
+
+def write_car_truth_csv(path: Path, truth: CarTruth) -> None:
+    """Write a whole car's ground truth as CSV with a header row (`CAR_TRUTH_COLUMNS`)."""
+    np.savetxt(
+        path,
+        car_truth_table(truth),
+        delimiter=",",
+        header=",".join(CAR_TRUTH_COLUMNS),
+        comments="",
+        fmt="%.9g",
+    )
+
+
+def lookup_scenario(name: str) -> Scenario | CarScenario:
+    """A built-in scenario, one-corner or whole-car, by name."""
+    if name in SCENARIOS:
+        return SCENARIOS[name]
+    if name in CAR_SCENARIOS:
+        return CAR_SCENARIOS[name]
+    known = ", ".join([*SCENARIOS, *CAR_SCENARIOS])
+    raise ValueError(f"unknown scenario {name!r}; known: {known}")
+
+
+def _xi_text(xi: tuple[float, ...]) -> str:
+    if len(set(xi)) == 1:
+        return f"xi {xi[0]:g}"
+    return "xi FL/FR/RL/RR " + "/".join(f"{x:g}" for x in xi)
+
+
+def _list() -> None:
+    width = max(map(len, [*SCENARIOS, *CAR_SCENARIOS]))
+    for name, sc in SCENARIOS.items():
+        surfaces = " -> ".join(f"{seg.label} (xi {seg.xi:g})" for seg in sc.road)
+        print(f"{name:{width}s} {sc.duration_s:5.1f} s  {surfaces}\n{'':{width}s} {sc.description}")
+    for name, car in CAR_SCENARIOS.items():
+        surfaces = " -> ".join(f"{seg.label} ({_xi_text(seg.xi)})" for seg in car.road)
+        print(
+            f"{name:{width}s} {car.duration_s:5.1f} s  {surfaces}\n{'':{width}s} {car.description}"
+        )
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -66,22 +124,26 @@ def main(argv: list[str] | None = None) -> int:
     if args.command == "run":
         return _run(args)
     if args.command == "list":
-        for name, sc in SCENARIOS.items():
-            surfaces = " -> ".join(f"{seg.label} (xi {seg.xi:g})" for seg in sc.road)
-            print(f"{name:14s} {sc.duration_s:5.1f} s  {surfaces}\n{'':14s} {sc.description}")
+        _list()
         return 0
     try:
-        scenario = get_scenario(args.scenario)
+        scenario = lookup_scenario(args.scenario)
     except ValueError as exc:
         print(f"sim-ecu: {exc}", file=sys.stderr)
         return 2
     if not args.rate_hz > 0.0:
         print(f"sim-ecu: --rate-hz must be > 0, got {args.rate_hz}", file=sys.stderr)
         return 2
-    truth = run_plant(scenario, args.rate_hz)
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    write_truth_csv(args.out, truth)
-    print(f"wrote {truth.t_s.size} samples of {scenario.name} to {args.out}")
+    if isinstance(scenario, CarScenario):
+        car_truth = run_car(scenario, args.rate_hz)
+        write_car_truth_csv(args.out, car_truth)
+        samples = car_truth.t_s.size
+    else:
+        truth = run_plant(scenario, args.rate_hz)
+        write_truth_csv(args.out, truth)
+        samples = truth.t_s.size
+    print(f"wrote {samples} samples of {scenario.name} to {args.out}")
     return 0
 
 
@@ -119,7 +181,10 @@ def _cycle(text: str) -> tuple[str, float]:
 
 
 def _add_run_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
-    from .ecu import DEFAULT_BRAKE_GAIN_NM_PER_BAR, PLANT_MESSAGES, SENSORS
+    from .car_ecu import CAR_MESSAGES, GNSS_MESSAGE
+    from .ecu import CAR_ONLY_SENSORS, DEFAULT_BRAKE_GAIN_NM_PER_BAR, PLANT_MESSAGES, SENSORS
+
+    car_only = [m for m in (*CAR_MESSAGES, GNSS_MESSAGE) if m not in PLANT_MESSAGES]
 
     run = sub.add_parser(
         "run",
@@ -140,7 +205,14 @@ def _add_run_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[ty
     )
     run.add_argument("--noise-level", type=float, default=0.05, help="level of --noise paper")
     run.add_argument("--seed", type=int, default=1, help="seed of the sensor noise")
-    run.add_argument("--corner", default="FL", help="corner the plant is (FL, FR, RL, RR)")
+    run.add_argument(
+        "--corner",
+        default="FL",
+        help=(
+            "corner the plant is (FL, FR, RL, RR); for a whole car, the corner a wheel-speed "
+            "or brake-torque fault hits"
+        ),
+    )
     run.add_argument("--duration", type=float, help="run length [s]; repeats the scenario")
     run.add_argument(
         "--cycle-ms",
@@ -148,9 +220,17 @@ def _add_run_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[ty
         action="append",
         default=[],
         metavar="MESSAGE=MS",
-        help=f"cycle time of one message (of {', '.join(PLANT_MESSAGES)})",
+        help=(
+            f"cycle time of one message (of {', '.join(PLANT_MESSAGES)}; a whole car also "
+            f"{', '.join(car_only)})"
+        ),
     )
     run.add_argument("--all-cycles-ms", type=float, help="cycle time of every plant message [ms]")
+    run.add_argument(
+        "--gnss",
+        action="store_true",
+        help="a whole car also sends its GNSS speed (10 Hz, 100 ms old)",
+    )
     run.add_argument("--jitter-ms", type=float, default=0.0, help="delay frames by U(0, J) ms")
     run.add_argument("--drop", type=float, default=0.0, help="drop frames with probability P")
     run.add_argument(
@@ -159,7 +239,10 @@ def _add_run_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[ty
         action="append",
         default=[],
         metavar="SENSOR:START[:DURATION]",
-        help=f"freeze a sensor ({', '.join(SENSORS)})",
+        help=(
+            f"freeze a sensor ({', '.join(SENSORS)}; a whole car also "
+            f"{', '.join(CAR_ONLY_SENSORS)})"
+        ),
     )
     run.add_argument(
         "--corrupt",
@@ -188,42 +271,78 @@ def _add_run_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[ty
     run.add_argument("--quiet", action="store_true", help="no summary line at the end")
 
 
+def _faults(args: argparse.Namespace) -> Faults:
+    from .ecu import Faults, Window
+
+    return Faults(
+        jitter_s=args.jitter_ms * 1e-3,
+        drop_probability=args.drop,
+        stuck=tuple((s, Window(*w)) for s, w in args.stuck),
+        pauses=tuple(Window(*w) for w in args.pause),
+        corrupt=tuple((s, k, Window(*w)) for s, k, w in args.corrupt),
+        seed=args.seed + 1000,
+    )
+
+
+def _cycles(args: argparse.Namespace, messages: tuple[str, ...]) -> dict[str, float]:
+    cycles = dict(args.cycle_ms)
+    if args.all_cycles_ms is not None:
+        cycles = {name: args.all_cycles_ms * 1e-3 for name in messages} | cycles
+    return cycles
+
+
+def _corner_ecu(args: argparse.Namespace, scenario: Scenario) -> SimulatedEcu:
+    from .ecu import PLANT_MESSAGES, EcuConfig, SimulatedEcu, cached_truth
+
+    if args.gnss:
+        raise ValueError(f"--gnss needs a whole-car scenario; {scenario.name} is one corner")
+    sensors = default_sensors(NoiseModel(args.noise), args.seed)
+    if sensors.model is NoiseModel.PAPER:
+        from dataclasses import replace
+
+        sensors = replace(sensors, level=args.noise_level)
+    cfg = EcuConfig(
+        scenario=scenario,
+        sensors=sensors,
+        corner=args.corner,
+        duration_s=args.duration,
+        cycle_s=_cycles(args, PLANT_MESSAGES),
+        brake_gain_nm_per_bar=args.brake_gain,
+        faults=_faults(args),
+    )
+    return SimulatedEcu(cfg, cached_truth(scenario))
+
+
+def _car_ecu(args: argparse.Namespace, scenario: CarScenario) -> CarEcu:
+    from .car_ecu import CAR_MESSAGES, GNSS_MESSAGE, CarEcu, CarEcuConfig, cached_car_truth
+    from .car_sensors import default_car_sensors
+
+    messages = CAR_MESSAGES + ((GNSS_MESSAGE,) if args.gnss else ())
+    cfg = CarEcuConfig(
+        scenario=scenario,
+        sensors=default_car_sensors(NoiseModel(args.noise), args.seed),
+        gnss=args.gnss,
+        corner=args.corner,
+        duration_s=args.duration,
+        cycle_s=_cycles(args, messages),
+        brake_gain_nm_per_bar=args.brake_gain,
+        faults=_faults(args),
+    )
+    return CarEcu(cfg, cached_car_truth(scenario))
+
+
 def _run(args: argparse.Namespace) -> int:
     import can
 
-    from .ecu import EcuConfig, Faults, SimulatedEcu, Window, cached_truth
     from .truth_log import write_truth
 
+    ecu: SimulatedEcu | CarEcu
     try:
-        scenario = get_scenario(args.scenario)
-        sensors = default_sensors(NoiseModel(args.noise), args.seed)
-        if sensors.model is NoiseModel.PAPER:
-            from dataclasses import replace
-
-            sensors = replace(sensors, level=args.noise_level)
-        cycles = dict(args.cycle_ms)
-        if args.all_cycles_ms is not None:
-            from .ecu import PLANT_MESSAGES
-
-            cycles = {name: args.all_cycles_ms * 1e-3 for name in PLANT_MESSAGES} | cycles
-        faults = Faults(
-            jitter_s=args.jitter_ms * 1e-3,
-            drop_probability=args.drop,
-            stuck=tuple((s, Window(*w)) for s, w in args.stuck),
-            pauses=tuple(Window(*w) for w in args.pause),
-            corrupt=tuple((s, k, Window(*w)) for s, k, w in args.corrupt),
-            seed=args.seed + 1000,
-        )
-        cfg = EcuConfig(
-            scenario=scenario,
-            sensors=sensors,
-            corner=args.corner,
-            duration_s=args.duration,
-            cycle_s=cycles,
-            brake_gain_nm_per_bar=args.brake_gain,
-            faults=faults,
-        )
-        ecu = SimulatedEcu(cfg, cached_truth(scenario))
+        scenario = lookup_scenario(args.scenario)
+        if isinstance(scenario, CarScenario):
+            ecu = _car_ecu(args, scenario)
+        else:
+            ecu = _corner_ecu(args, scenario)
     except ValueError as exc:
         print(f"sim-ecu: {exc}", file=sys.stderr)
         return 2

@@ -67,6 +67,16 @@ def returns(call: Callable[[], None]) -> None:
         raise failed[0]
 
 
+@functools.cache
+def car_truth_of(name: str) -> CarTruth:
+    """Trajectory of a built-in whole-car scenario at the ECU's 1 kHz (cached in memory and
+    on disk, where the simulated ECU finds it)."""
+    from sim_ecu.car_ecu import cached_car_truth
+    from sim_ecu.car_scenarios import get_car_scenario
+
+    return cached_car_truth(get_car_scenario(name))
+
+
 CAR_TEST_DRIVE_S = 3.0
 
 
