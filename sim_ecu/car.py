@@ -310,9 +310,14 @@ class CarParams:
     gearbox: Gearbox
 
     def __post_init__(self) -> None:
-        positive = ("mass_kg", "gravity_mps2", "wheelbase_m", "cg_height_m")
-        positive += ("brake_lag_s", "drive_lag_s")
-        for name in positive:
+        for name in (
+            "mass_kg",
+            "gravity_mps2",
+            "wheelbase_m",
+            "cg_height_m",
+            "brake_lag_s",
+            "drive_lag_s",
+        ):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0.0):
                 raise ValueError(f"car parameter {name} must be finite and > 0, got {value!r}")
