@@ -85,9 +85,10 @@ def test_integrator_matches_radau_at_tight_tolerance() -> None:
     # Each state's error relative to its own range over the window (no smaller than its
     # typical scale). Second order at 0.1 ms: halving the step cuts the worst error by four,
     # so it is the scheme's truncation error, not Newton's or Radau's (Radau at rtol 1e-11
-    # moves by under 1e-8 of the same scales). The largest, 2.4e-4, is the twist of the
-    # snow-side front wheel, whose 700 Hz torsional transients at the input kinks SDIRK
-    # damps faster than they decay; 5e-4 leaves a factor of two over it.
+    # moves by under 1e-8 of the same scales). The largest, 2.2e-4, is the twist of the
+    # snow-side front wheel at 0.4 s, where that wheel, spun up by the throttle, slows
+    # through the ground speed: at vr = 0 the |vr| and sqrt(|vr|) of the friction model are
+    # not smooth, and a fixed step crosses the kink. 5e-4 leaves a factor of two over it.
     scale = np.maximum(np.max(np.abs(ref), axis=0), STATE_SCALE)
     worst = np.max(np.abs(ours - ref), axis=0) / scale
     assert np.max(worst) < 5e-4, worst
