@@ -27,7 +27,9 @@ Measurements, each weighted by how likely it is to be off:
   non-driven axle in traction) then carry the speed; under a brake the fastest wheel bounds
   it from below; through hard braking, with every wheel slower than the car, the speed is
   the accelerometer's integral and its uncertainty grows;
-* an independent speed (GNSS), where there is one, with its own noise.
+* an independent speed (GNSS), where there is one, with its own noise and latency: a sample
+  that describes the car ``independent_latency_s`` ago is moved to now by the speed change
+  the accelerometer saw since (the filter keeps that short history).
 
 Only the sum b + g_s shows in the data over short times; their split rests on their priors
 and on how fast each may change.
@@ -70,6 +72,9 @@ class GroundSpeedConfig:
         once per this time, not once per sample.
     independent_sigma_mps : float
         Noise of the independent speed sensor, if any [m/s].
+    independent_latency_s : float
+        How old the independent speed's samples are when they arrive [s] (a GNSS receiver's
+        solution typically describes the car 50 to 200 ms earlier).
     """
 
     accel_sigma_mps2: float
@@ -83,6 +88,7 @@ class GroundSpeedConfig:
     rolling_slip: float
     slip_correlation_s: float
     independent_sigma_mps: float
+    independent_latency_s: float = 0.0
 
     def __post_init__(self) -> None:
         for name in (
@@ -100,8 +106,10 @@ class GroundSpeedConfig:
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0.0):
                 raise ValueError(f"ground speed {name} must be finite and > 0, got {value!r}")
-        if not (math.isfinite(self.rolling_slip) and self.rolling_slip >= 0.0):
-            raise ValueError(f"ground speed rolling_slip must be >= 0, got {self.rolling_slip!r}")
+        for name in ("rolling_slip", "independent_latency_s"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0.0):
+                raise ValueError(f"ground speed {name} must be finite and >= 0, got {value!r}")
 
 
 def default_ground_speed_config() -> GroundSpeedConfig:
@@ -128,6 +136,9 @@ class GroundSpeedState(NamedTuple):
     p: np.ndarray
     specific_force_mps2: float
     """The accelerometer's last reading [m/s^2]."""
+    recent: tuple[tuple[float, float], ...] = ()
+    """The last periods' lengths [s] and predicted speed changes [m/s], newest last, as far
+    back as the independent speed's latency."""
 
 
 class GroundSpeed(NamedTuple):
@@ -161,6 +172,9 @@ class WheelWeights(NamedTuple):
     bound: np.ndarray
     """+1: a lower bound on the speed (a braked wheel, slower than the car); -1: an upper
     bound (a driven wheel, faster); 0: a measurement."""
+    offset_mps: np.ndarray
+    """Where a bound's wheel says the car is, given that it is on the wrong side: the middle
+    of the range its expected slip allows (signed like the bound) [m/s]."""
 
 
 SLIP_BOUND_SIGMAS = 2.0
@@ -179,13 +193,13 @@ def wheel_weights(
     slip = abs(speed_mps) * (used_friction / cfg.slip_stiffness + cfg.rolling_slip)
     samples = max(1.0, cfg.slip_correlation_s / sample_s)
     small = slip <= SLIP_BOUND_SIGMAS * cfg.wheel_sigma_mps
-    # A bound's noise: the sensor's, and a uniform spread over the expected slip (the car is
-    # somewhere between the wheel and the wheel plus about its slip); like a measurement's
-    # slip, it counts once per correlation time, however often the bound is violated.
-    spread = slip * slip * np.where(small, 1.0, 1.0 / 3.0)
+    # A violated bound says the car is somewhere between the wheel and the wheel plus about
+    # its slip: the middle of that range, with a uniform spread over it, which (like a
+    # measurement's slip) counts once per correlation time however often it is violated.
+    spread = slip * slip * np.where(small, 1.0, 1.0 / 12.0)
     sigma = np.sqrt(cfg.wheel_sigma_mps**2 + spread * samples)
-    bound = np.where(small, 0, np.sign(torque_nm) * math.copysign(1.0, speed_mps))
-    return WheelWeights(sigma, bound.astype(int))
+    bound = np.where(small, 0, np.sign(torque_nm) * math.copysign(1.0, speed_mps)).astype(int)
+    return WheelWeights(sigma, bound, 0.5 * slip * bound)
 
 
 def step(
@@ -229,28 +243,32 @@ def step(
     q_v = h * h * cfg.accel_sigma_mps2**2 * max(1.0, 1.0 / (h * cfg.accel_rate_hz))
     q = np.diag([q_v, cfg.bias_walk_mps2_per_sqrt_s**2 * h, cfg.grade_walk_mps2_per_sqrt_s**2 * h])
     p = f_mat @ p @ f_mat.T + q
+    recent = _recent(st.recent, h, h * (f - st.x[1] - st.x[2]), cfg.independent_latency_s)
     values: list[float] = []
     sigmas: list[float] = []
     bounds: list[int] = []
+    offsets: list[float] = []
     if wheel_speeds_mps is not None and weights is not None:
         values += [float(u) for u in wheel_speeds_mps]
         sigmas += [float(s) for s in weights.sigma_mps]
         bounds += [int(b) for b in weights.bound]
+        offsets += [float(o) for o in weights.offset_mps]
     if independent_mps is not None:
-        values.append(independent_mps)
+        values.append(independent_mps + _change_since(recent, cfg.independent_latency_s))
         sigmas.append(cfg.independent_sigma_mps)
         bounds.append(0)
-    for z, s, b in zip(values, sigmas, bounds, strict=True):
+        offsets.append(0.0)
+    for z, s, b, off in zip(values, sigmas, bounds, offsets, strict=True):
         # Scalar updates on the speed, one measurement at a time (independent noises).
-        innov = z - x[0]
-        if b * innov < 0.0:
+        if b * (z - x[0]) < 0.0:
             continue  # a bound on its expected side: no information
+        innov = z + off - x[0]
         s2 = p[0, 0] + s * s
         k = p[:, 0] / s2
         x = x + k * innov
         p = p - np.outer(k, p[0, :])
     p = 0.5 * (p + p.T)
-    new = GroundSpeedState(x, p, specific_force_mps2)
+    new = GroundSpeedState(x, p, specific_force_mps2, recent)
     return new, GroundSpeed(
         speed_mps=float(x[0]),
         sigma_mps=math.sqrt(max(float(p[0, 0]), 0.0)),
@@ -259,6 +277,32 @@ def step(
         bias_mps2=float(x[1]),
         grade_mps2=float(x[2]),
     )
+
+
+def _recent(
+    recent: tuple[tuple[float, float], ...], h: float, dv: float, latency_s: float
+) -> tuple[tuple[float, float], ...]:
+    """The history with this period appended, trimmed to the periods that cover the latency."""
+    if latency_s <= 0.0:
+        return ()
+    out = [*recent, (h, dv)]
+    while len(out) > 1 and sum(p for p, _ in out[1:]) >= latency_s:
+        out.pop(0)
+    return tuple(out)
+
+
+def _change_since(recent: tuple[tuple[float, float], ...], latency_s: float) -> float:
+    """The predicted speed change over the last ``latency_s`` [m/s] (the oldest period in
+    part, linearly)."""
+    change = 0.0
+    left = latency_s
+    for h, dv in reversed(recent):
+        if left <= 0.0:
+            break
+        share = min(1.0, left / h)
+        change += share * dv
+        left -= h
+    return change
 
 
 class DerivedCheck(NamedTuple):
@@ -277,6 +321,13 @@ WHEEL_DERIVED_FRACTION = 0.95
 """Agreeing fraction of them that makes the signal wheel-derived."""
 
 
+DERIVED_SLIP_QUANTA = 5.0
+"""A period tests the signal where every wheel's expected slip is at least this many quanta."""
+DERIVED_SLIP_STIFFNESS = 60.0
+"""Slip stiffness for the test's expected slips: stiffer than any road tyre, so that a slip
+the test counts on is there."""
+
+
 def check_derived(
     chk: DerivedCheck,
     signal_mps: float,
@@ -284,20 +335,26 @@ def check_derived(
     expected_slip_mps: np.ndarray,
     quantum_mps: float,
 ) -> DerivedCheck:
-    """One period of the test: where the wheels' expected slips differ by several quanta, a
-    ground-speed sensor should sit above the braked wheels or below the driven ones, while an
-    ABS reference equals one of them or their mean (within two quanta)."""
-    spread = float(np.max(expected_slip_mps) - np.min(expected_slip_mps))
-    if spread < 5.0 * quantum_mps:
+    """One period of the test. Where every wheel slips the same way by several quanta (all
+    braked, or all driven), a ground-speed sensor sits above (below) every wheel and so
+    above any mean of them, while an ABS reference equals one of them or a mean (within two
+    quanta). ``expected_slip_mps``: each wheel's expected slip, positive where it turns
+    slower than the car (`DERIVED_SLIP_STIFFNESS`)."""
+    least = DERIVED_SLIP_QUANTA * quantum_mps
+    if not (np.all(expected_slip_mps >= least) or np.all(expected_slip_mps <= -least)):
         return chk
-    combos = np.concatenate(
-        [wheel_speeds_mps, [np.mean(wheel_speeds_mps), np.max(wheel_speeds_mps)]]
-    )
-    front = np.mean(wheel_speeds_mps[:2])
-    rear = np.mean(wheel_speeds_mps[2:])
-    combos = np.concatenate([combos, [front, rear]])
-    agrees = bool(np.min(np.abs(combos - signal_mps)) <= 2.0 * quantum_mps)
+    w = np.asarray(wheel_speeds_mps, dtype=float)
+    combos = [*w, float(np.mean(w)), float(np.max(w)), float(np.min(w))]
+    if w.size == 4:
+        combos += [float(np.mean(w[:2])), float(np.mean(w[2:]))]
+    agrees = bool(np.min(np.abs(np.array(combos) - signal_mps)) <= 2.0 * quantum_mps)
     return DerivedCheck(chk.samples + 1, chk.agreeing + int(agrees))
+
+
+def expected_slip_mps(speed_mps: float, road_torque_nm: np.ndarray, used: np.ndarray) -> np.ndarray:
+    """Each wheel's slip for the wheel-derived test [m/s], signed as `check_derived` wants:
+    positive for a wheel the road brakes (positive road torque)."""
+    return abs(speed_mps) * used / DERIVED_SLIP_STIFFNESS * np.sign(road_torque_nm)
 
 
 def looks_wheel_derived(chk: DerivedCheck) -> bool:

@@ -92,13 +92,20 @@ def test_an_abs_reference_declared_independent_is_told_apart_from_a_ground_speed
     quantum = 0.01 / 3.6
     abs_chk = gs.DerivedCheck(0, 0)
     gnss_chk = gs.DerivedCheck(0, 0)
+    exact_chk = gs.DerivedCheck(0, 0)
     rng = np.random.default_rng(6)
     for k in range(d["t"].size):
         wheels = d["wheels"][k]
-        expected = np.abs(d["v"][k] * d["used"][k] / 15.0)
+        expected = d["v"][k] * d["used"][k] / gs.DERIVED_SLIP_STIFFNESS * np.sign(d["torque"][k])
         abs_ref = float(np.round(np.mean(wheels[:2]) / quantum) * quantum)  # from the wheels
         gnss = float(d["v"][k] + rng.normal(0.0, 0.05))
         abs_chk = gs.check_derived(abs_chk, abs_ref, wheels, expected, quantum)
         gnss_chk = gs.check_derived(gnss_chk, gnss, wheels, expected, quantum)
+        # A noiseless ground speed (a test rig's) equals the free-rolling rear wheels in
+        # traction: that alone must not make it look wheel-derived.
+        exact = float(np.round(d["v"][k] / quantum) * quantum)
+        exact_chk = gs.check_derived(exact_chk, exact, wheels, expected, quantum)
     assert gs.looks_wheel_derived(abs_chk)
     assert not gs.looks_wheel_derived(gnss_chk)
+    assert exact_chk.samples >= gs.WHEEL_DERIVED_SAMPLES
+    assert not gs.looks_wheel_derived(exact_chk)
