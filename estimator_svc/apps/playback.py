@@ -17,6 +17,7 @@ from __future__ import annotations
 import base64
 import contextlib
 import json
+import logging
 import os
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -29,10 +30,12 @@ from estimator_svc.adapters.can.mapping import resolve
 from estimator_svc.adapters.can.rx import InputParser
 from estimator_svc.runtime.config import ServiceConfig
 from estimator_svc.runtime.service import (
+    DERIVED_SPEED_NOTICE,
     HealthWindow,
     TickRecord,
     build_pipeline,
     build_reader,
+    derived_speed,
     service_state,
     status_every,
 )
@@ -102,6 +105,9 @@ def periods_from_can_log(path: Path, period_s: float) -> Iterator[Period]:
         yield Period(t0 + index * period_ns, index, 1, frames)
 
 
+log = logging.getLogger(__name__)
+
+
 def periods_of(path: Path, period_s: float) -> Iterator[Period]:
     """The periods of a recording, by its kind."""
     if path.suffix == ".mcap":
@@ -128,7 +134,7 @@ def replay(
     mapping = resolve(cfg.can_spec())
     parser = InputParser(mapping)
     reader = build_reader(cfg, parser)
-    pipeline = build_pipeline(cfg)
+    pipeline = build_pipeline(cfg, mapping)
     every = status_every(cfg, mapping)
     window = HealthWindow()
     corners = cfg.corners
@@ -149,6 +155,8 @@ def replay(
             times_ns += [p.now_ns] * len(rows)
         if progress is not None and done % 1000 == 0:
             progress(1000)
+    if derived_speed(pipeline):
+        log.warning("%s", DERIVED_SPEED_NOTICE)
     return records
 
 

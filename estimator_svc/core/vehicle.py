@@ -186,17 +186,51 @@ class CornerMap:
         """w' = w_i r_i / r0 [rad/s]."""
         return wheel_radps * self.radius_ratio
 
-    def torque(self, torque_nm: np.ndarray, load_n: np.ndarray, accel_mps2: float) -> np.ndarray:
-        """T'_i for the nominal wheel [N m]."""
+    def torque(
+        self,
+        torque_nm: np.ndarray,
+        load_n: np.ndarray,
+        accel_mps2: float,
+        wheel_accel_radps2: np.ndarray | None = None,
+    ) -> np.ndarray:
+        """T'_i for the nominal wheel [N m]. The wheel's inertia does not scale with its load:
+        the part of it the mapping moves is J (1 - 1/k) dw'/dt, with dw'/dt the mapped wheel's
+        measured angular acceleration where given (a wheel whose slip grows or heals turns
+        much faster or slower than the car), else the car's a_x / r0."""
         k = self.radius_ratio * self.radius_ratio * load_n / self.nominal_load_n
-        inertia = (1.0 - 1.0 / k) * self.wheel_inertia_kgm2 * accel_mps2 / self.nominal_radius_m
+        spin = (
+            accel_mps2 / self.nominal_radius_m
+            if wheel_accel_radps2 is None
+            else wheel_accel_radps2 * self.radius_ratio
+        )
+        inertia = (1.0 - 1.0 / k) * self.wheel_inertia_kgm2 * spin
         return self.radius_ratio / k * torque_nm - inertia
 
 
 def used_friction(
-    vp: VehicleParams, torque_nm: np.ndarray, load_n: np.ndarray, accel_mps2: float, j_kgm2: float
+    vp: VehicleParams,
+    torque_nm: np.ndarray,
+    load_n: np.ndarray,
+    accel_mps2: float,
+    j_kgm2: float,
+    wheel_accel_radps2: np.ndarray | None = None,
 ) -> np.ndarray:
-    """|F_x,i| / F_z,i, the friction each tyre is using [-]: F_x,i = (T_i + J a_x / r_i) / r_i
-    from the wheel's equation with its angular acceleration taken as the car's."""
-    r = vp.radius_m
-    return np.abs(torque_nm + j_kgm2 * accel_mps2 / r) / (r * load_n)
+    """|F_x,i| / F_z,i, the friction each tyre is using [-]: F_x,i = (T_i + J dw_i/dt) / r_i
+    from the wheel's equation, with dw_i/dt the wheel's measured angular acceleration where
+    given, else the car's a_x / r_i."""
+    return np.abs(road_torque_nm(vp, torque_nm, accel_mps2, j_kgm2, wheel_accel_radps2)) / (
+        vp.radius_m * load_n
+    )
+
+
+def road_torque_nm(
+    vp: VehicleParams,
+    torque_nm: np.ndarray,
+    accel_mps2: float,
+    j_kgm2: float,
+    wheel_accel_radps2: np.ndarray | None = None,
+) -> np.ndarray:
+    """The torque the road exerts on each wheel, F_x,i r_i = T_i + J dw_i/dt [N m] (positive:
+    it brakes the car, the wheel turning slower than the car's speed; negative: traction)."""
+    spin = accel_mps2 / vp.radius_m if wheel_accel_radps2 is None else wheel_accel_radps2
+    return torque_nm + j_kgm2 * spin

@@ -36,6 +36,7 @@ from estimator_svc.core.vehicle import (
     drive_torque_from_forces_nm,
     net_torques_nm,
     normal_loads_n,
+    road_torque_nm,
     used_friction,
 )
 
@@ -50,6 +51,8 @@ from .pipeline import (
     published_of,
 )
 
+SPIN_SMOOTHING_S = 0.01
+"""Time constant of the wheels' angular accelerations' smoothing [s]."""
 INITIAL_SPEED_SIGMA_MPS = 0.5
 """Uncertainty of the first ground speed, taken from the fastest wheel [m/s]."""
 
@@ -105,6 +108,9 @@ class CarPipeline:
         reference (checked only: it is the wheels again).
     max_catch_up : int
         As for `Pipeline`.
+    speed_quantum_mps : float
+        Resolution of the vehicle-speed input [m/s], for the test that tells an ABS
+        reference declared independent (0: no test).
     """
 
     def __init__(
@@ -115,6 +121,7 @@ class CarPipeline:
         ground_speed: gs.GroundSpeedConfig,
         independent: bool,
         max_catch_up: int,
+        speed_quantum_mps: float = 0.0,
     ) -> None:
         self.estimator = estimator
         self.vehicle = vehicle
@@ -124,10 +131,14 @@ class CarPipeline:
         self.ground_speed = ground_speed
         self.independent = independent
         self.max_catch_up = max_catch_up
+        self.speed_quantum_mps = speed_quantum_mps
         self.period_s = estimator.config.period_s
         self.cmap = CornerMap.of(vehicle, estimator.params)
         self.radius = vehicle.radius_m[self.index]
         self.state: est_mod.EstimatorState | None = None
+        self._spin_now: np.ndarray | None = None
+        """Each wheel's angular acceleration this period (`_spin`) [rad/s^2]."""
+        self._forget_wheels()
         self.gs_state: gs.GroundSpeedState | None = None
         self.reference: gs.GroundSpeed | None = None
         self.derived = gs.DerivedCheck(0, 0)
@@ -141,6 +152,11 @@ class CarPipeline:
     @property
     def started(self) -> bool:
         return self.state is not None
+
+    @property
+    def speed_looks_wheel_derived(self) -> bool:
+        """Whether the speed declared independent follows the wheels as an ABS reference."""
+        return gs.looks_wheel_derived(self.derived)
 
     @property
     def published_corners(self) -> tuple[Published, ...]:
@@ -158,16 +174,55 @@ class CarPipeline:
             v0 = inp.speed_mps if self.independent else float(np.max(surface))
             self.gs_state = gs.initial_state(cfg, v0, INITIAL_SPEED_SIGMA_MPS, inp.accel_mps2)
         accel = self.reference.accel_mps2 if self.reference is not None else inp.accel_mps2
-        used = used_friction(
-            self.vehicle, self._full(torque), self._full(load), accel, self._inertia
-        )[self.index]
-        weights = gs.wheel_weights(cfg, float(self.gs_state.x[0]), used, torque, h)
+        spin = self._spin(inp, h)
+        # The road's torque on each wheel from its own angular acceleration: a wheel spinning
+        # back up after a hard brake's release is pulled by the road (it still slips) with
+        # next to no brake torque left.
+        road = road_torque_nm(self.vehicle, self._full(torque), accel, self._inertia, spin)
+        used = (np.abs(road) / (self.vehicle.radius_m * self._full(load)))[self.index]
+        speed = float(self.gs_state.x[0])
+        weights = gs.wheel_weights(cfg, speed, used, road[self.index], h)
         fresh = inp.fresh
-        wheels = gs.WheelWeights(weights.sigma_mps[fresh], weights.bound[fresh])
+        if self.independent and inp.speed_fresh and fresh.all() and self.speed_quantum_mps > 0:
+            self.derived = gs.check_derived(
+                self.derived,
+                inp.speed_mps,
+                surface,
+                gs.expected_slip_mps(speed, road[self.index], used),
+                self.speed_quantum_mps,
+            )
+        wheels = gs.WheelWeights(*(w[fresh] for w in weights))
         independent = inp.speed_mps if (self.independent and inp.speed_fresh) else None
         self.gs_state, self.reference = gs.step(
             self.gs_state, cfg, h, inp.accel_mps2, surface[fresh], wheels, independent
         )
+
+    def _spin(self, inp: CarInputs, h: float) -> np.ndarray:
+        """Each wheel's angular acceleration [rad/s^2] as a four-corner array: the difference
+        of its last two fresh samples, smoothed over `SPIN_SMOOTHING_S` (a difference at
+        1 kHz multiplies the speed's noise by 1400); the car's a_x / r where a wheel has no
+        two samples yet."""
+        self._since_wheel += h
+        fresh = inp.fresh & np.isfinite(self._last_wheel)
+        raw = (inp.wheel_radps[fresh] - self._last_wheel[fresh]) / self._since_wheel[fresh]
+        alpha = np.minimum(1.0, self._since_wheel[fresh] / SPIN_SMOOTHING_S)
+        old = self._wheel_accel[fresh]
+        self._wheel_accel[fresh] = np.where(np.isfinite(old), old + alpha * (raw - old), raw)
+        self._last_wheel[inp.fresh] = inp.wheel_radps[inp.fresh]
+        self._since_wheel[inp.fresh] = 0.0
+        accel = self.reference.accel_mps2 if self.reference is not None else inp.accel_mps2
+        out = accel / self.vehicle.radius_m
+        known = np.isfinite(self._wheel_accel)
+        out[self.index[known]] = self._wheel_accel[known]
+        self._spin_now = out
+        return out
+
+    def _forget_wheels(self) -> None:
+        n = len(self.corners)
+        self._last_wheel = np.full(n, math.nan)
+        self._since_wheel = np.zeros(n)
+        self._wheel_accel = np.full(n, math.nan)
+        self._spin_now = None
 
     @property
     def _inertia(self) -> float:
@@ -186,7 +241,9 @@ class CarPipeline:
         assert ref is not None
         n = len(self.corners)
         loads = self._full(load)
-        mapped = self.cmap.torque(self._full(torque), loads, ref.accel_mps2)[self.index]
+        mapped = self.cmap.torque(self._full(torque), loads, ref.accel_mps2, self._spin_now)[
+            self.index
+        ]
         wheel = self.cmap.wheel(self._full(inp.wheel_radps))[self.index]
         return obs.Measurement(
             v_mps=np.full(n, ref.speed_mps),
@@ -224,6 +281,7 @@ class CarPipeline:
                     self.restarts += 1
                 self.gs_state = None
                 self.reference = None
+                self._forget_wheels()
                 self._reference(inputs, gap * self.period_s, torque, load)
                 self.state = est_mod.initial_state(
                     est, self._measurement(inputs, torque, load, True)
@@ -248,7 +306,7 @@ class CarPipeline:
             self.invalid_periods += periods
         view = None
         if out is not None and load is not None and torque is not None:
-            self.published = self._publish(out.estimate, torque, load)
+            self.published = self._publish(out.estimate, torque, load, inputs.wheel_radps)
             self.estimates += 1
             view = ObserverView(
                 out.x[0],
@@ -270,17 +328,24 @@ class CarPipeline:
             vehicle=_vehicle_estimate(self.corners, pubs),
         )
 
-    def _publish(self, e: Estimate, torque: np.ndarray, load: np.ndarray) -> tuple[Published, ...]:
-        """Each corner's estimate, valid only where mu_hat covers the friction in use."""
+    def _publish(
+        self, e: Estimate, torque: np.ndarray, load: np.ndarray, wheel: np.ndarray
+    ) -> tuple[Published, ...]:
+        """Each corner's estimate, valid only where its friction covers the friction in use:
+        mu_hat = h(v_r) / xi is the grip's level, to which the tyre's viscous part
+        sigma2 |v_r| adds at the corner's slip velocity v_r."""
         ref = self.reference
         assert ref is not None
         used = used_friction(
             self.vehicle, self._full(torque), self._full(load), ref.accel_mps2, self._inertia
         )[self.index]
+        viscous = self.estimator.params.lugre_viscous_s_per_m * np.abs(
+            ref.speed_mps - wheel * self.radius
+        )
         pubs = []
         for i in range(len(self.corners)):
             p = published_of(_one(e, i))
-            if p.valid and p.mu < used[i]:
+            if p.valid and p.mu + viscous[i] < used[i]:
                 # The tyre uses more friction than the estimate says it has: the model does
                 # not explain these data, whatever its band says.
                 p = p._replace(valid=False, surface=SurfaceClass.UNKNOWN)

@@ -638,6 +638,7 @@ def _reference(t: _Table) -> ReferenceSection:
         accel_sigma_mps2=t.number("accel_sigma_mps2", lo=0.0, lo_open=True, hi=10.0),
         slip_stiffness=t.number("slip_stiffness", lo=1.0, hi=1000.0),
         independent_sigma_mps=t.number("independent_sigma_mps", lo=0.0, lo_open=True, hi=10.0),
+        independent_latency_s=t.number("independent_latency_s", lo=0.0, hi=2.0),
     )
     ref = ReferenceSection(
         vehicle_speed=t.string("vehicle_speed", choices=REFERENCES), ground_speed=gs

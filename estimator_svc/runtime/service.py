@@ -49,7 +49,7 @@ from estimator_svc.core.vehicle import CORNERS
 
 from .car_pipeline import CarInputs, CarPipeline
 from .config import ServiceConfig
-from .inputs import WHEEL_SPEED, CarInputReader, InputReader
+from .inputs import VEHICLE_SPEED, WHEEL_SPEED, CarInputReader, InputReader
 from .pipeline import PeriodPipeline, PeriodResult, Pipeline, Published, VehicleEstimate
 from .ratekeeper import Ratekeeper, Tick, set_realtime, set_timer_slack_ns
 
@@ -225,12 +225,13 @@ def build_estimator(cfg: ServiceConfig) -> est_mod.Estimator:
 
 
 def build_pipeline(
-    cfg: ServiceConfig, estimator: est_mod.Estimator | None = None
+    cfg: ServiceConfig, mapping: Mapping, estimator: est_mod.Estimator | None = None
 ) -> PeriodPipeline:
     """The pipeline of a configuration: one corner's, or a car's."""
     est = estimator if estimator is not None else build_estimator(cfg)
     if not cfg.estimator.corners:
         return Pipeline(est, cfg.loop.max_catch_up)
+    speed = mapping.inputs.get(VEHICLE_SPEED)
     return CarPipeline(
         est,
         cfg.car.params,
@@ -238,7 +239,22 @@ def build_pipeline(
         cfg.reference.ground_speed,
         cfg.reference.vehicle_speed == "independent",
         cfg.loop.max_catch_up,
+        speed_quantum_mps=abs(speed.signal.scale * speed.factor) if speed is not None else 0.0,
     )
+
+
+DERIVED_SPEED_NOTICE = (
+    "inputs.vehicle_speed is declared independent ([reference] vehicle_speed = "
+    '"independent") but follows the wheels the way an ABS reference does: it equals a wheel '
+    "or a mean of wheels while every wheel slips. Its slip against the wheels is then zero "
+    'by construction; set [reference] vehicle_speed = "wheel-derived" (the service estimates '
+    "the ground speed itself) or map a GNSS or optical ground speed."
+)
+
+
+def derived_speed(pipeline: PeriodPipeline) -> bool:
+    """Whether the pipeline found its speed declared independent to be wheel-derived."""
+    return isinstance(pipeline, CarPipeline) and pipeline.speed_looks_wheel_derived
 
 
 def build_reader(cfg: ServiceConfig, parser: InputParser) -> InputReader | CarInputReader:
@@ -505,12 +521,13 @@ class Service:
         self.cfg = cfg
         self.mapping = mapping if mapping is not None else resolve(cfg.can_spec())
         self.pipeline: PeriodPipeline = (
-            pipeline if pipeline is not None else build_pipeline(cfg, estimator)
+            pipeline if pipeline is not None else build_pipeline(cfg, self.mapping, estimator)
         )
         self.parser = InputParser(self.mapping)
         self.reader = build_reader(cfg, self.parser)
         self.wheel_input = WHEEL_SPEED if not cfg.estimator.corners else self.reader.wheels[0]
         self.warn = Warnings()
+        self._told_derived = False
         mapping_ = self.mapping  # not `self`: a cycle would leave the bus to the collector
         self.link = BusLink(
             lambda: open_bus(cfg, mapping_),
@@ -612,6 +629,9 @@ class Service:
                 f"(x = {np.array2string(result.diverged, precision=3)}):"
                 " re-initialised from the measurements",
             )
+        if not self._told_derived and derived_speed(self.pipeline):
+            self._told_derived = True
+            log.warning("%s", DERIVED_SPEED_NOTICE)
         degraded = self.window.degraded(self.keeper.overruns, self.parser.stats.bad_frames)
         state = service_state(self.pipeline.started, result.inputs.valid, degraded)
         if state is not self.state:
