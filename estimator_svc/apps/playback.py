@@ -19,7 +19,7 @@ import contextlib
 import json
 import logging
 import os
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -29,6 +29,7 @@ import can
 from estimator_svc.adapters.can.mapping import resolve
 from estimator_svc.adapters.can.rx import InputParser
 from estimator_svc.runtime.config import ServiceConfig
+from estimator_svc.runtime.pipeline import PeriodResult
 from estimator_svc.runtime.service import (
     DERIVED_SPEED_NOTICE,
     HealthWindow,
@@ -120,6 +121,7 @@ def replay(
     periods: Iterator[Period],
     times_ns: list[int] | None = None,
     progress: Any = None,
+    on_result: Callable[[PeriodResult], None] | None = None,
 ) -> list[TickRecord]:
     """Run the service's pipeline over recorded periods; the records, one per period and
     corner (in the configuration's corner order).
@@ -129,7 +131,8 @@ def replay(
     are not built: only the estimates matter here).
 
     ``times_ns``, if given, receives each record's period time (wall clock for a CAN log,
-    the logged time for a service MCAP); ``progress`` is called with 1000 every 1000 periods.
+    the logged time for a service MCAP); ``progress`` is called with 1000 every 1000 periods;
+    ``on_result`` with each period's whole result (its decoded inputs and ground speed too).
     """
     mapping = resolve(cfg.can_spec())
     parser = InputParser(mapping)
@@ -144,6 +147,8 @@ def replay(
             parser.feed(msg, p.now_ns)
         parser.update(p.now_ns)
         result = pipeline.step(reader.read(), p.periods)
+        if on_result is not None:
+            on_result(result)
         bad = parser.stats.bad_frames
         degraded = window.degraded(p.overruns, bad)
         state = service_state(pipeline.started, result.inputs.valid, degraded)

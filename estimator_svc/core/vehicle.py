@@ -223,6 +223,27 @@ def used_friction(
     )
 
 
+def used_friction_from_accel(
+    vp: VehicleParams,
+    torque_nm: np.ndarray,
+    load_n: np.ndarray,
+    specific_force_mps2: float,
+    speed_mps: float,
+) -> np.ndarray:
+    """|F_x,i| / F_z,i with the tyres' total force from the accelerometer, M f plus the drag
+    and the rolling resistance, shared among the corners as their net torques (brake minus
+    drive) are [-]: the torque signals' scale drops out (a brake torque reading 30% high does
+    not move it). Zero where the torques sum to nothing."""
+    resist = vp.air_drag_kg_per_m * speed_mps * abs(speed_mps) + (
+        vp.rolling_resistance * vp.mass_kg * GRAVITY_MPS2 * math.copysign(1.0, speed_mps)
+    )
+    total = vp.mass_kg * specific_force_mps2 + resist
+    net = float(np.sum(torque_nm))
+    if abs(net) < 1e-9:
+        return np.zeros_like(load_n)
+    return np.abs(total * torque_nm / net) / load_n
+
+
 def road_torque_nm(
     vp: VehicleParams,
     torque_nm: np.ndarray,

@@ -38,6 +38,7 @@ from estimator_svc.core.vehicle import (
     normal_loads_n,
     road_torque_nm,
     used_friction,
+    used_friction_from_accel,
 )
 
 from .pipeline import (
@@ -336,8 +337,18 @@ class CarPipeline:
         sigma2 |v_r| adds at the corner's slip velocity v_r."""
         ref = self.reference
         assert ref is not None
-        used = used_friction(
-            self.vehicle, self._full(torque), self._full(load), ref.accel_mps2, self._inertia
+        full_t, full_l = self._full(torque), self._full(load)
+        # The friction in use by two measures: from each corner's torque, and from the
+        # accelerometer's total force shared as the torques are. The larger one counts.
+        used = np.maximum(
+            used_friction(self.vehicle, full_t, full_l, ref.accel_mps2, self._inertia),
+            used_friction_from_accel(
+                self.vehicle,
+                full_t,
+                np.where(full_l > 0, full_l, 1.0),
+                ref.specific_force_mps2,
+                ref.speed_mps,
+            ),
         )[self.index]
         viscous = self.estimator.params.lugre_viscous_s_per_m * np.abs(
             ref.speed_mps - wheel * self.radius
