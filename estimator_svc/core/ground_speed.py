@@ -234,48 +234,60 @@ def step(
         A fresh sample of an independent speed [m/s].
     """
     h = period_s
-    x, p = st.x, st.p
+    v, bias, grade = (float(u) for u in st.x)
+    (a00, a01, a02), (_, a11, a12), (_, _, a22) = st.p.tolist()
     f = 0.5 * (st.specific_force_mps2 + specific_force_mps2)
-    f_mat = np.array([[1.0, -h, -h], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
-    x = np.array([x[0] + h * (f - x[1] - x[2]), x[1], x[2]])
-    # The accelerometer's white noise, integrated over the period: its density is
-    # sigma^2 / rate; the bias and the grade walk.
+    dv = h * (f - bias - grade)
+    v += dv
+    # P <- F P F^T + Q with F = [[1, -h, -h], [0, 1, 0], [0, 0, 1]], written out (a 3x3 in
+    # numpy costs more than the filter's arithmetic). The accelerometer's white noise,
+    # integrated over the period: its density is sigma^2 / rate; the bias and the grade walk.
     q_v = h * h * cfg.accel_sigma_mps2**2 * max(1.0, 1.0 / (h * cfg.accel_rate_hz))
-    q = np.diag([q_v, cfg.bias_walk_mps2_per_sqrt_s**2 * h, cfg.grade_walk_mps2_per_sqrt_s**2 * h])
-    p = f_mat @ p @ f_mat.T + q
-    recent = _recent(st.recent, h, h * (f - st.x[1] - st.x[2]), cfg.independent_latency_s)
+    a00 = a00 - 2.0 * h * (a01 + a02) + h * h * (a11 + 2.0 * a12 + a22) + q_v
+    a01 = a01 - h * (a11 + a12)
+    a02 = a02 - h * (a12 + a22)
+    a11 += cfg.bias_walk_mps2_per_sqrt_s**2 * h
+    a22 += cfg.grade_walk_mps2_per_sqrt_s**2 * h
+    recent = _recent(st.recent, h, dv, cfg.independent_latency_s)
     values: list[float] = []
     sigmas: list[float] = []
     bounds: list[int] = []
     offsets: list[float] = []
     if wheel_speeds_mps is not None and weights is not None:
-        values += [float(u) for u in wheel_speeds_mps]
-        sigmas += [float(s) for s in weights.sigma_mps]
-        bounds += [int(b) for b in weights.bound]
-        offsets += [float(o) for o in weights.offset_mps]
+        values += np.asarray(wheel_speeds_mps, dtype=float).tolist()
+        sigmas += np.asarray(weights.sigma_mps, dtype=float).tolist()
+        bounds += np.asarray(weights.bound, dtype=int).tolist()
+        offsets += np.asarray(weights.offset_mps, dtype=float).tolist()
     if independent_mps is not None:
         values.append(independent_mps + _change_since(recent, cfg.independent_latency_s))
         sigmas.append(cfg.independent_sigma_mps)
         bounds.append(0)
         offsets.append(0.0)
-    for z, s, b, off in zip(values, sigmas, bounds, offsets, strict=True):
-        # Scalar updates on the speed, one measurement at a time (independent noises).
-        if b * (z - x[0]) < 0.0:
+    for z, sd, b, off in zip(values, sigmas, bounds, offsets, strict=True):
+        # Scalar updates on the speed, one measurement at a time (independent noises):
+        # K = P[:, 0] / s2, P <- P - K P[0, :].
+        if b * (z - v) < 0.0:
             continue  # a bound on its expected side: no information
-        innov = z + off - x[0]
-        s2 = p[0, 0] + s * s
-        k = p[:, 0] / s2
-        x = x + k * innov
-        p = p - np.outer(k, p[0, :])
-    p = 0.5 * (p + p.T)
+        innov = z + off - v
+        s2 = a00 + sd * sd
+        k0, k1, k2 = a00 / s2, a01 / s2, a02 / s2
+        v += k0 * innov
+        bias += k1 * innov
+        grade += k2 * innov
+        a11 -= k1 * a01
+        a12 -= k1 * a02
+        a22 -= k2 * a02
+        a00, a01, a02 = a00 - k0 * a00, a01 - k0 * a01, a02 - k0 * a02
+    x = np.array([v, bias, grade])
+    p = np.array([[a00, a01, a02], [a01, a11, a12], [a02, a12, a22]])
     new = GroundSpeedState(x, p, specific_force_mps2, recent)
     return new, GroundSpeed(
-        speed_mps=float(x[0]),
-        sigma_mps=math.sqrt(max(float(p[0, 0]), 0.0)),
-        accel_mps2=specific_force_mps2 - float(x[1]) - float(x[2]),
-        specific_force_mps2=specific_force_mps2 - float(x[1]),
-        bias_mps2=float(x[1]),
-        grade_mps2=float(x[2]),
+        speed_mps=v,
+        sigma_mps=math.sqrt(max(a00, 0.0)),
+        accel_mps2=specific_force_mps2 - bias - grade,
+        specific_force_mps2=specific_force_mps2 - bias,
+        bias_mps2=bias,
+        grade_mps2=grade,
     )
 
 
@@ -286,9 +298,15 @@ def _recent(
     if latency_s <= 0.0:
         return ()
     out = [*recent, (h, dv)]
-    while len(out) > 1 and sum(p for p, _ in out[1:]) >= latency_s:
-        out.pop(0)
-    return tuple(out)
+    # Keep the newest periods whose lengths reach the latency (the oldest of them in part).
+    covered = 0.0
+    keep = len(out)
+    for i in range(len(out) - 1, -1, -1):
+        keep = i
+        covered += out[i][0]
+        if covered >= latency_s:
+            break
+    return tuple(out[keep:])
 
 
 def _change_since(recent: tuple[tuple[float, float], ...], latency_s: float) -> float:

@@ -290,9 +290,10 @@ class CarPipeline:
                 restarted = True
             else:
                 self._reference(inputs, gap * self.period_s, torque, load)
-                stale = self._measurement(inputs, torque, load, False)
-                for _ in range(gap - 1):
-                    self.state, out = est_mod.step(self.state, stale, est)
+                if gap > 1:
+                    stale = self._measurement(inputs, torque, load, False)
+                    for _ in range(gap - 1):
+                        self.state, out = est_mod.step(self.state, stale, est)
                 meas = self._measurement(inputs, torque, load, inputs.fresh)
                 self.state, out = est_mod.step(self.state, meas, est)
                 if not _healthy(out):
@@ -353,10 +354,10 @@ class CarPipeline:
         viscous = self.estimator.params.lugre_viscous_s_per_m * np.abs(
             ref.speed_mps - wheel * self.radius
         )
+        ok = ~(np.asarray(e.mu) + viscous < used)
         pubs = []
-        for i in range(len(self.corners)):
-            p = published_of(_one(e, i))
-            if p.valid and p.mu + viscous[i] < used[i]:
+        for i, p in enumerate(_per_corner(e)):
+            if p.valid and not ok[i]:
                 # The tyre uses more friction than the estimate says it has: the model does
                 # not explain these data, whatever its band says.
                 p = p._replace(valid=False, surface=SurfaceClass.UNKNOWN)
@@ -364,9 +365,10 @@ class CarPipeline:
         return tuple(pubs)
 
 
-def _one(e: Estimate, i: int) -> Estimate:
-    """Corner i of a batch estimate."""
-    return Estimate(*(np.asarray(f)[i] for f in e))
+def _per_corner(e: Estimate) -> list[Published]:
+    """Each corner's published form of a batch estimate."""
+    cols = [np.asarray(f).tolist() for f in e]
+    return [published_of(Estimate(*row)) for row in zip(*cols, strict=True)]
 
 
 def _healthy(out: est_mod.EstimatorOutput) -> bool:
