@@ -109,7 +109,12 @@ def main() -> int:
     parser.add_argument("--out", type=Path, default=Path("bench/results/car_loop_cost.json"))
     args = parser.parse_args()
     n = args.periods
-    off = {"bus": {"interface": "virtual"}, "log": {"enabled": False}, "zenoh": {"enabled": False}}
+    off = {
+        "bus": {"interface": "virtual"},
+        "log": {"enabled": False},
+        "zenoh": {"enabled": False},
+        "loop": {"period_ms": 1.0},  # car.toml runs at 100 Hz: both at 1 kHz here
+    }
     paper = get_scenario("paper")
     one_ecu = SimulatedEcu(
         EcuConfig(paper, default_sensors(NoiseModel.REALISTIC), duration_s=n / 1000.0),

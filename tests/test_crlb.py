@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from estimator_svc.analysis.crlb import plateau_bounds
+from estimator_svc.analysis.crlb import causal_bounds, causal_sensitivities, plateau_bounds
 from sim_ecu.scenarios import NoiseModel, RoadSegment, Scenario, default_sensors, run_plant
 
 
@@ -33,3 +33,31 @@ def test_bounds_are_ordered_and_scale_with_noise() -> None:
         assert 2.9 <= s.known_state / r.known_state <= 3.4
     # Dry at low slip is much harder to identify than snow.
     assert real[1].known_state > 10.0 * real[0].known_state
+
+
+def test_the_causal_bound_lies_between_the_per_plateau_ones() -> None:
+    sc = Scenario(
+        "short",
+        "",
+        1.2,
+        25.0,
+        (RoadSegment(0.0, 4.0, "snow"), RoadSegment(0.6, 1.0, "dry")),
+        ((0.0, 0.0), (0.2, 150.0)),
+        default_sensors(),
+    )
+    spec = sc.with_sensors(model=NoiseModel.REALISTIC).sensors
+    per = plateau_bounds(sc, run_plant(sc, 1000.0), spec, 1000.0)
+    sens = causal_sensitivities(sc)
+    causal = causal_bounds(sens, spec, 1000.0)
+    known_before = causal_bounds(sens, spec, 1000.0, earlier_known=True)
+    for p, c, k in zip(per, causal, known_before, strict=True):
+        # All the data since the start, the initial speed and bristle state unknown: less
+        # than forgetting them at the plateau's start, more than knowing its state there.
+        # 1%: on the first plateau the two unknown-state bounds coincide but for how the
+        # speed is perturbed (the speed alone for the per-plateau bound, the rolling car
+        # with its wheels for the causal one); they differ by 0.07% here.
+        assert p.known_state <= c <= p.unknown_speed * 1.01
+        # Knowing the earlier plateaus' xi can only help.
+        assert k <= c * (1.0 + 1e-9)
+    # On the first plateau nothing earlier exists: both causal bounds are the same.
+    assert known_before[0] == causal[0]

@@ -24,11 +24,13 @@ the DBC's quantisation; ``paper`` uses (level y)^2 / 3 per sample (uniform
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 
 import numpy as np
 
 from sim_ecu.plant import PlantState
+from sim_ecu.plant import initial_state as plant_initial_state
 from sim_ecu.scenarios import NoiseModel, Scenario, SensorSpec, Truth, run_plant
 from sim_ecu.sensors import sensor_sigmas
 
@@ -171,3 +173,83 @@ def plateau_bounds(
         Measurement rate of the estimator; must divide 1000 Hz.
     """
     return bounds_from(plateau_sensitivities(scenario, truth_1khz), spec, rate_hz)
+
+
+@dataclass(frozen=True)
+class CausalSensitivity:
+    """A whole run's outputs and their sensitivities, from its start, at 1 kHz."""
+
+    t_s: np.ndarray
+    """Sample times (K,) [s]."""
+    y: np.ndarray
+    """Nominal outputs [v, wr] (K, 2)."""
+    sens: np.ndarray
+    """d y / d (xi_1 .. xi_P, v0, z0), (K, 2, P + 2): each plateau's xi over its own span."""
+    plateaus: tuple[tuple[str, float, float, float], ...]
+    """(label, start, end, xi) of each plateau."""
+
+
+def causal_sensitivities(scenario: Scenario) -> CausalSensitivity:
+    """Finite-difference sensitivities of a run's outputs to every plateau's xi and to the
+    run's initial speed and bristle state (P + 3 plant runs from the start)."""
+    base_rate = 1000.0
+    starts = [seg.start_s for seg in scenario.road]
+    ends = starts[1:] + [scenario.duration_s]
+
+    def run(
+        xi_of: Callable[[float], float] | None = None, dv: float = 0.0, dz: float = 0.0
+    ) -> np.ndarray:
+        # The car rolls freely at an unknown speed: its wheels with it.
+        state = np.array(
+            plant_initial_state(scenario.initial_speed_mps + dv, scenario.plant_params()),
+            dtype=float,
+        )
+        state[PlantState.Z] += dz
+        tr = run_plant(scenario, base_rate, CRB_INTERNAL_STEP_S, state0=state, xi_override=xi_of)
+        return _outputs(tr)[1:]
+
+    y0 = run()
+    cols = []
+    for seg, t0, t1 in zip(scenario.road, starts, ends, strict=True):
+
+        def xi_of(t: float, t0: float = t0, t1: float = t1) -> float:
+            x = scenario.xi_at(t)
+            return x * (1.0 + XI_STEP) if t0 <= t < t1 else x
+
+        cols.append((run(xi_of) - y0) / (XI_STEP * seg.xi))
+    cols.append((run(dv=SPEED_STEP_MPS) - y0) / SPEED_STEP_MPS)
+    cols.append((run(dz=BRISTLE_STEP_M) - y0) / BRISTLE_STEP_M)
+    t = (np.arange(y0.shape[0]) + 1) / base_rate
+    plateaus = tuple(
+        (seg.label, t0, t1, seg.xi) for seg, t0, t1 in zip(scenario.road, starts, ends, strict=True)
+    )
+    return CausalSensitivity(t, y0, np.stack(cols, axis=-1), plateaus)
+
+
+def causal_bounds(
+    sens: CausalSensitivity, spec: SensorSpec, rate_hz: float, earlier_known: bool = False
+) -> list[float]:
+    """The causal bound on each plateau's xi, relative [-]: every sample from the run's start
+    to the plateau's end at ``rate_hz`` (dividing 1 kHz), the run's initial speed and bristle
+    state unknown, and the earlier plateaus' xi unknown too unless ``earlier_known``."""
+    if spec.model is NoiseModel.NONE:
+        raise ValueError("a Cramer-Rao bound needs a noise model")
+    every = int(round(1000.0 / rate_hz))
+    t = sens.t_s[every - 1 :: every]
+    y = sens.y[every - 1 :: every]
+    s = sens.sens[every - 1 :: every]
+    var = _noise_variances(spec, y)
+    n_p = len(sens.plateaus)
+    out = []
+    for j, (_, _, t1, xi) in enumerate(sens.plateaus):
+        upto = t <= t1 + 0.5 / rate_hz
+        first = j if earlier_known else 0
+        cols = [*range(first, j + 1), n_p, n_p + 1]
+        sj = s[upto][:, :, cols]
+        fisher = np.einsum("koi,ko,koj->ij", sj, 1.0 / var[upto], sj)
+        try:
+            inv = np.linalg.inv(fisher)
+            out.append(math.sqrt(max(float(inv[j - first, j - first]), 0.0)) / xi)
+        except np.linalg.LinAlgError:
+            out.append(math.inf)
+    return out

@@ -1,0 +1,264 @@
+"""Randomised accuracy: gentle braking on random roads, each plateau against its causal bound.
+
+    python bench/random_accuracy.py [--runs 50] [--rates 1000 200 100] [--jobs 2]
+                                    [--out bench/results/random_accuracy.json]
+
+No single scenario is tuned to: every run draws its own drive (seeded by its index):
+
+* 3 or 4 plateaus of 2 to 3.5 s, xi drawn log-uniformly on [0.8, 10];
+* brake torque at 10 to 45% of what would lock the wheel on each plateau's surface, the
+  ramps between levels (0.3 to 1 s long) ending at, starting at, or reversing at each surface
+  change, and nowhere above half the lock torque of the surface under the wheel;
+* a Stribeck velocity on [5, 15] m/s and an air drag on [0.05, 0.15] kg/m in the plant,
+  unknown to the estimator (which keeps its defaults, 12.5 m/s and 0.1 kg/m);
+* realistic sensor noise; the estimator (the service's default, the implicit STA with the
+  block Kalman recovery) at each rate.
+
+Each plateau is scored against its own causal Cramer-Rao bound
+(`analysis.crlb.causal_bounds`: every sample from the run's start to the plateau's end, the
+initial speed and bristle state and every earlier plateau's xi unknown): the share of the
+plateau published valid, the median error and the band's coverage over the valid samples
+(the 0.5 s after the change included). Pooled per rate, the targets of issue 15 are checked.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import multiprocessing
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from bench._report import finish  # noqa: E402
+from estimator_svc.analysis.crlb import causal_bounds, causal_sensitivities  # noqa: E402
+from estimator_svc.apps.simulate import estimate  # noqa: E402
+from estimator_svc.core.estimator import EstimatorKind  # noqa: E402
+from sim_ecu.scenarios import (  # noqa: E402
+    NoiseModel,
+    RoadSegment,
+    Scenario,
+    default_sensors,
+    run_plant,
+)
+
+XI_RANGE = (0.8, 10.0)
+STRIBECK_RANGE = (5.0, 15.0)
+DRAG_RANGE = (0.05, 0.15)
+LOCK_NM = 0.5 * 510.0 * 9.81 * 0.3
+"""mu_s F_N r: the brake torque that locks the wheel on xi = 1 [N m] (MODEL.md)."""
+INITIAL_SPEED_MPS = 28.0
+MAX_SPEED_LOSS_MPS = 16.0
+"""Torques are scaled down until the drive loses at most this much speed."""
+QUARTER_MASS_KG = 510.0
+RADIUS_M = 0.3
+CALIBRATION_POOLED = 0.90
+CALIBRATION_PLATEAU = 0.80
+MIN_VALID_SAMPLES = 20
+AVAILABLE_BOUND = 0.03
+AVAILABILITY = {1000.0: 0.60, 200.0: 0.50, 100.0: 0.40}
+"""Valid share on plateaus whose bound is <= 3% (200 Hz: between the issue's two rates)."""
+ERROR_FLOOR = 0.02
+BOUND_FACTOR = 3.0
+
+
+def random_scenario(seed: int) -> Scenario:
+    """Run ``seed``'s drive."""
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(3, 5))
+    lengths = rng.uniform(2.0, 3.5, n)
+    starts = np.concatenate([[0.0], np.cumsum(lengths)[:-1]])
+    duration = float(np.sum(lengths))
+    xis = np.exp(rng.uniform(math.log(XI_RANGE[0]), math.log(XI_RANGE[1]), n))
+    fractions = rng.uniform(0.10, 0.45, n)
+    levels = fractions * LOCK_NM / xis
+    # Knots of the torque: from zero to the first level, then a ramp at every change.
+    knots = [(0.0, 0.0), (0.3, levels[0])]
+    for j in range(1, n):
+        c = float(starts[j])
+        d = float(rng.uniform(0.3, 1.0))
+        kind = rng.integers(0, 3)
+        if kind == 0:  # the ramp ends at the change
+            knots += [(c - d, levels[j - 1]), (c, levels[j])]
+        elif kind == 1:  # it starts at the change
+            knots += [(c, levels[j - 1]), (c + d, levels[j])]
+        else:  # it reverses at the change: up (or down) to it, back after
+            peak = levels[j - 1] * float(rng.uniform(1.3, 1.8))
+            knots += [(c - d / 2, levels[j - 1]), (c, peak), (c + d / 2, levels[j])]
+    knots.sort()
+    t = np.arange(0.0, duration + 1e-9, 0.01)
+    torque = np.interp(t, [k[0] for k in knots], [k[1] for k in knots])
+    xi_t = xis[np.searchsorted(starts, t, side="right") - 1]
+    torque = np.minimum(torque, 0.5 * LOCK_NM / xi_t)
+    loss = float(np.sum(torque) * 0.01 / (RADIUS_M * QUARTER_MASS_KG))
+    if loss > MAX_SPEED_LOSS_MPS:
+        torque *= MAX_SPEED_LOSS_MPS / loss
+    stribeck = float(rng.uniform(*STRIBECK_RANGE))
+    drag = float(rng.uniform(*DRAG_RANGE))
+    return Scenario(
+        name=f"random-{seed}",
+        description=f"random drive {seed}",
+        duration_s=duration,
+        initial_speed_mps=INITIAL_SPEED_MPS,
+        road=tuple(
+            RoadSegment(float(s), float(x), f"xi {x:.2f}") for s, x in zip(starts, xis, strict=True)
+        ),
+        brake_points=tuple((float(a), float(b)) for a, b in zip(t[::5], torque[::5], strict=True)),
+        sensors=default_sensors(NoiseModel.REALISTIC),
+        plant_changes=(("stribeck_mps", stribeck), ("drag_kg_per_m", drag)),
+    )
+
+
+def score_run(args: tuple[int, tuple[float, ...]]) -> list[dict[str, Any]]:
+    """Every plateau of one run at every rate."""
+    seed, rates = args
+    sc = random_scenario(seed)
+    spec = sc.sensors
+    sens = causal_sensitivities(sc)
+    truth_1k = run_plant(sc, 1000.0)
+    rows = []
+    for rate in rates:
+        bounds = causal_bounds(sens, spec, rate)
+        truth = truth_1k if rate == 1000.0 else run_plant(sc, rate)
+        _, run = estimate(sc, truth, spec, EstimatorKind.IMPLICIT_STA, rate)
+        t = truth.t_s
+        for j, (label, t0, t1, xi) in enumerate(sens.plateaus):
+            sel = (t >= t0) & (t < t1)
+            v = run.valid[sel]
+            err = np.abs(run.xi[sel] - xi) / xi
+            inside = (run.xi_lo[sel] <= xi) & (xi <= run.xi_hi[sel])
+            half = 0.5 * (run.xi_hi[sel] - run.xi_lo[sel]) / xi
+            rows.append(
+                {
+                    "seed": seed,
+                    "rate_hz": rate,
+                    "plateau": j,
+                    "label": label,
+                    "xi": xi,
+                    "start_s": t0,
+                    "end_s": t1,
+                    "stribeck_mps": dict(sc.plant_changes)["stribeck_mps"],
+                    "bound": bounds[j],
+                    "samples": int(sel.sum()),
+                    "valid_samples": int(v.sum()),
+                    "valid_fraction": float(v.mean()) if sel.any() else 0.0,
+                    "inside_valid": int(inside[v].sum()),
+                    "median_err": float(np.median(err[v])) if v.any() else None,
+                    "median_half_band": float(np.median(half[v])) if v.any() else None,
+                }
+            )
+    return rows
+
+
+def summarise(rows: list[dict[str, Any]], rate: float) -> dict[str, Any]:
+    rs = [r for r in rows if r["rate_hz"] == rate]
+    valid = sum(r["valid_samples"] for r in rs)
+    inside = sum(r["inside_valid"] for r in rs)
+    scored = [r for r in rs if r["valid_samples"] >= MIN_VALID_SAMPLES]
+    per_plateau = [r["inside_valid"] / r["valid_samples"] for r in scored]
+    wrong = [
+        r
+        for r in rs
+        if r["median_err"] is not None and r["median_err"] > 3.0 * r["median_half_band"]
+    ]
+    informative = [r for r in rs if r["bound"] <= AVAILABLE_BOUND]
+    accurate = [
+        r
+        for r in rs
+        if r["median_err"] is not None
+        and r["median_err"] <= max(ERROR_FLOOR, BOUND_FACTOR * r["bound"])
+    ]
+    with_err = [r for r in rs if r["median_err"] is not None]
+    return {
+        "rate_hz": rate,
+        "plateaus": len(rs),
+        "valid_samples": valid,
+        "coverage_pooled": inside / valid if valid else None,
+        "coverage_worst_plateau": min(per_plateau) if per_plateau else None,
+        "plateaus_below_80pct_coverage": sum(1 for c in per_plateau if c < CALIBRATION_PLATEAU),
+        "plateaus_valid_and_wrong": len(wrong),
+        "informative_plateaus": len(informative),
+        "availability_informative": (
+            float(np.mean([r["valid_fraction"] for r in informative])) if informative else None
+        ),
+        "plateaus_with_valid": len(with_err),
+        "accurate_fraction": len(accurate) / len(with_err) if with_err else None,
+        "median_err_pooled": (
+            float(np.median([r["median_err"] for r in with_err])) if with_err else None
+        ),
+        "median_bound_informative": (
+            float(np.median([r["bound"] for r in informative])) if informative else None
+        ),
+    }
+
+
+def _pct(x: float | None) -> str:
+    return "-" if x is None else f"{100.0 * x:.1f}%"
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--runs", type=int, default=50)
+    parser.add_argument("--first", type=int, default=0, help="first run's seed")
+    parser.add_argument("--rates", type=float, nargs="+", default=[1000.0, 200.0, 100.0])
+    parser.add_argument("--jobs", type=int, default=2)
+    parser.add_argument("--out", type=Path, default=Path("bench/results/random_accuracy.json"))
+    args = parser.parse_args()
+    rates = tuple(args.rates)
+    wall = time.perf_counter()
+    work = [(seed, rates) for seed in range(args.first, args.first + args.runs)]
+    rows: list[dict[str, Any]] = []
+    with multiprocessing.get_context("spawn").Pool(args.jobs) as pool:
+        for done, part in enumerate(pool.imap_unordered(score_run, work), start=1):
+            rows += part
+            print(f"\r{done}/{len(work)} runs", end="", file=sys.stderr, flush=True)
+    print(file=sys.stderr)
+    summaries = [summarise(rows, r) for r in rates]
+    print(
+        f"{'rate':>6s} {'plateaus':>8s} {'coverage':>9s} {'worst':>7s} {'<80%':>5s} "
+        f"{'wrong':>6s} {'avail (bound<=3%)':>18s} {'accurate':>9s} {'median err':>11s}"
+    )
+    targets: dict[str, bool] = {}
+    for s in summaries:
+        rate = s["rate_hz"]
+        print(
+            f"{rate:6.0f} {s['plateaus']:8d} {_pct(s['coverage_pooled']):>9s} "
+            f"{_pct(s['coverage_worst_plateau']):>7s} {s['plateaus_below_80pct_coverage']:5d} "
+            f"{s['plateaus_valid_and_wrong']:6d} "
+            f"{_pct(s['availability_informative']):>9s} of {s['informative_plateaus']:3d}    "
+            f"{_pct(s['accurate_fraction']):>9s} {_pct(s['median_err_pooled']):>11s}"
+        )
+        cov = s["coverage_pooled"]
+        targets[f"{rate:g} Hz: pooled coverage >= 90%"] = cov is not None and cov >= 0.9
+        targets[f"{rate:g} Hz: every plateau with >= 20 valid samples covered >= 80%"] = (
+            s["plateaus_below_80pct_coverage"] == 0
+        )
+        targets[f"{rate:g} Hz: no plateau valid with a median error > 3x its half-band"] = (
+            s["plateaus_valid_and_wrong"] == 0
+        )
+        avail = s["availability_informative"]
+        need = AVAILABILITY.get(rate)
+        if need is not None:
+            targets[f"{rate:g} Hz: valid >= {need:.0%} where the bound is <= 3%"] = (
+                avail is not None and avail >= need
+            )
+        targets[f"{rate:g} Hz: every valid plateau's median <= max(2%, 3x its bound)"] = (
+            s["accurate_fraction"] == 1.0
+        )
+    out = {
+        "runs": args.runs,
+        "first_seed": args.first,
+        "wall_s": time.perf_counter() - wall,
+        "summaries": summaries,
+        "plateaus": rows,
+    }
+    return finish(out, args.out, targets)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
