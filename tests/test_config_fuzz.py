@@ -65,6 +65,7 @@ ZERO_MEANS_SOMETHING = {
     "car.brake_front_share",  # a rear brake only
     "car.rolling_resistance",
     "car.air_drag_kg_per_m",
+    "reference.independent_latency_s",  # samples that describe the car now
 }
 """Numeric keys for which default.toml documents 0 as a valid setting."""
 
