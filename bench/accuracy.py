@@ -9,9 +9,9 @@ after the surface change (to within 10%), the delay against the truth, the
 chattering index (total variation of xi_hat per second once settled), and the
 coverage of the published 90% band over the valid samples. For the noisy
 cases it adds the Cramer-Rao bounds of `estimator_svc.analysis.crlb` (state at the
-plateau start known, as the issue asks, and with the initial speed and
-bristle state unknown) and each error as a multiple of them. The targets of
-the issue are then checked one by one and printed with the figures that
+plateau start known, and with the initial speed and
+bristle state unknown) and each error as a multiple of them. The project's
+targets are then checked one by one and printed with the figures that
 decide them; the whole result is written as JSON.
 
 All cases of one scenario share one plant trajectory (100 Hz is the 1 kHz
@@ -122,7 +122,7 @@ def _plateaus(case: dict[str, object]) -> list[dict[str, object]]:
 
 
 def check_targets(cases: list[dict[str, object]]) -> list[dict[str, object]]:
-    """The issue's targets, each with the figures that decide it."""
+    """The targets, each with the figures that decide it."""
     out: list[dict[str, object]] = []
     imp = EstimatorKind.IMPLICIT_STA.value
 

@@ -34,6 +34,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from bench._report import finish  # noqa: E402
+from estimator_svc.analysis.car_offline import runs  # noqa: E402
 from estimator_svc.apps.playback import (  # noqa: E402
     corner_radii,
     periods_of,
@@ -53,19 +54,7 @@ MIN_STRETCH_S = 0.2
 
 def _stretches(mask: np.ndarray, t: np.ndarray, min_s: float) -> list[tuple[int, int]]:
     """Index ranges [a, b) of the runs of ``mask`` at least ``min_s`` long."""
-    out = []
-    k, n = 0, mask.size
-    while k < n:
-        if not mask[k]:
-            k += 1
-            continue
-        j = k
-        while j < n and mask[j]:
-            j += 1
-        if t[j - 1] - t[k] >= min_s:
-            out.append((k, j))
-        k = j
-    return out
+    return [(a, b) for a, b in runs(mask) if t[b - 1] - t[a] >= min_s]
 
 
 def used_friction_from_accel(

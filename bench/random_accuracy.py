@@ -18,7 +18,7 @@ Each plateau is scored against its own causal Cramer-Rao bound
 (`analysis.crlb.causal_bounds`: every sample from the run's start to the plateau's end, the
 initial speed and bristle state and every earlier plateau's xi unknown): the share of the
 plateau published valid, the median error and the band's coverage over the valid samples
-(the 0.5 s after the change included). Pooled per rate, the targets of issue 15 are checked.
+(the 0.5 s after the change included). Pooled per rate, the targets are checked.
 """
 
 from __future__ import annotations
@@ -62,7 +62,7 @@ CALIBRATION_PLATEAU = 0.80
 MIN_VALID_SAMPLES = 20
 AVAILABLE_BOUND = 0.03
 AVAILABILITY = {1000.0: 0.60, 200.0: 0.50, 100.0: 0.40}
-"""Valid share on plateaus whose bound is <= 3% (200 Hz: between the issue's two rates)."""
+"""Valid share on plateaus whose bound is <= 3% (200 Hz: between the two rates the targets name)."""
 ERROR_FLOOR = 0.02
 BOUND_FACTOR = 3.0
 

@@ -30,7 +30,7 @@ def test_paper_scenario_converges_within_the_targets(paper_truth_1khz) -> None:
     sc = get_scenario("paper")
     _, run = estimate(sc, paper_truth_1khz, sc.sensors, EstimatorKind.IMPLICIT_STA, 1000.0)
     m = metrics_of(sc, paper_truth_1khz, run)
-    # The targets for this case (noise free, 1 kHz): median error <= 2% on every
+    # The project's targets for this case (noise free, 1 kHz): median error <= 2% on every
     # plateau while observable, settling <= 0.3 s after each switch, observable >= 90%.
     # Measured: medians 0.2-0.4%, settling 0.05 and 0.21 s; the run is deterministic.
     for p in m.plateaus:
@@ -68,7 +68,7 @@ def test_band_holds_the_truth_after_a_release_under_5pct_noise(rate_hz: float) -
         v = run.valid
         inside.append((run.xi_lo[v] <= truth.xi[v]) & (truth.xi[v] <= run.xi_hi[v]))
     pooled = np.concatenate(inside)
-    # The calibration target (a 90% band holding >= 85% of the valid samples),
+    # The calibration target (a 90% band holding >= 85% of the valid samples),
     # pooled over five seeds: measured 100% of 83 samples at 1 kHz and 94% of 31 at
     # 100 Hz (the misses sit at the band's edge); without the two band terms 52% of 447
     # and 47% of 101. The run is deterministic, so the margin at 100 Hz (two samples)

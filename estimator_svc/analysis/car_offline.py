@@ -214,19 +214,16 @@ def corner_plateaus(truth: CarTruth, run: CarRun) -> list[CornerPlateau]:
     return out
 
 
+def runs(mask: np.ndarray) -> list[tuple[int, int]]:
+    """Index ranges [a, b) of the runs of True in a 1-D ``mask``."""
+    edges = np.diff(np.concatenate(([0], mask.astype(np.int8), [0])))
+    return list(zip(np.flatnonzero(edges == 1).tolist(), np.flatnonzero(edges == -1).tolist()))
+
+
 def sustained(mask: np.ndarray, min_samples: int) -> np.ndarray:
     """The samples of ``mask`` that belong to a run of at least ``min_samples`` in a row."""
     out = np.zeros_like(mask)
-    k = 0
-    n = mask.shape[0]
-    while k < n:
-        if not mask[k]:
-            k += 1
-            continue
-        j = k
-        while j < n and mask[j]:
-            j += 1
-        if j - k >= min_samples:
-            out[k:j] = True
-        k = j
+    for a, b in runs(mask):
+        if b - a >= min_samples:
+            out[a:b] = True
     return out

@@ -7,8 +7,8 @@ sensitivities S_k = dy_k / dtheta by finite differences, and with the
 measurement noise covariance R_k the Fisher information is
 ``F = sum_k S_k^T R_k^-1 S_k``.
 
-* ``known_state``: theta = xi only, the state at t0 known exactly. This is the
-  bound the issue asks for; it is optimistic, because it hands the estimator
+* ``known_state``: theta = xi only, the state at t0 known exactly. It is
+  optimistic, because it hands the estimator
   the vehicle speed at t0.
 * ``unknown_speed``: theta = (xi, v(t0), z(t0)), the bound on xi with the
   initial speed and bristle state as nuisance parameters, [F^-1]_xixi. On a

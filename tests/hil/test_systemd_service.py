@@ -1,4 +1,4 @@
-"""The real systemd unit (deploy/estimator-svc.service) under real systemd (issue 5, item 3).
+"""The real systemd unit (deploy/estimator-svc.service) under real systemd.
 
 One boot of systemd 252 in user-mode-linux (:mod:`tests.hil.systemd_uml`, host root read-only)
 installs the service the way a gateway gets it -- ``deploy/install.sh --no-venv`` puts the
@@ -86,7 +86,7 @@ guest system call; on a loaded host (~265 us) the service alone takes ~22 s to s
 imports), and it starts twice."""
 
 STOP_LIMIT_S = 2.0
-"""Issue 5: `systemctl stop` ends the service within 2 s."""
+"""`systemctl stop` ends the service within this."""
 RESTART_SLACK_S = 3.0
 """Allowed beyond WatchdogSec + RestartSec from the STOP to the new process.  The timeout
 itself comes at most WatchdogSec + `WATCHDOG_LATE_S` after the STOP.  Then: the
@@ -232,7 +232,7 @@ TEST_SCRIPT = textwrap.dedent(
     sleep 2
     systemctl status --no-pager --lines=0 "$U" >"$R/status.txt" 2>&1
 
-    # --- 2b. the wall clock jumps +1 h, then back: no missed ping, no restart (issue 5.8) ---
+    # --- 2b. the wall clock jumps +1 h, then back: no missed ping, no restart ---
     snap jump_before NRestarts,MainPID,ActiveState
     mark jump
     date -s "@$(( $(date +%s) + 3600 ))" >/dev/null || fail "date +1h"

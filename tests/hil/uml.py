@@ -129,7 +129,7 @@ UML_PERIOD_MS = 10
 ptrace round trip through the host (see tests/hil/inside/conftest.py)."""
 UML_CYCLE_MS = 20
 """sim-ecu's input cycle in the guest; the service holds each input between its frames. With the
-inputs every 10 ms too, on the loaded host of 2026-12-17 (~265 us a guest system call), the loop
+inputs every 10 ms too, on a loaded host (~265 us a guest system call), the loop
 lagged for seconds at a time, and under systemd its watchdog fired twice before the test's STOP."""
 
 #: Where the results directory appears inside the guest (also exported as ``HIL_RESULTS``).

@@ -26,16 +26,16 @@ CHANNEL = os.environ.get("HIL_CHANNEL", "vcan0")
 PERIOD_MS = float(os.environ.get("HIL_PERIOD_MS", "1"))
 """Loop period of the suite. 1 ms (the DBC's) on a real kernel; the UML runner sets 10 ms.
 Every guest system call there is a ptrace round trip through the host, and its cost follows
-the host's load (``python bench/uml_syscalls.py``: 43-80 us a call in earlier sessions, 265 us
-on the loaded host of 2026-12-17). Not slower than 10 ms: the estimator is specified down to
+the host's load (``python bench/uml_syscalls.py``: 40-80 us a call on an idle 2-core host, up to
+265 us on a loaded one). Not slower than 10 ms: the estimator is specified down to
 100 Hz, and with ``HIL_PERIOD_MS=20`` this suite's ice estimate was never valid within 30 s
 (offline, ``estimator-svc simulate --scenario paper --rate-hz 50`` still settles on snow)."""
 CYCLE_MS = float(os.environ.get("HIL_CYCLE_MS", str(PERIOD_MS)))
 """sim-ecu's cycle time for every input frame: the loop's period, or slower (the service holds
 each input between its frames). The UML runner sets 20 ms, which halves the guest's receive and
 send calls: ``python bench/soak.py --minutes 1 --period-ms 10 --unrelated 0`` missed 32 of 6402
-periods with ``--cycle-ms 10`` and 3 of 6384 with ``--cycle-ms 20`` on an unloaded host; on the
-loaded host of 2026-12-17 the systemd test's 10 ms loop with 10 ms inputs lagged until its
+periods with ``--cycle-ms 10`` and 3 of 6384 with ``--cycle-ms 20`` on an unloaded host; on a
+loaded host the systemd test's 10 ms loop with 10 ms inputs lagged until its
 watchdog fired (tests/hil/test_systemd_service.py)."""
 TIMEOUT_MS = 10.0 * CYCLE_MS
 

@@ -105,8 +105,8 @@ class Watcher:
 
 ECU_START_S = 60.0
 """Waits for a valid estimate after sim-ecu (re)starts: its start-up (imports, the plant's cached
-truth) under ptrace, like the service's, which took 13.6-22 s in UML on the loaded host of
-2026-12-17 (tests/hil/test_systemd_service.py prints it); then ~0.6 s of settling on snow."""
+truth) under ptrace, like the service's, which takes 14-22 s in UML on a loaded 2-core host
+(tests/hil/test_systemd_service.py prints it); then ~0.6 s of settling on snow."""
 SETTLE_S = 40.0
 """Waits for a valid estimate again after a fault, with the ECU running: the observer restarts
 after an outage longer than max_catch_up and settles; the rest is the guest's slowness."""

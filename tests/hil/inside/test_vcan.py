@@ -82,8 +82,8 @@ def test_estimates_at_rate_protected_converging_and_clean_shutdown(
     rate = len(in_run) / (t_w1 - t_w0)
     # One frame per wake-up (candump listens from before the start to after the stop; the
     # status frames have their own ID), and every period of the service's run either a wake-up
-    # or a counted overrun. How many the guest misses follows the host's load: 0-25% of the
-    # 10 ms periods on the loaded host of 2026-12-17 (the rate here 56-100 Hz). The rate must
+    # or a counted overrun. How many the guest misses follows the host's load: up to 25% of
+    # the 10 ms periods on a loaded 2-core host (the rate here 56-100 Hz). The rate must
     # stay above a third of the configured one (a loop that runs at all in real time) and never
     # above it.
     loop = stats["loop"]
