@@ -217,7 +217,9 @@ def corner_plateaus(truth: CarTruth, run: CarRun) -> list[CornerPlateau]:
 def runs(mask: np.ndarray) -> list[tuple[int, int]]:
     """Index ranges [a, b) of the runs of True in a 1-D ``mask``."""
     edges = np.diff(np.concatenate(([0], mask.astype(np.int8), [0])))
-    return list(zip(np.flatnonzero(edges == 1).tolist(), np.flatnonzero(edges == -1).tolist()))
+    starts = np.flatnonzero(edges == 1).tolist()
+    ends = np.flatnonzero(edges == -1).tolist()
+    return list(zip(starts, ends, strict=True))
 
 
 def sustained(mask: np.ndarray, min_samples: int) -> np.ndarray:
