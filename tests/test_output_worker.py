@@ -206,20 +206,20 @@ def test_after_a_stall_the_backlog_waits_in_the_pipe_not_in_the_workers_memory(
 def test_the_worker_polls_once_a_period_of_a_slow_loop(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    # A 50 ms loop hands its records over once every 50 ms; polling every 5 ms (POLL_S) would
-    # wake the worker ten times a period for nothing. The worker runs here in the test's
-    # process on a fake clock, fed one period every 50 ms of it: its polls are counted
-    # against the periods handed over, not against the time they take.
+    # A 10 ms loop (the slowest the service accepts) hands its records over every 10 ms;
+    # polling every 5 ms (POLL_S) would wake the worker twice a period for nothing. The
+    # worker runs here in the test's process on a fake clock, fed one period every 10 ms:
+    # its polls are counted against the periods handed over, not against the time they take.
     cfg = cfg_mod.load(
         overrides={
             "log": {"enabled": True, "directory": str(tmp_path)},
-            "loop": {"output_worker": "process", "period_ms": 50},
+            "loop": {"output_worker": "process", "period_ms": 10},
         }
     )
     svc = Service(cfg, bus=ScriptedBus())  # not opened: its worker is the one run below
     assert svc.worker is not None
     setup = svc.worker._setup  # what the service hands its worker
-    assert pickle.loads(setup)["poll_s"] == cfg.loop.period_s == 0.05
+    assert pickle.loads(setup)["poll_s"] == cfg.loop.period_s == 0.01
     periods = 40
     data_r, data_w = os.pipe()
     back_r, back_w = os.pipe()
@@ -236,7 +236,7 @@ def test_the_worker_polls_once_a_period_of_a_slow_loop(
         clock[0] += seconds
         while due[0] <= clock[0] and len(handed) < periods:
             k = len(handed)
-            os.write(data_w, ow._frame([(mlog.LOOP, k * 50_000_000, (k, 1.0, 1, 0))]))
+            os.write(data_w, ow._frame([(mlog.LOOP, k * 10_000_000, (k, 1.0, 1, 0))]))
             handed.append(k)
             due[0] += cfg.loop.period_s
             if len(handed) == periods:

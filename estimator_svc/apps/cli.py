@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from estimator_svc.core.design import DesignError, SlidingOutput
-from estimator_svc.core.estimator import EstimatorKind
+from estimator_svc.core.estimator import CALIBRATED_RATES_HZ, EstimatorKind
 from estimator_svc.core.model import ModelKind
 
 if TYPE_CHECKING:
@@ -32,6 +32,20 @@ def _positive_float(text: str) -> float:
     value = float(text)
     if not value > 0.0:
         raise argparse.ArgumentTypeError(f"must be > 0, got {text}")
+    return value
+
+
+def _calibrated_rate(text: str) -> float:
+    slow, fast = CALIBRATED_RATES_HZ
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a number, got {text!r}") from None
+    if not slow <= value <= fast:
+        raise argparse.ArgumentTypeError(
+            f"must be in [{slow:g}, {fast:g}] Hz, the rates at which the band is calibrated, "
+            f"got {text}"
+        )
     return value
 
 
@@ -56,7 +70,10 @@ def build_parser() -> argparse.ArgumentParser:
         help="realistic: Gaussian sensor noise plus DBC quantisation",
     )
     sim.add_argument(
-        "--rate-hz", type=_positive_float, default=1000.0, help="observer rate [Hz] (default 1000)"
+        "--rate-hz",
+        type=_calibrated_rate,
+        default=1000.0,
+        help="observer rate [Hz], 100 to 1000 (default 1000)",
     )
     sim.add_argument(
         "--estimator",

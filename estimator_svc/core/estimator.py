@@ -52,6 +52,11 @@ FRONT_END = {
     EstimatorKind.SMO_LPF: obs.FrontEnd.SMO,
 }
 
+CALIBRATED_RATES_HZ = (100.0, 1000.0)
+"""The lowest and highest observer rates at which the published band is calibrated
+(``python bench/random_accuracy.py`` scores 100, 200 and 1000 Hz); the service and
+``simulate`` refuse any other."""
+
 SMO_LPF_CUTOFF_HZ = 10.0
 """Cut-off of the 5th-order Butterworth low-pass on the first-order SMO's injection [Hz]."""
 
