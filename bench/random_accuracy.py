@@ -1,7 +1,7 @@
 """Randomised accuracy: gentle braking on random roads, each plateau against its causal bound.
 
     python bench/random_accuracy.py [--runs 50] [--rates 1000 200 100] [--jobs 2]
-                                    [--out bench/results/random_accuracy.json]
+                                    [--known-tyre] [--out bench/results/random_accuracy.json]
 
 No single scenario is tuned to: every run draws its own drive (seeded by its index):
 
@@ -13,6 +13,10 @@ No single scenario is tuned to: every run draws its own drive (seeded by its ind
   unknown to the estimator (which keeps its defaults, 12.5 m/s and 0.1 kg/m);
 * realistic sensor noise; the estimator (the service's default, the implicit STA with the
   block Kalman recovery) at each rate.
+
+With ``--known-tyre`` the estimator is given each run's Stribeck velocity and drag (and no
+Stribeck range in its band): the difference between the two runs is the cost of not knowing
+the tyre.
 
 Each plateau is scored against its own causal Cramer-Rao bound
 (`analysis.crlb.causal_bounds`: every sample from the run's start to the plateau's end, the
@@ -28,6 +32,7 @@ import math
 import multiprocessing
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -37,8 +42,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench._report import finish  # noqa: E402
 from estimator_svc.analysis.crlb import causal_bounds, causal_sensitivities  # noqa: E402
-from estimator_svc.apps.simulate import estimate  # noqa: E402
+from estimator_svc.apps.simulate import estimate, sensor_noise  # noqa: E402
+from estimator_svc.core import estimator as est_mod  # noqa: E402
 from estimator_svc.core.estimator import EstimatorKind  # noqa: E402
+from estimator_svc.core.params import paper_parameters  # noqa: E402
 from sim_ecu.scenarios import (  # noqa: E402
     NoiseModel,
     RoadSegment,
@@ -114,9 +121,23 @@ def random_scenario(seed: int) -> Scenario:
     )
 
 
-def score_run(args: tuple[int, tuple[float, ...]]) -> list[dict[str, Any]]:
+def known_tyre_estimator(sc: Scenario, rate: float) -> est_mod.Estimator:
+    """The service's estimator with the run's own Stribeck velocity and drag."""
+    tyre = dict(sc.plant_changes)
+    params = replace(
+        paper_parameters(),
+        stribeck_velocity_mps=tyre["stribeck_mps"],
+        air_drag_kg_per_m=tyre["drag_kg_per_m"],
+    )
+    cfg = est_mod.default_config(EstimatorKind.IMPLICIT_STA, rate, sensor_noise(sc, sc.sensors))
+    vs = tyre["stribeck_mps"]
+    cfg = replace(cfg, recovery=replace(cfg.recovery, stribeck_range_mps=(vs, vs)))
+    return est_mod.build_estimator(cfg, params)
+
+
+def score_run(args: tuple[int, tuple[float, ...], bool]) -> list[dict[str, Any]]:
     """Every plateau of one run at every rate."""
-    seed, rates = args
+    seed, rates, known_tyre = args
     sc = random_scenario(seed)
     spec = sc.sensors
     sens = causal_sensitivities(sc)
@@ -125,7 +146,8 @@ def score_run(args: tuple[int, tuple[float, ...]]) -> list[dict[str, Any]]:
     for rate in rates:
         bounds = causal_bounds(sens, spec, rate)
         truth = truth_1k if rate == 1000.0 else run_plant(sc, rate)
-        _, run = estimate(sc, truth, spec, EstimatorKind.IMPLICIT_STA, rate)
+        est = known_tyre_estimator(sc, rate) if known_tyre else None
+        _, run = estimate(sc, truth, spec, EstimatorKind.IMPLICIT_STA, rate, est=est)
         t = truth.t_s
         for j, (label, t0, t1, xi) in enumerate(sens.plateaus):
             sel = (t >= t0) & (t < t1)
@@ -207,11 +229,14 @@ def main() -> int:
     parser.add_argument("--first", type=int, default=0, help="first run's seed")
     parser.add_argument("--rates", type=float, nargs="+", default=[1000.0, 200.0, 100.0])
     parser.add_argument("--jobs", type=int, default=2)
+    parser.add_argument(
+        "--known-tyre", action="store_true", help="give the estimator each run's tyre"
+    )
     parser.add_argument("--out", type=Path, default=Path("bench/results/random_accuracy.json"))
     args = parser.parse_args()
     rates = tuple(args.rates)
     wall = time.perf_counter()
-    work = [(seed, rates) for seed in range(args.first, args.first + args.runs)]
+    work = [(seed, rates, args.known_tyre) for seed in range(args.first, args.first + args.runs)]
     rows: list[dict[str, Any]] = []
     with multiprocessing.get_context("spawn").Pool(args.jobs) as pool:
         for done, part in enumerate(pool.imap_unordered(score_run, work), start=1):
@@ -253,6 +278,7 @@ def main() -> int:
     out = {
         "runs": args.runs,
         "first_seed": args.first,
+        "known_tyre": args.known_tyre,
         "wall_s": time.perf_counter() - wall,
         "summaries": summaries,
         "plateaus": rows,

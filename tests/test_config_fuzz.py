@@ -287,6 +287,15 @@ def _lists(dotted: str) -> list[tuple[str, Any]]:
         return [("number", [5]), ("empty string", [""]), ("not an endpoint", ["localhost"])]
     if dotted == "estimator.corners":
         return [("number", [1]), ("unknown corner", ["XX"]), ("twice", ["FL", "FL"])]
+    if dotted == "estimator.stribeck_range_mps":
+        return [
+            ("one value", [5.0]),
+            ("three values", [5.0, 10.0, 15.0]),
+            ("reversed", [15.0, 5.0]),
+            ("zero", [0.0, 5.0]),
+            ("string", ["5", "15"]),
+            ("bool", [True, 15.0]),
+        ]
     assert dotted == "dbc.files", dotted
     return [
         ("empty", []),

@@ -1,12 +1,10 @@
-"""A one-corner configuration gives the results it gave before cars were added.
+"""A one-corner configuration publishes what its golden file holds.
 
 The golden file holds, every 50th period, what the default (one-corner) configuration
-publishes when it plays back 6 s of the paper scenario's frames (realistic noise): xi, mu
-and the flags as they were before the car pipeline existed (only the band's ends moved: they
-are clipped to the physical [mu_s / 2, 40] where nothing is known yet). Any
-change to the core, the receive path or the one-corner pipeline that moves a published
-value shows here. Regenerate it only for a change that is meant to move the results, and
-say so in the commit:
+publishes when it plays back 6 s of the paper scenario's frames (realistic noise): xi, its
+band, mu and the flags. Any change to the core, the receive path or the one-corner pipeline
+that moves a published value shows here. Regenerate it only for a change that is meant to
+move the results, and say so in the commit:
 
     GOLDEN_UPDATE=1 python -m pytest tests/test_one_corner_golden.py
 """

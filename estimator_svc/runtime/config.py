@@ -37,9 +37,10 @@ from estimator_svc.adapters.can.spec import (
 )
 from estimator_svc.adapters.mcap_log import LogConfig
 from estimator_svc.adapters.zenoh_out import ZenohConfig
-from estimator_svc.core.estimator import EstimatorKind
+from estimator_svc.core.estimator import CALIBRATED_RATES_HZ, EstimatorKind
 from estimator_svc.core.ground_speed import GroundSpeedConfig, default_ground_speed_config
 from estimator_svc.core.params import QuarterVehicleParams, paper_parameters
+from estimator_svc.core.recovery.config import Z90
 from estimator_svc.core.vehicle import CORNERS, CornerParams, VehicleParams
 from estimator_svc.errors import ConfigError
 
@@ -154,6 +155,15 @@ class EstimatorSection:
     """The corners estimated in one loop (empty: ``corner`` alone, the one-corner model)."""
     speed_sigma_mps: float
     wheel_sigma_radps: float
+    valid_half_width: float
+    """Widest 90% band, as a fraction of xi_hat either side, of a valid estimate."""
+    stribeck_range_mps: tuple[float, float]
+    """Where the tyre's Stribeck velocity may lie; the band carries the bias of any value in it."""
+
+    @property
+    def valid_relative_std(self) -> float:
+        """The recovery's validity limit on the relative standard deviation of xi."""
+        return self.valid_half_width / Z90
 
 
 @dataclass(frozen=True)
@@ -602,6 +612,13 @@ def _loop(t: _Table) -> LoopConfig:
         output_worker=t.string("output_worker", choices=("process", "thread")),
     )
     t.done()
+    slow, fast = CALIBRATED_RATES_HZ
+    if not 1e3 / fast <= loop.period_ms <= 1e3 / slow:
+        raise ConfigError(
+            "loop.period_ms",
+            f"must be in [{1e3 / fast:g}, {1e3 / slow:g}] (the band is calibrated from "
+            f"{slow:g} Hz to {fast:g} Hz), got {loop.period_ms:g}",
+        )
     if 0.0 < loop.status_period_ms < loop.period_ms:
         raise ConfigError(
             "loop.status_period_ms",
@@ -626,9 +643,28 @@ def _estimator(t: _Table) -> EstimatorSection:
         corners=tuple(c for c in CORNERS if c in corners),
         speed_sigma_mps=t.number("speed_sigma_mps", lo=0.0, lo_open=True, hi=10.0),
         wheel_sigma_radps=t.number("wheel_sigma_radps", lo=0.0, lo_open=True, hi=10.0),
+        valid_half_width=t.number("valid_half_width", lo=0.0, lo_open=True, hi=1.0),
+        stribeck_range_mps=_stribeck_range(t),
     )
     t.done()
     return es
+
+
+def _stribeck_range(t: _Table) -> tuple[float, float]:
+    value = t.raw("stribeck_range_mps")
+    if not (
+        isinstance(value, list)
+        and len(value) == 2
+        and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value)
+    ):
+        raise ConfigError(t.key("stribeck_range_mps"), f"must be [low, high] in m/s, got {value!r}")
+    lo, hi = float(value[0]), float(value[1])
+    if not (math.isfinite(lo) and math.isfinite(hi) and 0.5 <= lo <= hi <= 100.0):
+        raise ConfigError(
+            t.key("stribeck_range_mps"),
+            f"must be [low, high] with 0.5 <= low <= high <= 100, got {value!r}",
+        )
+    return lo, hi
 
 
 def _reference(t: _Table) -> ReferenceSection:

@@ -213,15 +213,20 @@ def build_estimator(cfg: ServiceConfig) -> est_mod.Estimator:
     if not cfg.estimator.corners:
         noise = declared_noise(cfg.estimator.speed_sigma_mps, cfg.estimator.wheel_sigma_radps)
         ecfg = est_mod.default_config(cfg.estimator.kind, 1.0 / cfg.loop.period_s, noise)
-        return est_mod.build_estimator(ecfg, cfg.vehicle)
-    noise = replace(
-        declared_noise(REFERENCE_JITTER_MPS, cfg.estimator.wheel_sigma_radps),
-        accel_sigma_mps2=cfg.reference.ground_speed.accel_sigma_mps2,
+    else:
+        noise = replace(
+            declared_noise(REFERENCE_JITTER_MPS, cfg.estimator.wheel_sigma_radps),
+            accel_sigma_mps2=cfg.reference.ground_speed.accel_sigma_mps2,
+        )
+        ecfg = est_mod.default_config(
+            cfg.estimator.kind, 1.0 / cfg.loop.period_s, noise, ModelKind.CORNER
+        )
+    recovery = replace(
+        ecfg.recovery,
+        valid_relative_std=cfg.estimator.valid_relative_std,
+        stribeck_range_mps=cfg.estimator.stribeck_range_mps,
     )
-    ecfg = est_mod.default_config(
-        cfg.estimator.kind, 1.0 / cfg.loop.period_s, noise, ModelKind.CORNER
-    )
-    return est_mod.build_estimator(ecfg, cfg.vehicle)
+    return est_mod.build_estimator(replace(ecfg, recovery=recovery), cfg.vehicle)
 
 
 def build_pipeline(

@@ -27,10 +27,11 @@ the slow error of the reduced-order speed estimate (its current variance, passed
 by the estimator, through d xi / d v = xi (1 / (sigma0 f3) - 1 / vr): the slip is
 read against that estimate) and a relative floor for model error. The same
 slow-error term weighs the filter's measurement noise, so low-slip data, whose xi
-is most sensitive to it, count for less. Two terms that the filter averages away
+is most sensitive to it, count for less. Three terms that the filter averages away
 but which act as biases are added to the band only: the regressor's relative error
-from the slip and z noise (the regressor is nonlinear in them), and the relative
-lag of a fast slip change.
+from the slip and z noise (the regressor is nonlinear in them), the relative lag of
+a fast slip change, and the bias of a Stribeck velocity anywhere in the configured
+range instead of the model's.
 """
 
 from __future__ import annotations
@@ -186,12 +187,14 @@ def step(
         upd = block_kf.update(kf, settled, rel_reg2, slow_rel * slow_rel, rw_var, cfg, ctx)
         det, alarm = step_detector.update(det, upd, kf.xi, cfg)
         kf = block_kf.finish(kf, upd, alarm.alarm, alarm.start_at, alarm.ratio, cfg, ctx)
-    # Two errors that averaging over blocks does not remove widen the published band:
-    # the regressor's own relative error (its products and the Stribeck level are
-    # nonlinear in the noisy slip, so part of it is a bias), and the lag of a fast slip
-    # change.
+    # Errors that averaging over blocks does not remove widen the published band: the slow
+    # speed error (correlated over seconds, on a plateau it acts as a bias), the
+    # regressor's own relative error (its products and the Stribeck level are nonlinear in
+    # the noisy slip, so part of it is a bias), the lag of a fast slip change, and the bias
+    # of a Stribeck velocity other than the model's.
     lag2 = regressor.lag_relative_var(reg.state, reg.vr_abs, cfg, ctx)
-    extra = slow_rel * slow_rel + rel_reg2 + lag2
+    tyre2 = regressor.stribeck_relative_var(reg.vr_abs, reg.h_vr, cfg, ctx)
+    extra = slow_rel * slow_rel + rel_reg2 + lag2 + tyre2
     new = RecoveryState(regressor=reg.state, kf=kf, detector=det, pointwise=st.pointwise)
     return new, _publish(kf.xi, kf.p_xx, det, reg, settled, cfg, ctx, extra)
 

@@ -9,6 +9,15 @@ from dataclasses import dataclass
 Z90 = 1.6448536269514722
 """Two-sided 90% quantile of the standard normal: the band is xi +/- Z90 std."""
 
+VALID_HALF_WIDTH = 0.165
+"""Widest 90% band of a valid estimate, as a fraction of xi either side (``[estimator]
+valid_half_width``)."""
+
+STRIBECK_LOW_MPS = 5.0
+STRIBECK_HIGH_MPS = 15.0
+"""Where a tyre's Stribeck velocity lies unless the configuration says otherwise: identified
+passenger-car tyre sets give about 6.6 m/s, Canudas de Wit and Tsiotras (1999) use 12.5."""
+
 
 class Recovery(enum.Enum):
     """How xi is recovered from the injection."""
@@ -80,6 +89,9 @@ class RecoveryConfig:
         Relative standard deviation added to the published band for model error [-].
     valid_relative_std : float
         Largest relative standard deviation of a published (valid) estimate [-].
+    stribeck_range_mps : tuple of float
+        Where the tyre's Stribeck velocity may lie [m/s]. The band carries the bias of any
+        value in it against the model's; (v, v) with the model's v takes it as known.
     cusum_drift : float
         CUSUM reference value k, in standard deviations of the innovation.
     cusum_threshold : float
@@ -107,6 +119,7 @@ class RecoveryConfig:
     cusum_threshold: float
     xi_jump_std: float
     min_noise_fraction: float
+    stribeck_range_mps: tuple[float, float] = (STRIBECK_LOW_MPS, STRIBECK_HIGH_MPS)
 
     def __post_init__(self) -> None:
         positive = (
@@ -137,6 +150,12 @@ class RecoveryConfig:
                 raise ValueError(f"recovery {name} must be finite and >= 0, got {value!r}")
         if not (math.isfinite(self.block_s) and self.block_s > 0.0):
             raise ValueError(f"recovery block_s must be finite and > 0, got {self.block_s!r}")
+        lo, hi = self.stribeck_range_mps
+        if not (math.isfinite(lo) and math.isfinite(hi) and 0.0 < lo <= hi):
+            raise ValueError(
+                f"recovery stribeck_range_mps must be finite with 0 < low <= high, "
+                f"got {self.stribeck_range_mps!r}"
+            )
 
 
 def default_recovery_config(kind: Recovery = Recovery.INTEGRAL_KF) -> RecoveryConfig:
@@ -153,9 +172,9 @@ def default_recovery_config(kind: Recovery = Recovery.INTEGRAL_KF) -> RecoveryCo
         xi_unobserved_walk_per_sqrt_s=0.5,
         max_lag_fraction=0.25,
         f3_relative_noise=0.02,
-        # Model error: a Stribeck velocity of 6.57 instead of 12.5 m/s biases xi by 1.4-2%.
+        # Model error beyond the Stribeck velocity's (which has a term of its own).
         xi_relative_floor=0.02,
-        valid_relative_std=0.1,
+        valid_relative_std=VALID_HALF_WIDTH / Z90,
         cusum_drift=1.0,
         cusum_threshold=12.0,
         xi_jump_std=2.0,

@@ -26,7 +26,7 @@ import numpy as np
 
 from .. import _num
 from ..model import stribeck
-from .config import RecoveryConfig
+from .config import Z90, RecoveryConfig
 from .context import RecoveryContext
 
 
@@ -258,3 +258,22 @@ def lag_relative_var(
         _num.maximum((st.vr_f - st.vr_ff) ** 2 - st.var_vr * a * 0.5, 0.0)
         / _num.maximum(vr_abs, cfg.min_slip_mps) ** 2
     )
+
+
+def stribeck_relative_var(
+    vr_abs: _num.FloatOrArray, h_vr: _num.FloatOrArray, cfg: RecoveryConfig, ctx: RecoveryContext
+) -> _num.FloatOrArray:
+    """Squared relative bias of xi, as a 90% band's share, from a Stribeck velocity anywhere in
+    ``cfg.stribeck_range_mps`` instead of the model's.
+
+    xi is read through f3 = xi |vr| z / h(vr): a tyre whose h differs from the model's at this
+    slip biases xi by the ratio of the two. h falls monotonically as the Stribeck velocity
+    falls, so the range's two ends bound the bias.
+    """
+    p = ctx.params
+    lo, hi = cfg.stribeck_range_mps
+    drop = p.static_friction - p.coulomb_friction
+    h_lo = p.coulomb_friction + drop * _num.exp(-_num.sqrt(vr_abs / lo))
+    h_hi = p.coulomb_friction + drop * _num.exp(-_num.sqrt(vr_abs / hi))
+    bias = _num.maximum(h_vr - h_lo, h_hi - h_vr) / _num.minimum(h_lo, h_vr)
+    return (bias / Z90) ** 2
