@@ -27,9 +27,8 @@ PERIOD_MS = float(os.environ.get("HIL_PERIOD_MS", "1"))
 """Loop period of the suite. 1 ms (the DBC's) on a real kernel; the UML runner sets 10 ms.
 Every guest system call there is a ptrace round trip through the host, and its cost follows
 the host's load (``python bench/uml_syscalls.py``: 40-80 us a call on an idle 2-core host, up to
-265 us on a loaded one). Not slower than 10 ms: the estimator is specified down to
-100 Hz, and with ``HIL_PERIOD_MS=20`` this suite's ice estimate was never valid within 30 s
-(offline, ``estimator-svc simulate --scenario paper --rate-hz 50`` still settles on snow)."""
+265 us on a loaded one). Not slower than 10 ms: the service refuses a loop slower than
+100 Hz, the lowest rate at which its band is checked."""
 CYCLE_MS = float(os.environ.get("HIL_CYCLE_MS", str(PERIOD_MS)))
 """sim-ecu's cycle time for every input frame: the loop's period, or slower (the service holds
 each input between its frames). The UML runner sets 20 ms, which halves the guest's receive and
