@@ -260,11 +260,13 @@ def main() -> int:
         )
         cov = s["coverage_pooled"]
         targets[f"{rate:g} Hz: pooled coverage >= 90%"] = cov is not None and cov >= 0.9
+        # With nothing valid at a rate the calibration targets say nothing: not met.
+        published = s["valid_samples"] > 0
         targets[f"{rate:g} Hz: every plateau with >= 20 valid samples covered >= 80%"] = (
-            s["plateaus_below_80pct_coverage"] == 0
+            published and s["plateaus_below_80pct_coverage"] == 0
         )
         targets[f"{rate:g} Hz: no plateau valid with a median error > 3x its half-band"] = (
-            s["plateaus_valid_and_wrong"] == 0
+            published and s["plateaus_valid_and_wrong"] == 0
         )
         avail = s["availability_informative"]
         need = AVAILABILITY.get(rate)
