@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from estimator_svc.core.design import DesignError, SlidingOutput
-from estimator_svc.core.estimator import CALIBRATED_RATES_HZ, EstimatorKind
+from estimator_svc.core.estimator import TESTED_RATES_HZ, EstimatorKind
 from estimator_svc.core.model import ModelKind
 
 if TYPE_CHECKING:
@@ -35,16 +35,15 @@ def _positive_float(text: str) -> float:
     return value
 
 
-def _calibrated_rate(text: str) -> float:
-    slow, fast = CALIBRATED_RATES_HZ
+def _tested_rate(text: str) -> float:
+    slow, fast = TESTED_RATES_HZ
     try:
         value = float(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"must be a number, got {text!r}") from None
     if not slow <= value <= fast:
         raise argparse.ArgumentTypeError(
-            f"must be in [{slow:g}, {fast:g}] Hz, the rates at which the band is calibrated, "
-            f"got {text}"
+            f"must be in [{slow:g}, {fast:g}] Hz, the rates at which the band is tested, got {text}"
         )
     return value
 
@@ -71,7 +70,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sim.add_argument(
         "--rate-hz",
-        type=_calibrated_rate,
+        type=_tested_rate,
         default=1000.0,
         help="observer rate [Hz], 100 to 1000 (default 1000)",
     )

@@ -52,8 +52,8 @@ FRONT_END = {
     EstimatorKind.SMO_LPF: obs.FrontEnd.SMO,
 }
 
-CALIBRATED_RATES_HZ = (100.0, 1000.0)
-"""The lowest and highest observer rates at which the published band is calibrated
+TESTED_RATES_HZ = (100.0, 1000.0)
+"""The lowest and highest observer rates at which the published band is tested
 (``python bench/random_accuracy.py`` scores 100, 200 and 1000 Hz); the service and
 ``simulate`` refuse any other."""
 

@@ -37,7 +37,7 @@ from estimator_svc.adapters.can.spec import (
 )
 from estimator_svc.adapters.mcap_log import LogConfig
 from estimator_svc.adapters.zenoh_out import ZenohConfig
-from estimator_svc.core.estimator import CALIBRATED_RATES_HZ, EstimatorKind
+from estimator_svc.core.estimator import TESTED_RATES_HZ, EstimatorKind
 from estimator_svc.core.ground_speed import GroundSpeedConfig, default_ground_speed_config
 from estimator_svc.core.params import QuarterVehicleParams, paper_parameters
 from estimator_svc.core.recovery.config import Z90
@@ -612,11 +612,11 @@ def _loop(t: _Table) -> LoopConfig:
         output_worker=t.string("output_worker", choices=("process", "thread")),
     )
     t.done()
-    slow, fast = CALIBRATED_RATES_HZ
+    slow, fast = TESTED_RATES_HZ
     if not 1e3 / fast <= loop.period_ms <= 1e3 / slow:
         raise ConfigError(
             "loop.period_ms",
-            f"must be in [{1e3 / fast:g}, {1e3 / slow:g}] (the band is calibrated from "
+            f"must be in [{1e3 / fast:g}, {1e3 / slow:g}] (the band is tested from "
             f"{slow:g} Hz to {fast:g} Hz), got {loop.period_ms:g}",
         )
     if 0.0 < loop.status_period_ms < loop.period_ms:

@@ -123,9 +123,9 @@ def test_a_foreign_dbc_is_mapped_by_configuration_alone(tmp_path: Path) -> None:
     [
         ('[loop]\nperiod_ms = "fast"', "loop.period_ms", "must be a number"),
         ("[loop]\nperiod_ms = 0.0", "loop.period_ms", "must be in"),
-        # Below 100 Hz the band is not calibrated: refused, naming the rates it is.
-        ("[loop]\nperiod_ms = 20.0", "loop.period_ms", "calibrated from 100 Hz to 1000 Hz"),
-        ("[loop]\nperiod_ms = 0.5", "loop.period_ms", "calibrated from 100 Hz"),
+        # Outside 100 Hz - 1 kHz the band is not tested: refused, naming the rates it is.
+        ("[loop]\nperiod_ms = 20.0", "loop.period_ms", "tested from 100 Hz to 1000 Hz"),
+        ("[loop]\nperiod_ms = 0.5", "loop.period_ms", "tested from 100 Hz"),
         ("[estimator]\nvalid_half_width = 0", "estimator.valid_half_width", "must be in"),
         (
             "[estimator]\nstribeck_range_mps = [15.0, 5.0]",
