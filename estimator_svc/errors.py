@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import argparse
+import math
+from collections.abc import Callable
+
 
 class ConfigError(ValueError):
     """A configuration that the service refuses; the message names the key.
@@ -20,3 +24,30 @@ class ConfigError(ValueError):
         super().__init__(f"{key}: {reason}" if key else reason)
         self.key = key
         self.reason = reason
+
+
+def number_in(
+    lo: float,
+    hi: float,
+    *,
+    lo_open: bool = False,
+    integer: bool = False,
+) -> Callable[[str], float]:
+    """An argparse ``type`` for a finite number in [lo, hi] (or (lo, hi] with ``lo_open``):
+    a value outside it, nan, inf or text is a user error, answered in one line at parse time.
+    """
+
+    def parse(text: str) -> float:
+        try:
+            value = float(int(text)) if integer else float(text)
+        except ValueError:
+            kind = "an integer" if integer else "a number"
+            raise argparse.ArgumentTypeError(f"must be {kind}, got {text!r}") from None
+        inside = (lo < value if lo_open else lo <= value) and value <= hi
+        if not (math.isfinite(value) and inside):
+            left = "(" if lo_open else "["
+            low, high = (f"{int(lo)}", f"{int(hi)}") if integer else (f"{lo:g}", f"{hi:g}")
+            raise argparse.ArgumentTypeError(f"must be in {left}{low}, {high}], got {text}")
+        return int(value) if integer else value
+
+    return parse

@@ -26,6 +26,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from estimator_svc.errors import number_in
+
 from .car_scenarios import (
     CAR_SCENARIOS,
     CAR_TRUTH_COLUMNS,
@@ -116,7 +118,10 @@ def main(argv: list[str] | None = None) -> int:
     rec = sub.add_parser("record", help="write a scenario's ground truth as CSV")
     rec.add_argument("--scenario", required=True, help="scenario name (see 'sim-ecu list')")
     rec.add_argument(
-        "--rate-hz", type=float, default=1000.0, help="sample rate of the trajectory [Hz]"
+        "--rate-hz",
+        type=number_in(0.0, 100_000.0, lo_open=True),
+        default=1000.0,
+        help="sample rate of the trajectory [Hz]",
     )
     rec.add_argument("--out", type=Path, required=True, help="CSV file to write")
     _add_run_parser(sub)
@@ -130,9 +135,6 @@ def main(argv: list[str] | None = None) -> int:
         scenario = lookup_scenario(args.scenario)
     except ValueError as exc:
         print(f"sim-ecu: {exc}", file=sys.stderr)
-        return 2
-    if not args.rate_hz > 0.0:
-        print(f"sim-ecu: --rate-hz must be > 0, got {args.rate_hz}", file=sys.stderr)
         return 2
     args.out.parent.mkdir(parents=True, exist_ok=True)
     if isinstance(scenario, CarScenario):
@@ -203,8 +205,12 @@ def _add_run_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[ty
         default="none",
         help="sensor noise model (default none; frames are quantised by the DBC anyway)",
     )
-    run.add_argument("--noise-level", type=float, default=0.05, help="level of --noise paper")
-    run.add_argument("--seed", type=int, default=1, help="seed of the sensor noise")
+    run.add_argument(
+        "--noise-level", type=number_in(0.0, 0.5), default=0.05, help="level of --noise paper"
+    )
+    run.add_argument(
+        "--seed", type=number_in(0, 2**32 - 1, integer=True), default=1, help="sensor noise seed"
+    )
     run.add_argument(
         "--corner",
         default="FL",
@@ -213,7 +219,11 @@ def _add_run_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[ty
             "or brake-torque fault hits"
         ),
     )
-    run.add_argument("--duration", type=float, help="run length [s]; repeats the scenario")
+    run.add_argument(
+        "--duration",
+        type=number_in(0.0, 1e9, lo_open=True),
+        help="run length [s]; repeats the scenario",
+    )
     run.add_argument(
         "--cycle-ms",
         type=_cycle,
@@ -225,14 +235,25 @@ def _add_run_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[ty
             f"{', '.join(car_only)})"
         ),
     )
-    run.add_argument("--all-cycles-ms", type=float, help="cycle time of every plant message [ms]")
+    run.add_argument(
+        "--all-cycles-ms",
+        type=number_in(0.1, 60_000.0),
+        help="cycle time of every plant message [ms]",
+    )
     run.add_argument(
         "--gnss",
         action="store_true",
         help="a whole car also sends its GNSS speed (10 Hz, 100 ms old)",
     )
-    run.add_argument("--jitter-ms", type=float, default=0.0, help="delay frames by U(0, J) ms")
-    run.add_argument("--drop", type=float, default=0.0, help="drop frames with probability P")
+    run.add_argument(
+        "--jitter-ms",
+        type=number_in(0.0, 1000.0),
+        default=0.0,
+        help="delay frames by U(0, J) ms",
+    )
+    run.add_argument(
+        "--drop", type=number_in(0.0, 1.0), default=0.0, help="drop frames with probability P"
+    )
     run.add_argument(
         "--stuck",
         type=_stuck,
@@ -262,12 +283,17 @@ def _add_run_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[ty
     )
     run.add_argument(
         "--brake-gain",
-        type=float,
+        type=number_in(0.0, 10_000.0, lo_open=True),
         default=DEFAULT_BRAKE_GAIN_NM_PER_BAR,
         help="brake torque per bar for the BrakePressure frame [N m/bar]",
     )
     run.add_argument("--truth", type=Path, help="write the ground truth used (.csv or .mcap)")
-    run.add_argument("--start-delay", type=float, default=0.0, help="wait before sending [s]")
+    run.add_argument(
+        "--start-delay",
+        type=number_in(0.0, 3600.0),
+        default=0.0,
+        help="wait before sending [s]",
+    )
     run.add_argument("--quiet", action="store_true", help="no summary line at the end")
 
 

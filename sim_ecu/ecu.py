@@ -28,7 +28,7 @@ import math
 import os
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -303,14 +303,19 @@ class FrameSender:
 
     # -- real time ------------------------------------------------------------------------
 
-    def schedule(self) -> list[tuple[float, int, str]]:
-        """Nominal send times of every frame over the run: (t, order, message)."""
-        events: list[tuple[float, int, str]] = []
-        for order, (name, cyc) in enumerate(self.cycle_s.items()):
+    def schedule(self) -> Iterator[tuple[float, int, str]]:
+        """Nominal send times of every frame over the run, (t, order, message), in time order.
+
+        Generated as they are consumed: a run of any length holds one pending time per
+        message, never the whole schedule."""
+
+        def times(order: int, name: str, cyc: float) -> Iterator[tuple[float, int, str]]:
             n = int(math.floor(self.duration_s / cyc + 1e-9)) + 1
-            events.extend((i * cyc, order, name) for i in range(n))
-        events.sort()
-        return events
+            return ((i * cyc, order, name) for i in range(n))
+
+        return heapq.merge(
+            *(times(order, name, cyc) for order, (name, cyc) in enumerate(self.cycle_s.items()))
+        )
 
     def run(
         self,
@@ -322,13 +327,13 @@ class FrameSender:
         faults = self.faults
         stop = stop or threading.Event()
         nominal = self.schedule()
+        upcoming = next(nominal, None)
         queue: list[tuple[float, int, can.Message, str]] = []
         seq = 0
-        i = 0
         self.t0_wall_ns = time.time_ns()
         self.t0_mono_ns = t0 = time.monotonic_ns()
-        while (i < len(nominal) or queue) and not stop.is_set():
-            t_next = nominal[i][0] if i < len(nominal) else math.inf
+        while (upcoming is not None or queue) and not stop.is_set():
+            t_next = upcoming[0] if upcoming is not None else math.inf
             if queue and queue[0][0] < t_next:
                 t_next = queue[0][0]
             now = (time.monotonic_ns() - t0) * 1e-9
@@ -336,9 +341,9 @@ class FrameSender:
                 time.sleep(min(t_next - now, 0.05))
                 continue
             self.stats.lateness_max_us = max(self.stats.lateness_max_us, (now - t_next) * 1e6)
-            while i < len(nominal) and nominal[i][0] <= now:
-                t_s, _, name = nominal[i]
-                i += 1
+            while upcoming is not None and upcoming[0] <= now:
+                t_s, _, name = upcoming
+                upcoming = next(nominal, None)
                 msg = self.frame(name, t_s)
                 if any(w.contains(t_s) for w in faults.pauses):
                     self.stats.paused += 1

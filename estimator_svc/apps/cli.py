@@ -21,6 +21,7 @@ from typing import TYPE_CHECKING
 from estimator_svc.core.design import DesignError, SlidingOutput
 from estimator_svc.core.estimator import TESTED_RATES_HZ, EstimatorKind
 from estimator_svc.core.model import ModelKind
+from estimator_svc.errors import number_in
 
 if TYPE_CHECKING:
     from estimator_svc.adapters.can.mapping import Mapping
@@ -28,11 +29,11 @@ if TYPE_CHECKING:
     from estimator_svc.runtime.config import ServiceConfig
 
 
-def _positive_float(text: str) -> float:
-    value = float(text)
-    if not value > 0.0:
-        raise argparse.ArgumentTypeError(f"must be > 0, got {text}")
-    return value
+SEED_MAX = 2**32 - 1
+RUN_MAX_S = 1e9
+"""Longest ``run --duration`` (about 30 years: any finite run)."""
+DEMO_MAX_S = 3600.0
+"""Longest demo: it keeps the run's truth and estimates in memory for its summary and plot."""
 
 
 def _tested_rate(text: str) -> float:
@@ -59,7 +60,7 @@ def build_parser() -> argparse.ArgumentParser:
     noise = sim.add_mutually_exclusive_group()
     noise.add_argument(
         "--noise",
-        type=float,
+        type=number_in(0.0, 0.5),
         metavar="LEVEL",
         help="the paper's uniform multiplicative output noise, e.g. 0.05 for +/-5%%",
     )
@@ -93,7 +94,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="output the sliding mode acts on (the paper's is vehicle-speed)",
     )
     sim.add_argument(
-        "--seed", type=int, help="seed of the noise generator (default: the scenario's)"
+        "--seed",
+        type=number_in(0, SEED_MAX, integer=True),
+        help="seed of the noise generator (default: the scenario's)",
     )
     sim.add_argument("--out", type=Path, required=True, help="output directory")
     sim.add_argument(
@@ -107,7 +110,11 @@ def build_parser() -> argparse.ArgumentParser:
 def _add_service_parsers(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     run = sub.add_parser("run", help="run the service on a CAN bus")
     run.add_argument("--config", type=Path, required=True, help="TOML configuration file")
-    run.add_argument("--duration", type=_positive_float, help="stop after this many seconds")
+    run.add_argument(
+        "--duration",
+        type=number_in(0.0, RUN_MAX_S, lo_open=True),
+        help="stop after this many seconds",
+    )
     run.add_argument("--stats-out", type=Path, help="write the final counters as JSON here")
     run.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
     pb = sub.add_parser(
@@ -116,7 +123,12 @@ def _add_service_parsers(sub: argparse._SubParsersAction) -> None:  # type: igno
     pb.add_argument("inputs", type=Path, nargs="+", help=".mcap from the service, or .log/.asc/...")
     pb.add_argument("--config", type=Path, required=True, help="TOML configuration (DBC, mapping)")
     pb.add_argument("--out", type=Path, required=True, help="output directory")
-    pb.add_argument("--jobs", type=int, default=0, help="parallel processes (default: cores)")
+    pb.add_argument(
+        "--jobs",
+        type=number_in(0, 1024, integer=True),
+        default=0,
+        help="parallel processes (default: cores)",
+    )
     pb.add_argument(
         "--scheduler", help="Dask scheduler address (tcp://HOST:PORT): run on that cluster"
     )
@@ -134,7 +146,11 @@ def _add_service_parsers(sub: argparse._SubParsersAction) -> None:  # type: igno
     demo.add_argument(
         "--scenario", default="paper", help="built-in driving scenario (sim-ecu list)"
     )
-    demo.add_argument("--seconds", type=_positive_float, help="run length (default: scenario's)")
+    demo.add_argument(
+        "--seconds",
+        type=number_in(0.0, DEMO_MAX_S, lo_open=True),
+        help=f"run length, at most {DEMO_MAX_S:g} s (default: the scenario's)",
+    )
     demo.add_argument(
         "--noise",
         default="realistic",

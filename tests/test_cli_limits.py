@@ -1,0 +1,74 @@
+"""Every numeric option is checked at parse time: a value outside its range, nan, inf, a
+huge number or text is answered with one line naming the option, and status 2."""
+
+from __future__ import annotations
+
+import pytest
+
+from estimator_svc.apps import cli as svc_cli
+from sim_ecu import cli as ecu_cli
+
+BAD = ("nan", "inf", "-inf", "1e300", "-1", "ten")
+"""Values no numeric option takes (every range here is finite and none reaches -1)."""
+
+SERVICE = [
+    (["simulate", "--out", "o"], "--noise"),
+    (["simulate", "--out", "o"], "--seed"),
+    (["simulate", "--out", "o"], "--rate-hz"),
+    (["run", "--config", "c"], "--duration"),
+    (["playback", "x", "--config", "c", "--out", "o"], "--jobs"),
+    (["demo"], "--seconds"),
+]
+SIM_ECU = [
+    (["record", "--scenario", "paper", "--out", "o.csv"], "--rate-hz"),
+    (["run", "--scenario", "paper"], "--noise-level"),
+    (["run", "--scenario", "paper"], "--seed"),
+    (["run", "--scenario", "paper"], "--duration"),
+    (["run", "--scenario", "paper"], "--all-cycles-ms"),
+    (["run", "--scenario", "paper"], "--jitter-ms"),
+    (["run", "--scenario", "paper"], "--drop"),
+    (["run", "--scenario", "paper"], "--brake-gain"),
+    (["run", "--scenario", "paper"], "--start-delay"),
+]
+
+
+def _one_line_refusal(err: str, option: str) -> None:
+    lines = [line for line in err.splitlines() if line.strip()]
+    assert "Traceback" not in err
+    assert f"argument {option}:" in lines[-1], err
+
+
+@pytest.mark.parametrize("value", BAD)
+@pytest.mark.parametrize(("argv", "option"), SERVICE)
+def test_the_service_cli_refuses_a_bad_number(
+    argv: list[str], option: str, value: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    with pytest.raises(SystemExit) as exc:
+        svc_cli.build_parser().parse_args([*argv, option, value])
+    assert exc.value.code == 2
+    _one_line_refusal(capsys.readouterr().err, option)
+
+
+@pytest.mark.parametrize("value", BAD)
+@pytest.mark.parametrize(("argv", "option"), SIM_ECU)
+def test_sim_ecu_refuses_a_bad_number(
+    argv: list[str], option: str, value: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    with pytest.raises(SystemExit) as exc:
+        ecu_cli.main([*argv, option, value])
+    assert exc.value.code == 2
+    _one_line_refusal(capsys.readouterr().err, option)
+
+
+@pytest.mark.parametrize(
+    ("argv", "value"),
+    [
+        (["demo", "--seconds"], 3600.0),
+        (["simulate", "--out", "o", "--rate-hz"], 100.0),
+        (["simulate", "--out", "o", "--rate-hz"], 1000.0),
+        (["simulate", "--out", "o", "--noise"], 0.0),
+    ],
+)
+def test_the_ends_of_a_range_are_taken(argv: list[str], value: float) -> None:
+    args = svc_cli.build_parser().parse_args([*argv, repr(value)])
+    assert value in vars(args).values()
