@@ -6,8 +6,9 @@ import math
 from pathlib import Path
 
 import can
+import pytest
 
-from estimator_svc.apps.playback import compare_with_log, periods_of, replay
+from estimator_svc.apps.playback import Timeline, compare_with_log, periods_of, replay
 from estimator_svc.runtime import config as cfg_mod
 from estimator_svc.runtime.service import Service
 from sim_ecu.ecu import EcuConfig, SimulatedEcu
@@ -158,3 +159,70 @@ def test_playback_scores_against_a_recorded_truth(tmp_path: Path) -> None:
         msgs = list(make_reader(f).iter_messages())
     assert len(msgs) == summary["periods"]
     assert msgs[0][2].log_time == 1_700_000_000 * 10**9  # at the recording's own times
+
+
+def _stamped(ecu: SimulatedEcu, offsets: list[float]) -> list[can.Message]:
+    """The ECU's frames once per offset, each copy stamped from 1.7e9 + offset on."""
+    out = []
+    for off in offsets:
+        for t, _, name in ecu.schedule():
+            msg = ecu.frame(name, t)
+            msg.timestamp = 1_700_000_000.0 + off + t
+            out.append(msg)
+    return out
+
+
+def _write(path: Path, frames: list[can.Message]) -> None:
+    """A candump log of the frames with their stamps as they are (python-can's writer holds a
+    stamp that goes back at the one before it, so the lines are written here)."""
+    with path.open("w") as f:
+        for m in frames:
+            ident = f"{m.arbitration_id:08X}" if m.is_extended_id else f"{m.arbitration_id:03X}"
+            f.write(f"({m.timestamp:.6f}) can0 {ident}#{m.data.hex().upper()}\n")
+
+
+@pytest.mark.parametrize(
+    ("offsets", "outages", "jumps"),
+    [
+        ([0.0, 3600.0], 1, 0),  # an hour of silence
+        ([0.0, -1.7e9], 0, 1),  # a jump back to the epoch
+        ([-1.7e9, 0.0], 1, 0),  # stamped from 0, then absolute: 54 years of silence
+    ],
+)
+def test_a_silence_or_a_jump_back_is_an_outage_not_a_period_each(
+    tmp_path: Path, offsets: list[float], outages: int, jumps: int
+) -> None:
+    sc = get_scenario("paper")
+    ecu = SimulatedEcu(EcuConfig(sc, default_sensors(), duration_s=1.2), truth_of("paper", 1e3))
+    log = tmp_path / "drive.log"
+    _write(log, _stamped(ecu, offsets))
+    cfg = cfg_mod.load()
+    timeline = Timeline()
+    periods = list(periods_of(log, cfg.loop.period_s, timeline))
+    assert (timeline.outages, timeline.backward_jumps) == (outages, jumps)
+    # Each copy is played once, its 1.2 s as 1201 periods, plus the one after the outage;
+    # no silent period is yielded.
+    assert abs(len(periods) - 2 * 1201) <= 2
+    times = [p.now_ns for p in periods]
+    assert times == sorted(times)
+    restart = max(periods, key=lambda p: p.periods)
+    assert restart.periods > cfg.loop.max_catch_up + 1  # the pipeline restarts there
+    records = replay(cfg, iter(periods))
+    assert len(records) == len(periods)
+    assert abs(records[-1].xi - 4.0) < 0.05  # the second copy settles again on snow
+
+
+def test_frames_out_of_order_are_counted_and_played(tmp_path: Path) -> None:
+    sc = get_scenario("paper")
+    ecu = SimulatedEcu(EcuConfig(sc, default_sensors(), duration_s=0.5), truth_of("paper", 1e3))
+    frames = _stamped(ecu, [0.0])
+    # Blocks of 20 frames swapped pairwise: each later block's frames arrive 20 frames early.
+    swapped = []
+    for k in range(0, len(frames) - 40, 40):
+        swapped += frames[k + 20 : k + 40] + frames[k : k + 20]
+    log = tmp_path / "drive.log"
+    _write(log, swapped)
+    timeline = Timeline()
+    periods = list(periods_of(log, 1e-3, timeline))
+    assert timeline.reordered_frames > 0 and timeline.outages == timeline.backward_jumps == 0
+    assert sum(len(p.frames) for p in periods) == len(swapped)

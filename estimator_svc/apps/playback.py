@@ -18,9 +18,10 @@ import base64
 import contextlib
 import json
 import logging
+import math
 import os
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -86,34 +87,108 @@ def periods_from_mcap(path: Path) -> Iterator[Period]:
                 frames = []
 
 
-def periods_from_can_log(path: Path, period_s: float) -> Iterator[Period]:
-    """Periods of ``period_s`` on the timestamps of any log python-can reads."""
+OUTAGE_S = 1.0
+"""A silence in a CAN log longer than this is an outage: playback jumps over it (the pipeline
+restarts after it, as the live service does after a stall) instead of stepping and storing
+every silent period. Longer than any input's timeout, so the inputs time out first."""
+
+
+@dataclass
+class Timeline:
+    """What a CAN log's timestamps did: silences jumped over, jumps back, frames out of order."""
+
+    outages: int = 0
+    outage_s: float = 0.0
+    backward_jumps: int = 0
+    reordered_frames: int = 0
+    bad_timestamps: int = 0
+    """Frames whose timestamp is not a finite number (skipped)."""
+
+    def notes(self) -> list[str]:
+        """One line per irregularity, for the summary and the log."""
+        out = []
+        if self.outages:
+            out.append(
+                f"{self.outages} silence(s) longer than {OUTAGE_S:g} s ({self.outage_s:.1f} s "
+                "in all) played as outages: the observer restarts after each"
+            )
+        if self.backward_jumps:
+            out.append(
+                f"{self.backward_jumps} backward jump(s) of the timestamps by more than "
+                f"{OUTAGE_S:g} s, each played as an outage"
+            )
+        if self.reordered_frames:
+            out.append(f"{self.reordered_frames} frame(s) out of order, played in their period")
+        if self.bad_timestamps:
+            out.append(f"{self.bad_timestamps} frame(s) with no finite timestamp skipped")
+        return out
+
+
+def periods_from_can_log(
+    path: Path, period_s: float, timeline: Timeline | None = None
+) -> Iterator[Period]:
+    """Periods of ``period_s`` on the timestamps of any log python-can reads.
+
+    A silence longer than `OUTAGE_S` is not stepped: the next period carries the count of
+    periods it spans, so the pipeline restarts as after a stall. A jump back by more than
+    that starts the log's clock again where it left off, as an outage too; frames that are
+    merely out of order stay in the period they arrive in. ``timeline`` counts each.
+    """
+    tl = timeline if timeline is not None else Timeline()
     reader = can.LogReader(str(path))
     period_ns = int(round(period_s * 1e9))
+    outage_ns = int(round(OUTAGE_S * 1e9))
+    offset = 0  # added to the log's time: jumps back keep the played time monotonic
     t0: int | None = None
     index = 0
+    steps = 1  # periods the next yielded period stands for
     frames: list[can.Message] = []
     for msg in reader:
-        t = int(round(msg.timestamp * 1e9))
+        if not math.isfinite(msg.timestamp):
+            tl.bad_timestamps += 1
+            continue
+        t = int(round(msg.timestamp * 1e9)) + offset
         if t0 is None:
             t0 = t
-        while t > t0 + index * period_ns:
-            yield Period(t0 + index * period_ns, index, 1, frames)
+        now = t0 + index * period_ns
+        jumped = t < now - outage_ns
+        if jumped:
+            tl.backward_jumps += 1
+            shift = now + outage_ns + period_ns - t
+            offset += shift
+            t += shift
+        elif t < now - period_ns:
+            tl.reordered_frames += 1
+        if t > now + outage_ns:
+            yield Period(now, index, steps, frames)
             frames = []
+            skip = (t - now) // period_ns
+            index += skip
+            steps = skip
+            if not jumped:
+                tl.outages += 1
+                tl.outage_s += skip * period_s
+            now = t0 + index * period_ns
+        while t > now:
+            yield Period(now, index, steps, frames)
+            frames = []
+            steps = 1
             index += 1
+            now = t0 + index * period_ns
         frames.append(msg)
     if t0 is not None:
-        yield Period(t0 + index * period_ns, index, 1, frames)
+        yield Period(t0 + index * period_ns, index, steps, frames)
 
 
 log = logging.getLogger(__name__)
 
 
-def periods_of(path: Path, period_s: float) -> Iterator[Period]:
-    """The periods of a recording, by its kind."""
+def periods_of(path: Path, period_s: float, timeline: Timeline | None = None) -> Iterator[Period]:
+    """The periods of a recording, by its kind (``timeline`` counts a CAN log's
+    irregularities)."""
     if path.suffix == ".mcap":
         return periods_from_mcap(path)
-    return periods_from_can_log(path, period_s)
+    return periods_from_can_log(path, period_s, timeline)
 
 
 def replay(
@@ -525,6 +600,7 @@ def play_one(
     from .progress import bar as progress_bar
 
     times_ns: list[int] = []
+    timeline = Timeline()
     bar = progress_bar(
         None,
         path.name,
@@ -535,7 +611,7 @@ def play_one(
         mininterval=0.5,
     )
     try:
-        records = replay(cfg, periods_of(path, cfg.loop.period_s), times_ns, bar.update)
+        records = replay(cfg, periods_of(path, cfg.loop.period_s, timeline), times_ns, bar.update)
     finally:
         bar.close()
     claim_result_dir(out)
@@ -544,6 +620,10 @@ def play_one(
     with atomic_path(out / "results.mcap") as tmp:
         write_results_mcap(tmp, path, records, times_ns)
     summary = summarise(path, cfg, records)
+    notes = timeline.notes()
+    for note in notes:
+        log.warning("%s: %s", path.name, note)
+    summary["timeline"] = {**asdict(timeline), "notes": notes}
     truth = truth_of(path)
     if truth is not None and records:
         summary["accuracy"] = truth_metrics(truth, records, times_ns)
