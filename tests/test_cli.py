@@ -105,3 +105,27 @@ def test_demo_writes_summary_and_plot(tmp_path: Path) -> None:
     assert summary["plateaus"][0]["surface"] == "snow"
     assert (out / "xi.png").stat().st_size > 10_000
     assert "median err" in res.stdout
+
+
+def test_ctrl_c_ends_the_demo_with_a_summary_of_what_ran(tmp_path: Path) -> None:
+    import signal
+
+    out = tmp_path / "demo"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "estimator_svc", "demo", "--out", str(out)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    assert proc.stdout is not None
+    # The live view's first line: the service is running on the ECU's frames.
+    first = proc.stdout.readline()
+    assert first.startswith("t "), first
+    proc.send_signal(signal.SIGINT)
+    rest, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err
+    assert "Traceback" not in err + rest
+    assert "interrupted: the summary covers the first" in rest
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["interrupted"] is True
+    assert 0.0 < summary["seconds"] < 9.0  # the paper scenario runs 9 s

@@ -172,6 +172,8 @@ def run_on_virtual_bus(
         lst_thread.start()
         time.sleep(SERVICE_LEAD_S)
         ecu.run(ecu_bus, stop)
+        if stop.is_set():  # ended early: the run is as long as the ECU sent
+            duration = min(duration, (time.monotonic_ns() - ecu.t0_mono_ns) * 1e-9)
         time.sleep(2 * cfg.loop.period_s)
     finally:
         svc.stop()

@@ -29,6 +29,8 @@ if TYPE_CHECKING:
     from estimator_svc.runtime.config import ServiceConfig
 
 
+INTERRUPTED = 130
+"""Exit status after Ctrl-C (128 + SIGINT, as a shell reports it)."""
 SEED_MAX = 2**32 - 1
 RUN_MAX_S = 1e9
 """Longest ``run --duration`` (about 30 years: any finite run)."""
@@ -372,8 +374,10 @@ def _run_demo(args: argparse.Namespace) -> int:
 
     if not _known_scenario(args.scenario):
         return 2
-    run_demo(args.scenario, args.seconds, NoiseModel(args.noise), args.out, not args.no_live)
-    return 0
+    result = run_demo(
+        args.scenario, args.seconds, NoiseModel(args.noise), args.out, not args.no_live
+    )
+    return INTERRUPTED if result["interrupted"] else 0
 
 
 def _run_simulate(args: argparse.Namespace) -> int:
@@ -459,7 +463,11 @@ def main(argv: list[str] | None = None) -> int:
         "mcap-recover": _run_mcap_recover,
         "playback": _run_playback,
     }
-    return commands[args.command](args)
+    try:
+        return commands[args.command](args)
+    except KeyboardInterrupt:
+        print(f"estimator-svc {args.command}: interrupted", file=sys.stderr)
+        return INTERRUPTED
 
 
 if __name__ == "__main__":

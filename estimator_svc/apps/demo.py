@@ -9,6 +9,7 @@ xi_hat against the truth with the valid stretches shaded.
 from __future__ import annotations
 
 import json
+import signal
 import sys
 import threading
 import time
@@ -149,6 +150,15 @@ def run_demo(
     def ready(svc: Service) -> None:
         view.service = svc
 
+    # Ctrl-C ends the run early; the summary covers what ran.
+    stop = threading.Event()  # also set by the run itself as it ends
+    interrupted = threading.Event()
+
+    def on_sigint(signum: int, frame: object) -> None:
+        interrupted.set()
+        stop.set()
+
+    previous = signal.signal(signal.SIGINT, on_sigint)
     if live:
         view.start()
     t0 = time.monotonic()
@@ -160,10 +170,14 @@ def run_demo(
             truth=truth,
             on_tick=view.on_tick,
             service_ready=ready,
+            stop=stop,
         )
     finally:
+        signal.signal(signal.SIGINT, previous)
         if live:
             view.stop()
+    if interrupted.is_set():
+        stream.write(f"\ninterrupted: the summary covers the first {run.duration_s:.1f} s\n")
     wall = time.monotonic() - t0
     out_dir.mkdir(parents=True, exist_ok=True)
     rows = summary_rows(run)
@@ -176,6 +190,7 @@ def run_demo(
         "estimate_frames": run.estimate_frames,
         "plateaus": rows,
         "service": s,
+        "interrupted": interrupted.is_set(),
     }
     (out_dir / "summary.json").write_text(json.dumps(result, indent=2) + "\n")
     if not plot(run, out_dir / "xi.png"):
