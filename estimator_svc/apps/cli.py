@@ -302,6 +302,8 @@ def _run_playback(args: argparse.Namespace) -> int:
     merged = merge_summaries(summaries)
     with atomic_path(args.out / "summary.json") as tmp:
         tmp.write_text(json.dumps(merged, indent=2) + "\n")
+    for row in merged["failed"]:
+        print(f"estimator-svc: {row['error']}", file=sys.stderr)
     print(f"{'input':40s} {'duration':>9s} {'valid':>6s}  surfaces (median xi)")
     for row in merged["per_input"]:
         surf = ", ".join(f"{k} {v:.2f}" for k, v in row["surfaces"].items()) or "-"
@@ -312,8 +314,9 @@ def _run_playback(args: argparse.Namespace) -> int:
     print(
         f"{merged['inputs']} inputs, {merged['duration_s']:.1f} s, valid "
         f"{100 * merged['valid_fraction']:.1f}%, {merged['validity_gaps']} validity gaps"
+        + (f"; {len(merged['failed'])} failed" if merged["failed"] else "")
     )
-    return 0
+    return 1 if merged["failed"] else 0
 
 
 def _same_file(a: Path, b: Path) -> bool:

@@ -20,8 +20,9 @@ import json
 import logging
 import math
 import os
+import struct
 from collections.abc import Callable, Iterator
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -41,6 +42,8 @@ from estimator_svc.runtime.service import (
     service_state,
     status_every,
 )
+
+from .can_logs import LogError, Skipped, frames_of, kind_of
 
 
 @dataclass
@@ -68,23 +71,40 @@ def _frame(d: dict[str, Any]) -> can.Message:
 
 
 def periods_from_mcap(path: Path) -> Iterator[Period]:
-    """The periods of a service MCAP, in the order they ran."""
+    """The periods of a service MCAP, in the order they ran (`LogError` where it cannot be
+    read on: truncated, corrupt, or not written by the service)."""
+    from mcap.exceptions import McapError
     from mcap.reader import make_reader
 
-    with path.open("rb") as f:
-        reader = make_reader(f)
-        frames: list[can.Message] = []
-        for _, channel, msg in reader.iter_messages(
-            topics=["/can/rx", "/loop"], log_time_order=False
-        ):
-            d = json.loads(msg.data)
-            if channel.topic == "/can/rx":
-                frames.append(_frame(d))
-            else:
-                yield Period(
-                    msg.log_time, int(d["index"]), int(d["periods"]), frames, int(d["overruns"])
-                )
-                frames = []
+    periods = 0
+    try:
+        with path.open("rb") as f:
+            reader = make_reader(f)
+            frames: list[can.Message] = []
+            for _, channel, msg in reader.iter_messages(
+                topics=["/can/rx", "/loop"], log_time_order=False
+            ):
+                d = json.loads(msg.data)
+                if channel.topic == "/can/rx":
+                    frames.append(_frame(d))
+                else:
+                    periods += 1
+                    yield Period(
+                        msg.log_time,
+                        int(d["index"]),
+                        int(d["periods"]),
+                        frames,
+                        int(d["overruns"]),
+                    )
+                    frames = []
+    except (McapError, ValueError, KeyError, TypeError, struct.error) as exc:
+        what = " ".join(str(exc).split()) or type(exc).__name__
+        raise LogError(
+            f"{path.name}: unreadable MCAP after {periods} periods ({what}); "
+            "if the service was killed while writing it, try estimator-svc mcap-recover"
+        ) from None
+    if periods == 0:
+        raise LogError(f"{path.name}: no /loop periods in it (not an MCAP the service wrote)")
 
 
 OUTAGE_S = 1.0
@@ -103,6 +123,8 @@ class Timeline:
     reordered_frames: int = 0
     bad_timestamps: int = 0
     """Frames whose timestamp is not a finite number (skipped)."""
+    skipped: Skipped = field(default_factory=Skipped)
+    """Lines of a candump log that are not frames."""
 
     def notes(self) -> list[str]:
         """One line per irregularity, for the summary and the log."""
@@ -121,6 +143,11 @@ class Timeline:
             out.append(f"{self.reordered_frames} frame(s) out of order, played in their period")
         if self.bad_timestamps:
             out.append(f"{self.bad_timestamps} frame(s) with no finite timestamp skipped")
+        if self.skipped.lines:
+            out.append(
+                f"{self.skipped.lines} line(s) that are not CAN frames skipped, the first "
+                f"at line {self.skipped.first_line}"
+            )
         return out
 
 
@@ -135,7 +162,7 @@ def periods_from_can_log(
     merely out of order stay in the period they arrive in. ``timeline`` counts each.
     """
     tl = timeline if timeline is not None else Timeline()
-    reader = can.LogReader(str(path))
+    reader = frames_of(path, tl.skipped)
     period_ns = int(round(period_s * 1e9))
     outage_ns = int(round(OUTAGE_S * 1e9))
     offset = 0  # added to the log's time: jumps back keep the played time monotonic
@@ -186,7 +213,9 @@ log = logging.getLogger(__name__)
 def periods_of(path: Path, period_s: float, timeline: Timeline | None = None) -> Iterator[Period]:
     """The periods of a recording, by its kind (``timeline`` counts a CAN log's
     irregularities)."""
-    if path.suffix == ".mcap":
+    if path.stat().st_size == 0:
+        raise LogError(f"{path.name}: empty file")
+    if kind_of(path) == "mcap":
         return periods_from_mcap(path)
     return periods_from_can_log(path, period_s, timeline)
 
@@ -235,6 +264,14 @@ def replay(
             times_ns += [p.now_ns] * len(rows)
         if progress is not None and done % 1000 == 0:
             progress(1000)
+    st = parser.stats
+    if st.frames == 0:
+        raise LogError("no CAN frame in it")
+    if st.frames == st.unknown_ids + st.error_frames:
+        raise LogError(
+            f"none of its {st.frames} frames has an ID the configuration maps "
+            "(check [dbc] and [inputs] against the log: estimator-svc check-config)"
+        )
     if derived_speed(pipeline):
         log.warning("%s", DERIVED_SPEED_NOTICE)
     return records
@@ -332,7 +369,7 @@ def summarise(path: Path, cfg: ServiceConfig, records: list[TickRecord]) -> dict
         out["valid_fraction"] = sum(v["valid_fraction"] for v in out["per_corner"].values()) / (
             len(corners)
         )
-    if path.suffix == ".mcap":
+    if kind_of(path) == "mcap":
         out["replay_differs_from_log"] = compare_with_log(path, records)
     return out
 
@@ -612,6 +649,9 @@ def play_one(
     )
     try:
         records = replay(cfg, periods_of(path, cfg.loop.period_s, timeline), times_ns, bar.update)
+    except LogError as exc:
+        text = str(exc)
+        raise LogError(text if text.startswith(path.name) else f"{path.name}: {text}") from None
     finally:
         bar.close()
     claim_result_dir(out)
@@ -645,7 +685,11 @@ def _play_in_worker(
     from estimator_svc.runtime import config as cfg_mod
 
     path, cfg_path, overrides, out, bar_position = args
-    return play_one(path, cfg_mod.load(cfg_path, overrides), out, bar_position)
+    try:
+        return play_one(path, cfg_mod.load(cfg_path, overrides), out, bar_position)
+    except LogError as exc:
+        log.error("%s", exc)
+        return {"input": str(path), "error": str(exc)}
 
 
 MARKER = ".estimator-svc-playback"
@@ -789,8 +833,10 @@ def play_many(
     return pooled
 
 
-def merge_summaries(summaries: list[dict[str, Any]]) -> dict[str, Any]:
-    """Totals over many inputs, and a row per input."""
+def merge_summaries(results: list[dict[str, Any]]) -> dict[str, Any]:
+    """Totals over many inputs, a row per input played, and every input that failed with its
+    error."""
+    summaries = [s for s in results if "error" not in s]
     total_s = sum(s["duration_s"] for s in summaries)
 
     def weighted(key: str) -> float:
@@ -813,4 +859,5 @@ def merge_summaries(summaries: list[dict[str, Any]]) -> dict[str, Any]:
             }
             for s in summaries
         ],
+        "failed": [{"input": s["input"], "error": s["error"]} for s in results if "error" in s],
     }

@@ -1,0 +1,110 @@
+"""Recorded CAN frames as they come from the field: by content, in any case of suffix, with
+malformed lines skipped and counted.
+
+* An MCAP is known by its magic bytes, whatever its name.
+* A candump log (``(1700000000.000000) can0 123#0011...``) is known by its first frame line,
+  whatever its name (``.log``, ``.candump``, ``.txt``). Lines that are not frames (a comment,
+  a truncated line, ``(nan)``, ``#ZZ``) are skipped and counted; python-can parses the rest.
+* Anything else goes to python-can's reader for its suffix, lower-cased. Where that reader
+  fails on the content, reading stops there with `LogError`: one line saying what and where.
+"""
+
+from __future__ import annotations
+
+import re
+import sqlite3
+import struct
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import can
+from can.io.blf import BLFParseError
+
+MCAP_MAGIC = b"\x89MCAP"
+
+CANDUMP_LINE = re.compile(
+    r"\s*\(\d+(?:\.\d*)?\)\s+\S+\s+[0-9A-Fa-f]{1,8}#"
+    r"(?:#[0-9A-Fa-f])?(?:(?:[0-9A-Fa-f]{2})*|[Rr]\d{0,2})(?:\s+[RrTt])?\s*"
+)
+"""One frame line of ``candump -L``, whole: a finite decimal stamp, an interface, a hex ID, and
+whole bytes of hex data (FD: ``##F`` then data; remote: ``R`` and a length)."""
+
+SNIFF_LINES = 20
+"""Lines looked at for a candump frame before a text file counts as not candump."""
+
+
+class LogError(ValueError):
+    """A recording that cannot be read (or read on): the message is one line."""
+
+
+@dataclass
+class Skipped:
+    """Lines of a candump log that were not frames."""
+
+    lines: int = 0
+    first_line: int | None = None
+    """1-based number of the first skipped line."""
+
+
+def kind_of(path: Path) -> str:
+    """``"mcap"``, ``"candump"`` or the lower-case suffix python-can reads it by."""
+    with path.open("rb") as f:
+        head = f.read(4096)
+    if head.startswith(MCAP_MAGIC):
+        return "mcap"
+    try:
+        text = head.decode("utf-8")
+    except UnicodeDecodeError:
+        text = ""
+    lines = [line for line in text.splitlines()[:SNIFF_LINES] if line.strip()]
+    if lines and any(CANDUMP_LINE.fullmatch(line) for line in lines):
+        return "candump"
+    return path.suffix.lower()
+
+
+def _candump_lines(path: Path, skipped: Skipped) -> Iterator[str]:
+    with path.open("r", encoding="utf-8", errors="replace") as f:
+        for number, line in enumerate(f, start=1):
+            if CANDUMP_LINE.fullmatch(line.rstrip("\n")):
+                yield line
+            elif line.strip():
+                skipped.lines += 1
+                if skipped.first_line is None:
+                    skipped.first_line = number
+
+
+def frames_of(path: Path, skipped: Skipped | None = None) -> Iterator[can.Message]:
+    """The frames of a CAN log (not an MCAP), in file order."""
+    kind = kind_of(path)
+    if kind == "mcap":
+        raise LogError(f"{path.name}: an MCAP, not a CAN log")
+    if kind == "candump":
+        reader: Iterable[can.Message] = can.CanutilsLogReader(
+            _candump_lines(path, skipped if skipped is not None else Skipped())  # type: ignore[arg-type]
+        )
+        yield from reader
+        return
+    readers = can.io.player.MESSAGE_READERS
+    if kind not in readers:
+        known = ", ".join(sorted(k for k in readers if k))
+        raise LogError(f"{path.name}: not a CAN log python-can reads ({known}, or candump text)")
+    count = 0
+    try:
+        with readers[kind](str(path)) as reader:
+            for msg in reader:
+                count += 1
+                yield msg
+    except (
+        ValueError,
+        UnicodeDecodeError,
+        struct.error,
+        IndexError,
+        KeyError,
+        OSError,
+        BLFParseError,
+        sqlite3.Error,
+        ImportError,
+    ) as exc:
+        what = " ".join(str(exc).split()) or type(exc).__name__
+        raise LogError(f"{path.name}: unreadable after {count} frames ({what})") from None
