@@ -3,6 +3,8 @@ huge number or text is answered with one line naming the option, and status 2.""
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import pytest
 
 from estimator_svc.apps import cli as svc_cli
@@ -38,24 +40,24 @@ def _one_line_refusal(err: str, option: str) -> None:
     assert f"argument {option}:" in lines[-1], err
 
 
-@pytest.mark.parametrize("value", BAD)
-@pytest.mark.parametrize(("argv", "option"), SERVICE)
-def test_the_service_cli_refuses_a_bad_number(
-    argv: list[str], option: str, value: str, capsys: pytest.CaptureFixture[str]
-) -> None:
-    with pytest.raises(SystemExit) as exc:
-        svc_cli.build_parser().parse_args([*argv, option, value])
-    assert exc.value.code == 2
-    _one_line_refusal(capsys.readouterr().err, option)
+def _service(argv: list[str]) -> object:
+    return svc_cli.build_parser().parse_args(argv)
+
+
+CASES = [(_service, a, o) for a, o in SERVICE] + [(ecu_cli.main, a, o) for a, o in SIM_ECU]
 
 
 @pytest.mark.parametrize("value", BAD)
-@pytest.mark.parametrize(("argv", "option"), SIM_ECU)
-def test_sim_ecu_refuses_a_bad_number(
-    argv: list[str], option: str, value: str, capsys: pytest.CaptureFixture[str]
+@pytest.mark.parametrize(("entry", "argv", "option"), CASES)
+def test_a_bad_number_is_refused_in_one_line(
+    entry: Callable[[list[str]], object],
+    argv: list[str],
+    option: str,
+    value: str,
+    capsys: pytest.CaptureFixture[str],
 ) -> None:
     with pytest.raises(SystemExit) as exc:
-        ecu_cli.main([*argv, option, value])
+        entry([*argv, option, value])
     assert exc.value.code == 2
     _one_line_refusal(capsys.readouterr().err, option)
 
