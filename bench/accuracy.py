@@ -32,7 +32,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from estimator_svc.analysis import metrics as met  # noqa: E402
 from estimator_svc.analysis.crlb import bounds_from, plateau_sensitivities  # noqa: E402
-from estimator_svc.apps.simulate import estimate, jsonable, metrics_of, sensor_spec  # noqa: E402
+from estimator_svc.apps.simulate import estimate, metrics_of, sensor_spec  # noqa: E402
+from estimator_svc.apps.strict_json import finite  # noqa: E402
 from estimator_svc.core.estimator import EstimatorKind  # noqa: E402
 from sim_ecu.scenarios import CORE_SCENARIOS, NoiseModel, get_scenario, run_plant  # noqa: E402
 
@@ -353,7 +354,7 @@ def main() -> int:
         "wall_time_s": time.perf_counter() - started,
         "met_metrics_definitions": met.__doc__,
     }
-    args.out.write_text(json.dumps(jsonable(result), indent=1))
+    args.out.write_text(json.dumps(finite(result), indent=1, allow_nan=False))
     print(f"\nwrote {args.out} in {time.perf_counter() - started:.0f} s", file=sys.stderr)
     return 0
 

@@ -18,6 +18,7 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from estimator_svc.apps import strict_json
 from estimator_svc.core.design import DesignError, SlidingOutput
 from estimator_svc.core.estimator import TESTED_RATES_HZ, EstimatorKind
 from estimator_svc.core.model import ModelKind
@@ -252,7 +253,7 @@ def _run_service(args: argparse.Namespace) -> int:
     )
     if args.stats_out is not None:
         args.stats_out.parent.mkdir(parents=True, exist_ok=True)
-        args.stats_out.write_text(json.dumps(summary_, indent=2) + "\n")
+        args.stats_out.write_text(strict_json.dumps(summary_))
     return 0
 
 
@@ -301,7 +302,7 @@ def _run_playback(args: argparse.Namespace) -> int:
         bar.close()
     merged = merge_summaries(summaries)
     with atomic_path(args.out / "summary.json") as tmp:
-        tmp.write_text(json.dumps(merged, indent=2) + "\n")
+        tmp.write_text(strict_json.dumps(merged))
     for row in merged["failed"]:
         print(f"estimator-svc: {row['error']}", file=sys.stderr)
     print(f"{'input':40s} {'duration':>9s} {'valid':>6s}  surfaces (median xi)")

@@ -8,7 +8,6 @@ xi_hat against the truth with the valid stretches shaded.
 
 from __future__ import annotations
 
-import json
 import signal
 import sys
 import threading
@@ -18,6 +17,7 @@ from typing import Any, TextIO
 
 import numpy as np
 
+from estimator_svc.apps import strict_json
 from estimator_svc.runtime.service import Service, TickRecord
 from sim_ecu.ecu import cached_truth
 from sim_ecu.scenarios import NoiseModel, default_sensors, get_scenario
@@ -192,7 +192,7 @@ def run_demo(
         "service": s,
         "interrupted": interrupted.is_set(),
     }
-    (out_dir / "summary.json").write_text(json.dumps(result, indent=2) + "\n")
+    (out_dir / "summary.json").write_text(strict_json.dumps(result))
     if not plot(run, out_dir / "xi.png"):
         from estimator_svc.analysis.plotting import EXTRA_HINT
 

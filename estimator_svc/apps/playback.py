@@ -30,6 +30,7 @@ import can
 
 from estimator_svc.adapters.can.mapping import resolve
 from estimator_svc.adapters.can.rx import InputParser
+from estimator_svc.apps import strict_json
 from estimator_svc.runtime.config import ServiceConfig
 from estimator_svc.runtime.pipeline import PeriodResult
 from estimator_svc.runtime.service import (
@@ -675,7 +676,7 @@ def play_one(
         with atomic_path(out / "report.png") as tmp:
             plot_report(tmp, records, corner_radii(cfg), path.name)
     with atomic_path(out / "summary.json") as tmp:
-        tmp.write_text(json.dumps(summary, indent=2) + "\n")
+        tmp.write_text(strict_json.dumps(summary))
     return summary
 
 

@@ -12,8 +12,6 @@ for their own sensors; with no noise it is told the realistic levels.
 
 from __future__ import annotations
 
-import json
-import math
 import sys
 import time
 from dataclasses import asdict, dataclass
@@ -24,6 +22,7 @@ import numpy as np
 from estimator_svc.analysis import metrics as met
 from estimator_svc.analysis.offline import EstimatorRun, build, run_estimator
 from estimator_svc.analysis.truth import plateaus
+from estimator_svc.apps import strict_json
 from estimator_svc.core.design import NoiseSpec, SlidingOutput, declared_noise
 from estimator_svc.core.estimator import Estimator, EstimatorKind
 from estimator_svc.core.model import ModelKind
@@ -194,17 +193,6 @@ def write_trace(path: Path, truth: Truth, meas: Measurements, run: EstimatorRun)
     np.savetxt(path, data, delimiter=",", header=",".join(TRACE_COLUMNS), comments="", fmt=fmt)
 
 
-def jsonable(obj: object) -> object:
-    """obj with non-finite floats replaced by None (strict JSON has no NaN)."""
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None
-    if isinstance(obj, dict):
-        return {k: jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [jsonable(v) for v in obj]
-    return obj
-
-
 def simulate(opts: SimulateOptions) -> dict[str, object]:
     """Run one ``simulate`` job; returns the metrics written to metrics.json."""
     scenario = get_scenario(opts.scenario)
@@ -291,5 +279,5 @@ def simulate(opts: SimulateOptions) -> dict[str, object]:
     }
     if opts.figures and run_paper is not run:
         result["paper_noise_metrics"] = metrics_of(scenario, truth, run_paper).as_dict()
-    (opts.out_dir / "metrics.json").write_text(json.dumps(jsonable(result), indent=2))
+    (opts.out_dir / "metrics.json").write_text(strict_json.dumps(result))
     return result
