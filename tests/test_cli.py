@@ -129,3 +129,23 @@ def test_ctrl_c_ends_the_demo_with_a_summary_of_what_ran(tmp_path: Path) -> None
     summary = json.loads((out / "summary.json").read_text())
     assert summary["interrupted"] is True
     assert 0.0 < summary["seconds"] < 9.0  # the paper scenario runs 9 s
+
+
+def test_an_output_place_that_cannot_take_the_results_is_refused_before_the_work(
+    tmp_path: Path,
+) -> None:
+    a_file = tmp_path / "a_file"
+    a_file.write_text("mine\n")
+    cases = [
+        (("demo", "--seconds", "0.5", "--no-live", "--out", str(a_file)), "is not a folder"),
+        (("simulate", "--no-figures", "--out", str(a_file)), "is not a folder"),
+        (("demo", "--seconds", "0.5", "--no-live", "--out", "/proc/x"), "cannot write in /proc"),
+        (("mcap-recover", str(a_file), "--out", str(tmp_path)), "is a folder, not a file"),
+        (("mcap-recover", str(a_file), "--out", "/proc/x.mcap"), "cannot write in /proc"),
+        (("run", "--config", "x.toml", "--stats-out", str(tmp_path)), "is a folder, not a file"),
+    ]
+    for argv, reason in cases:
+        res = run_cli(*argv)
+        assert res.returncode == 2, (argv, res.stderr)
+        assert "Traceback" not in res.stderr and reason in res.stderr, (argv, res.stderr)
+    assert a_file.read_text() == "mine\n"

@@ -14,7 +14,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
+import tempfile
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -37,6 +39,39 @@ RUN_MAX_S = 1e9
 """Longest ``run --duration`` (about 30 years: any finite run)."""
 DEMO_MAX_S = 3600.0
 """Longest demo: it keeps the run's truth and estimates in memory for its summary and plot."""
+
+
+def _nearest_existing(path: Path) -> Path:
+    p = path.absolute()
+    while not p.exists() and p != p.parent:
+        p = p.parent
+    return p
+
+
+def out_problem(path: Path, folder: bool) -> str | None:
+    """Why ``path`` cannot take this command's output (a folder, or a file), checked before the
+    work starts so that no result is lost at the end; None if it can."""
+    if folder and path.exists() and not path.is_dir():
+        return f"--out {path} exists and is not a folder"
+    if not folder and path.is_dir():
+        return f"{path} is a folder, not a file"
+    base = _nearest_existing(path if folder else path.parent)
+    if not base.is_dir():
+        return f"{path}: {base} is not a folder"
+    try:  # what the file system says, not the permission bits (root passes those)
+        with tempfile.TemporaryFile(dir=base):
+            pass
+    except OSError as exc:
+        return f"{path}: cannot write in {base} ({exc.strerror or exc})"
+    return None
+
+
+def _refuse_out(path: Path | None, folder: bool) -> bool:
+    """Print the problem with an output place, if any; True if there is one."""
+    problem = None if path is None else out_problem(path, folder)
+    if problem is not None:
+        print(f"estimator-svc: {problem}", file=sys.stderr)
+    return problem is not None
 
 
 def _tested_rate(text: str) -> float:
@@ -213,6 +248,8 @@ def _run_service(args: argparse.Namespace) -> int:
 
     logging.basicConfig(level=args.log_level, format="%(levelname)s %(name)s: %(message)s")
     log = logging.getLogger("estimator_svc")
+    if _refuse_out(args.stats_out, folder=False):
+        return 2
     try:
         cfg, mapping, estimator = _load_checked(args.config)
         svc = Service(cfg, mapping=mapping, estimator=estimator)
@@ -258,7 +295,6 @@ def _run_service(args: argparse.Namespace) -> int:
 
 
 def _run_playback(args: argparse.Namespace) -> int:
-    import os
 
     from estimator_svc.runtime.config import ConfigError
 
@@ -335,6 +371,8 @@ def _run_mcap_recover(args: argparse.Namespace) -> int:
         print(f"estimator-svc: no such file: {args.file}", file=sys.stderr)
         return 2
     out = args.out or args.file.with_suffix(".recovered.mcap")
+    if _refuse_out(out, folder=False):
+        return 2
     if _same_file(args.file, out):
         print(f"estimator-svc: --out {out} is the input file; choose another", file=sys.stderr)
         return 2
@@ -376,7 +414,7 @@ def _run_demo(args: argparse.Namespace) -> int:
 
     from .demo import run_demo
 
-    if not _known_scenario(args.scenario):
+    if not _known_scenario(args.scenario) or _refuse_out(args.out, folder=True):
         return 2
     result = run_demo(
         args.scenario, args.seconds, NoiseModel(args.noise), args.out, not args.no_live
@@ -389,7 +427,7 @@ def _run_simulate(args: argparse.Namespace) -> int:
 
     from .simulate import SimulateOptions, simulate
 
-    if not _known_scenario(args.scenario):
+    if not _known_scenario(args.scenario) or _refuse_out(args.out, folder=True):
         return 2
     if args.noise is not None:
         if not 0.0 <= args.noise < 1.0:
