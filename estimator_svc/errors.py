@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import argparse
 import math
+import tempfile
 from collections.abc import Callable
+from pathlib import Path
 
 
 class ConfigError(ValueError):
@@ -51,3 +53,28 @@ def number_in(
         return int(value) if integer else value
 
     return parse
+
+
+def _nearest_existing(path: Path) -> Path:
+    p = path.absolute()
+    while not p.exists() and p != p.parent:
+        p = p.parent
+    return p
+
+
+def out_problem(path: Path, folder: bool) -> str | None:
+    """Why ``path`` cannot take this command's output (a folder, or a file), checked before the
+    work starts so that no result is lost at the end; None if it can."""
+    if folder and path.exists() and not path.is_dir():
+        return f"--out {path} exists and is not a folder"
+    if not folder and path.is_dir():
+        return f"{path} is a folder, not a file"
+    base = _nearest_existing(path if folder else path.parent)
+    if not base.is_dir():
+        return f"{path}: {base} is not a folder"
+    try:  # what the file system says, not the permission bits (root passes those)
+        with tempfile.TemporaryFile(dir=base):
+            pass
+    except OSError as exc:
+        return f"{path}: cannot write in {base} ({exc.strerror or exc})"
+    return None

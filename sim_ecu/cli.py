@@ -26,7 +26,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from estimator_svc.errors import number_in
+from estimator_svc.errors import number_in, out_problem
 
 from .car_scenarios import (
     CAR_SCENARIOS,
@@ -363,6 +363,10 @@ def _run(args: argparse.Namespace) -> int:
     from .truth_log import write_truth
 
     ecu: SimulatedEcu | CarEcu
+    problem = None if args.truth is None else out_problem(args.truth, folder=False)
+    if problem is not None:
+        print(f"sim-ecu: {problem}", file=sys.stderr)
+        return 2
     try:
         scenario = lookup_scenario(args.scenario)
         if isinstance(scenario, CarScenario):

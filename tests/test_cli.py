@@ -148,4 +148,12 @@ def test_an_output_place_that_cannot_take_the_results_is_refused_before_the_work
         res = run_cli(*argv)
         assert res.returncode == 2, (argv, res.stderr)
         assert "Traceback" not in res.stderr and reason in res.stderr, (argv, res.stderr)
+    res = subprocess.run(
+        [sys.executable, "-m", "sim_ecu.cli", "run", "--scenario", "paper"]
+        + ["--interface", "virtual", "--truth", str(tmp_path)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert res.returncode == 2 and "is a folder, not a file" in res.stderr, res.stderr
     assert a_file.read_text() == "mine\n"

@@ -16,7 +16,6 @@ import argparse
 import json
 import os
 import sys
-import tempfile
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -24,7 +23,7 @@ from estimator_svc.apps import strict_json
 from estimator_svc.core.design import DesignError, SlidingOutput
 from estimator_svc.core.estimator import TESTED_RATES_HZ, EstimatorKind
 from estimator_svc.core.model import ModelKind
-from estimator_svc.errors import number_in
+from estimator_svc.errors import number_in, out_problem
 
 if TYPE_CHECKING:
     from estimator_svc.adapters.can.mapping import Mapping
@@ -39,31 +38,6 @@ RUN_MAX_S = 1e9
 """Longest ``run --duration`` (about 30 years: any finite run)."""
 DEMO_MAX_S = 3600.0
 """Longest demo: it keeps the run's truth and estimates in memory for its summary and plot."""
-
-
-def _nearest_existing(path: Path) -> Path:
-    p = path.absolute()
-    while not p.exists() and p != p.parent:
-        p = p.parent
-    return p
-
-
-def out_problem(path: Path, folder: bool) -> str | None:
-    """Why ``path`` cannot take this command's output (a folder, or a file), checked before the
-    work starts so that no result is lost at the end; None if it can."""
-    if folder and path.exists() and not path.is_dir():
-        return f"--out {path} exists and is not a folder"
-    if not folder and path.is_dir():
-        return f"{path} is a folder, not a file"
-    base = _nearest_existing(path if folder else path.parent)
-    if not base.is_dir():
-        return f"{path}: {base} is not a folder"
-    try:  # what the file system says, not the permission bits (root passes those)
-        with tempfile.TemporaryFile(dir=base):
-            pass
-    except OSError as exc:
-        return f"{path}: cannot write in {base} ({exc.strerror or exc})"
-    return None
 
 
 def _refuse_out(path: Path | None, folder: bool) -> bool:
