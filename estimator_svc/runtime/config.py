@@ -25,6 +25,7 @@ from typing import Any
 
 import can.interfaces
 
+from estimator_svc.adapters.can.mapping import MAX_TIMEOUT_S
 from estimator_svc.adapters.can.spec import (
     CanSpec,
     E2EConfig,
@@ -107,7 +108,7 @@ levels above 2 do not occur on roads); they keep a mistyped exponent from reachi
 
 MAX_SCALE = 1e9
 """Largest ``inputs.*.scale``: beyond any unit conversion (Pa to MPa is 1e6)."""
-MAX_TIMEOUT_MS = 60_000.0
+MAX_TIMEOUT_MS = 1e3 * MAX_TIMEOUT_S
 """Largest ``inputs.*.timeout_ms``: an input older than a minute is no input."""
 MAX_GAIN_NM_PER_BAR = 1000.0
 """Largest ``inputs.brake.gain_nm_per_bar``: passenger-car brakes give 10-40 N m/bar."""

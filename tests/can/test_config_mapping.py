@@ -186,3 +186,48 @@ def test_the_shipped_example_configs_are_valid(tmp_path: Path) -> None:
     m = resolve(own.can_spec())
     assert m.inputs["brake"].factor == pytest.approx(0.3)
     assert m.inputs["brake"].name == "brake" and m.input_message["brake"].timeout_s == 0.1
+
+
+@pytest.mark.parametrize(
+    ("dbc_edit", "config_edit", "key", "reason"),
+    [
+        # A cycle time at the attribute's maximum: ten of them would be an 11-minute timeout.
+        (
+            ('BA_ "GenMsgCycleTime" BO_ 1201 20;', 'BA_ "GenMsgCycleTime" BO_ 1201 65535;'),
+            None,
+            "inputs.brake.timeout_ms",
+            "beyond 60 s: set inputs.brake.timeout_ms",
+        ),
+        # A signal factor of 0 reads every frame as 0.
+        (
+            ("BrkPrs_FL : 0|16@1+ (0.1,0)", "BrkPrs_FL : 0|16@1+ (0,0)"),
+            None,
+            "inputs.brake.signal",
+            "reads as 0 whatever it carries",
+        ),
+        (
+            None,
+            ("gain_nm_per_bar = 30.0", "gain_nm_per_bar = 30.0\nscale = 0.0"),
+            "inputs.brake.scale",
+            "must be in (0,",  # refused by the configuration's own range already
+        ),
+    ],
+)
+def test_implausible_dbc_values_are_refused_at_check_config(
+    tmp_path: Path,
+    dbc_edit: tuple[str, str] | None,
+    config_edit: tuple[str, str] | None,
+    key: str,
+    reason: str,
+) -> None:
+    dbc = OTHER_DBC.replace(*dbc_edit) if dbc_edit else OTHER_DBC
+    text = OTHER_CONFIG.replace(*config_edit) if config_edit else OTHER_CONFIG
+    assert dbc != OTHER_DBC or text != OTHER_CONFIG  # the edit took
+    try:
+        cfg = cfg_mod.load(_write(tmp_path, text, dbc=dbc))
+        resolve(cfg.can_spec())
+    except ConfigError as err:
+        assert err.key == key, err
+        assert reason in err.reason, err
+    else:
+        raise AssertionError("accepted")

@@ -27,6 +27,9 @@ from . import e2e, units
 from .spec import CanSpec, E2EConfig, InputSource, InputSpec, Measured, PlausibilityConfig
 
 CYCLE_TIME_ATTRIBUTE = "GenMsgCycleTime"
+MAX_TIMEOUT_S = 60.0
+"""Longest input timeout: an input older than a minute is no input (``inputs.*.timeout_ms``
+has the same limit)."""
 INVALID_VALUE_ATTRIBUTE = "GenSigInvalidValue"
 UNAVAILABLE = re.compile(
     r"fault|faulty|invalid|unknown|no.?data|not.?avail|signal.?not|\bsna\b|error|initiali[sz]",
@@ -337,6 +340,12 @@ def _binding(inp: InputSpec, msg: DbcMessage) -> Binding:
         factor = src.scale * (src.gain_nm_per_bar or 1.0)
     else:
         factor = _unit_factor(inp, unit, msg, sig, key)
+    if not (math.isfinite(factor) and factor != 0.0) or float(sig.scale) == 0.0:
+        raise ConfigError(
+            f"{key}.scale" if src.scale is not None else f"{key}.signal",
+            f"{msg.name}.{sig.name} reads as 0 whatever it carries (signal factor "
+            f"{float(sig.scale):g}, factor to the observer's unit {factor:g})",
+        )
     check = _check_of(sig)
     radius = {Measured.SPEED: 1.0, Measured.WHEEL_SPEED: inp.radius_m}.get(inp.measured, 0.0)
     tolerance = 0.0
@@ -453,6 +462,12 @@ def resolve(spec: CanSpec, db: Database | None = None) -> Mapping:
             )
         cycle = dbc_cycle or FALLBACK_CYCLE_S
         timeout = src.timeout_ms * 1e-3 if src.timeout_ms else spec.timeout_factor * cycle
+        if timeout > MAX_TIMEOUT_S:
+            raise ConfigError(
+                f"{key}.timeout_ms",
+                f"{msg.name}'s {CYCLE_TIME_ATTRIBUTE} of {cycle * 1e3:g} ms gives a timeout of "
+                f"{timeout:g} s, beyond {MAX_TIMEOUT_S:g} s: set {key}.timeout_ms",
+            )
         timeouts[msg.name] = min(timeouts.get(msg.name, math.inf), timeout)
     rx: dict[tuple[int, bool], RxMessage] = {}
     input_message = {}
