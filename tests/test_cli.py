@@ -118,9 +118,14 @@ def test_ctrl_c_ends_the_demo_with_a_summary_of_what_ran(tmp_path: Path) -> None
         text=True,
     )
     assert proc.stdout is not None
-    # The live view's first line: the service is running on the ECU's frames.
-    first = proc.stdout.readline()
-    assert first.startswith("t "), first
+    # The live view's first period line ("t 0.91 s | xi ..."): the service is running on the
+    # ECU's frames. Before it, the view may say it is waiting for the first period.
+    seen = []
+    for line in proc.stdout:
+        seen.append(line)
+        if line.startswith("t "):
+            break
+    assert seen and seen[-1].startswith("t "), seen
     proc.send_signal(signal.SIGINT)
     rest, err = proc.communicate(timeout=60)
     assert proc.returncode == 130, err
