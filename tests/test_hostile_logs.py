@@ -70,13 +70,15 @@ def _played_results(tmp_path: Path, log: Path) -> bytes:
     return next(out.glob("*/results.mcap")).read_bytes()
 
 
-def _playback(inputs: list[Path], tmp_path: Path, out: Path) -> subprocess.CompletedProcess[str]:
+def _playback(
+    inputs: list[Path], tmp_path: Path, out: Path, *extra: str
+) -> subprocess.CompletedProcess[str]:
     cfg = tmp_path / "svc.toml"
     if not cfg.exists():
         cfg.write_text('[bus]\ninterface = "virtual"\n')
     return subprocess.run(
         [sys.executable, "-m", "estimator_svc", "playback", *map(str, inputs)]
-        + ["--config", str(cfg), "--out", str(out)],
+        + ["--config", str(cfg), "--out", str(out), *extra],
         capture_output=True,
         text=True,
         timeout=300,
@@ -109,3 +111,29 @@ def test_every_hostile_input_ends_in_a_result_or_one_line(tmp_path: Path) -> Non
     # Nothing outside --out was written or touched.
     after = {p: p.stat().st_mtime_ns for p in tmp_path.rglob("*") if p.is_file()}
     assert {p: t for p, t in after.items() if out not in p.parents} == before
+
+
+def test_fail_fast_starts_no_input_after_the_first_bad_one(tmp_path: Path) -> None:
+    src = tmp_path / "in"
+    src.mkdir()
+    (src / "junk.blf").write_bytes(b"\x00" * 100)
+    sc = get_scenario("paper")
+    ecu = SimulatedEcu(EcuConfig(sc, default_sensors(), duration_s=0.3), truth_of("paper", 1e3))
+    _write(src / "drive.log", _stamped(ecu, [0.0]))
+    out = tmp_path / "out"
+    # One process, so that the second input is not already running when the first fails.
+    res = _playback(
+        [src / "junk.blf", src / "drive.log"], tmp_path, out, "--fail-fast", "--jobs", "1"
+    )
+    assert res.returncode == 1 and "Traceback" not in res.stderr, res.stderr
+    failed = {
+        Path(r["input"]).name: r["error"]
+        for r in json.loads((out / "summary.json").read_text())["failed"]
+    }
+    assert set(failed) == {"junk.blf", "drive.log"}
+    assert "not played (--fail-fast)" in failed["drive.log"]
+    assert not (out / "drive").exists()
+    # The default goes on past it.
+    res = _playback([src / "junk.blf", src / "drive.log"], tmp_path, tmp_path / "out2")
+    assert res.returncode == 1
+    assert (tmp_path / "out2" / "drive" / "summary.json").exists()

@@ -144,6 +144,20 @@ def _add_service_parsers(sub: argparse._SubParsersAction) -> None:  # type: igno
     pb.add_argument(
         "--scheduler", help="Dask scheduler address (tcp://HOST:PORT): run on that cluster"
     )
+    stop = pb.add_mutually_exclusive_group()
+    stop.add_argument(
+        "--keep-going",
+        dest="fail_fast",
+        action="store_false",
+        help="play every input past a bad one (the default)",
+    )
+    stop.add_argument(
+        "--fail-fast",
+        dest="fail_fast",
+        action="store_true",
+        help="start no input after the first bad one",
+    )
+    pb.set_defaults(fail_fast=False)
     rec = sub.add_parser(
         "mcap-recover", help="rebuild a valid, indexed MCAP from a truncated one (after a crash)"
     )
@@ -307,6 +321,7 @@ def _run_playback(args: argparse.Namespace) -> int:
             jobs,
             progress=bar.advance,
             scheduler=args.scheduler,
+            fail_fast=args.fail_fast,
         )
     finally:
         bar.close()

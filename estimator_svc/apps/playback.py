@@ -795,9 +795,14 @@ def play_many(
     overrides: dict[str, Any] | None = None,
     progress: Any = None,
     scheduler: str | None = None,
+    fail_fast: bool = False,
 ) -> list[dict[str, Any]]:
     """Play inputs back in parallel: on local processes, or on the Dask cluster whose
-    scheduler address is given (its workers must see the inputs and the output folder)."""
+    scheduler address is given (its workers must see the inputs and the output folder).
+
+    One result per input, in the inputs' order: its summary, or ``{"input", "error"}``. With
+    ``fail_fast`` the inputs not yet played after the first error are not played (their
+    error says so)."""
     from concurrent.futures import ProcessPoolExecutor
 
     # A bar per file under the overall one (line 0), one line per parallel slot.
@@ -806,32 +811,49 @@ def play_many(
         (p, cfg_path, overrides or {}, d, None if scheduler else 1 + i % slots)
         for i, (p, d) in enumerate(zip(paths, check_outputs(paths, out_dir), strict=True))
     ]
+    results: list[dict[str, Any] | None] = [None] * len(work)
+
+    def done(i: int, r: dict[str, Any]) -> bool:
+        """Store one result; True if the batch stops here."""
+        results[i] = r
+        if progress is not None:
+            progress(1)
+        return fail_fast and "error" in r
+
     if scheduler is not None:
         from distributed import Client, as_completed
 
         with Client(scheduler) as client:
             futures = client.map(_play_in_worker, work, pure=False)
             index = {f.key: i for i, f in enumerate(futures)}
-            results: list[dict[str, Any] | None] = [None] * len(futures)
             for fut in as_completed(futures):
-                results[index[fut.key]] = fut.result()
-                if progress is not None:
-                    progress(1)
-        return [r for r in results if r is not None]
-    if jobs <= 1 or len(paths) == 1:
-        serial = []
-        for w in work:
-            serial.append(_play_in_worker(w))
-            if progress is not None:
-                progress(1)
-        return serial
-    with ProcessPoolExecutor(max_workers=jobs) as pool:
-        pooled = []
-        for r in pool.map(_play_in_worker, work):
-            pooled.append(r)
-            if progress is not None:
-                progress(1)
-    return pooled
+                if done(index[fut.key], fut.result()):
+                    client.cancel(futures)
+                    break
+    elif jobs <= 1 or len(paths) == 1:
+        for i, w in enumerate(work):
+            if done(i, _play_in_worker(w)):
+                break
+    else:
+        from concurrent.futures import as_completed as completed
+
+        with ProcessPoolExecutor(max_workers=jobs) as pool:
+            pending = {pool.submit(_play_in_worker, w): i for i, w in enumerate(work)}
+            for fut in completed(pending):
+                if done(pending[fut], fut.result()):
+                    for other in pending:
+                        other.cancel()
+                    break
+        # Those already running when the batch stopped have finished: their results count.
+        for fut, i in pending.items():
+            if results[i] is None and not fut.cancelled():
+                results[i] = fut.result()
+    return [
+        r
+        if r is not None
+        else {"input": str(paths[i]), "error": f"{paths[i].name}: not played (--fail-fast)"}
+        for i, r in enumerate(results)
+    ]
 
 
 def merge_summaries(results: list[dict[str, Any]]) -> dict[str, Any]:
