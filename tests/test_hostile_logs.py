@@ -70,14 +70,24 @@ def _played_results(tmp_path: Path, log: Path) -> bytes:
     return next(out.glob("*/results.mcap")).read_bytes()
 
 
+RSS_PROBE = (
+    "import resource, subprocess, sys; r = subprocess.run(sys.argv[2:]); "
+    "open(sys.argv[1], 'w').write(str(resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss)); "
+    "sys.exit(r.returncode)"
+)
+"""Runs a command and writes the peak RSS [kB] of its process tree (the largest one) to a file."""
+
+
 def _playback(
-    inputs: list[Path], tmp_path: Path, out: Path, *extra: str
+    inputs: list[Path], tmp_path: Path, out: Path, *extra: str, rss: Path | None = None
 ) -> subprocess.CompletedProcess[str]:
     cfg = tmp_path / "svc.toml"
     if not cfg.exists():
         cfg.write_text('[bus]\ninterface = "virtual"\n')
+    probe = [sys.executable, "-c", RSS_PROBE, str(rss)] if rss is not None else []
     return subprocess.run(
-        [sys.executable, "-m", "estimator_svc", "playback", *map(str, inputs)]
+        probe
+        + [sys.executable, "-m", "estimator_svc", "playback", *map(str, inputs)]
         + ["--config", str(cfg), "--out", str(out), *extra],
         capture_output=True,
         text=True,
@@ -89,7 +99,8 @@ def test_every_hostile_input_ends_in_a_result_or_one_line(tmp_path: Path) -> Non
     src = _corpus(tmp_path)
     before = {p: p.stat().st_mtime_ns for p in tmp_path.rglob("*") if p.is_file()}
     out = tmp_path / "out"
-    res = _playback([src / n for n in GOOD + BAD], tmp_path, out)
+    rss = tmp_path / "rss.txt"
+    res = _playback([src / n for n in GOOD + BAD], tmp_path, out, rss=rss)
     assert "Traceback" not in res.stderr + res.stdout, res.stderr
     assert res.returncode == 1, res.stderr  # some inputs failed
     merged = json.loads((out / "summary.json").read_text())
@@ -108,9 +119,15 @@ def test_every_hostile_input_ends_in_a_result_or_one_line(tmp_path: Path) -> Non
     garbage = json.loads((out / "garbage" / "summary.json").read_text())
     assert garbage["timeline"]["skipped"]["lines"] == 7
     assert garbage["timeline"]["skipped"]["first_line"] == 101
+    # Memory stays bounded: the batch's largest process under 600 MB (a playback process
+    # takes about 100 MB). A log that stepped every silent period, or a reader that took
+    # random bytes for one huge record, ran to 1-2 GB.
+    peak_mb = int(rss.read_text()) / 1024.0
+    assert peak_mb < 600.0, peak_mb
     # Nothing outside --out was written or touched.
     after = {p: p.stat().st_mtime_ns for p in tmp_path.rglob("*") if p.is_file()}
-    assert {p: t for p, t in after.items() if out not in p.parents} == before
+    outside = {p: t for p, t in after.items() if out not in p.parents and p != rss}
+    assert outside == before  # (rss.txt is the probe's, not playback's)
 
 
 def test_fail_fast_starts_no_input_after_the_first_bad_one(tmp_path: Path) -> None:
