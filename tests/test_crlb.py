@@ -6,8 +6,9 @@ from estimator_svc.analysis.crlb import causal_bounds, causal_sensitivities, pla
 from sim_ecu.scenarios import NoiseModel, RoadSegment, Scenario, default_sensors, run_plant
 
 
-def test_bounds_are_ordered_and_scale_with_noise() -> None:
-    sc = Scenario(
+def _short() -> Scenario:
+    """1.2 s: snow, then dry from 0.6 s, braking at 150 N m from 0.2 s."""
+    return Scenario(
         "short",
         "",
         1.2,
@@ -16,6 +17,10 @@ def test_bounds_are_ordered_and_scale_with_noise() -> None:
         ((0.0, 0.0), (0.2, 150.0)),
         default_sensors(),
     )
+
+
+def test_bounds_are_ordered_and_scale_with_noise() -> None:
+    sc = _short()
     truth = run_plant(sc, 1000.0)
     real = plateau_bounds(sc, truth, sc.with_sensors(model=NoiseModel.REALISTIC).sensors, 1000.0)
     paper = plateau_bounds(
@@ -36,15 +41,7 @@ def test_bounds_are_ordered_and_scale_with_noise() -> None:
 
 
 def test_the_causal_bound_lies_between_the_per_plateau_ones() -> None:
-    sc = Scenario(
-        "short",
-        "",
-        1.2,
-        25.0,
-        (RoadSegment(0.0, 4.0, "snow"), RoadSegment(0.6, 1.0, "dry")),
-        ((0.0, 0.0), (0.2, 150.0)),
-        default_sensors(),
-    )
+    sc = _short()
     spec = sc.with_sensors(model=NoiseModel.REALISTIC).sensors
     per = plateau_bounds(sc, run_plant(sc, 1000.0), spec, 1000.0)
     sens = causal_sensitivities(sc)

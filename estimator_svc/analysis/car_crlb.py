@@ -19,15 +19,12 @@ from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 
+from estimator_svc.analysis.crlb import SPEED_STEP_MPS, XI_STEP
+from estimator_svc.core.vehicle import CORNERS
 from sim_ecu.car import N_CORNERS
 from sim_ecu.car_scenarios import CarRoadSegment, CarScenario, CarTruth, run_car
 from sim_ecu.car_sensors import CarSensorSpec
 
-CORNER_NAMES = ("FL", "FR", "RL", "RR")
-XI_STEP = 1e-3
-"""Relative perturbation of xi [-]."""
-SPEED_STEP_MPS = 1e-3
-"""Perturbation of the initial speed [m/s]."""
 CRB_STEP_S = 5e-4
 """Integrator step of the perturbed runs [s] (dividing every rate used)."""
 
@@ -167,7 +164,7 @@ def car_bounds(sens: CarSensitivity, sensors: CarSensorSpec, gnss: bool) -> list
             sd = math.sqrt(max(float(np.linalg.inv(fisher)[0, 0]), 0.0))
         except np.linalg.LinAlgError:
             sd = math.inf
-        out.append(CornerBound(CORNER_NAMES[p.corner], p.start_s, p.end_s, p.xi, sd / p.xi))
+        out.append(CornerBound(CORNERS[p.corner], p.start_s, p.end_s, p.xi, sd / p.xi))
     return out
 
 
