@@ -63,14 +63,16 @@ def test_a_bad_number_is_refused_in_one_line(
 
 
 @pytest.mark.parametrize(
-    ("argv", "value"),
+    ("argv", "dest", "value"),
     [
-        (["demo", "--seconds"], 3600.0),
-        (["simulate", "--out", "o", "--rate-hz"], 100.0),
-        (["simulate", "--out", "o", "--rate-hz"], 1000.0),
-        (["simulate", "--out", "o", "--noise"], 0.0),
+        (["demo", "--seconds"], "seconds", 3600.0),
+        (["simulate", "--out", "o", "--rate-hz"], "rate_hz", 100.0),
+        (["simulate", "--out", "o", "--noise"], "noise", 0.0),
+        (["playback", "x", "--config", "c", "--out", "o", "--jobs"], "jobs", 1024),
     ],
 )
-def test_the_ends_of_a_range_are_taken(argv: list[str], value: float) -> None:
-    args = svc_cli.build_parser().parse_args([*argv, repr(value)])
-    assert value in vars(args).values()
+def test_the_ends_of_a_range_are_taken(argv: list[str], dest: str, value: float) -> None:
+    # Each value differs from the option's default, so the one read is the one given (the
+    # upper rate end, 1000 Hz, is the default and is taken by every other test).
+    args = svc_cli.build_parser().parse_args([*argv, str(value)])
+    assert getattr(args, dest) == value
