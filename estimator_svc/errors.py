@@ -78,3 +78,53 @@ def out_problem(path: Path, folder: bool) -> str | None:
     except OSError as exc:
         return f"{path}: cannot write in {base} ({exc.strerror or exc})"
     return None
+
+
+class UsageError(ValueError):
+    """A user's mistake that a command finds after parsing (a path, a file's content, a
+    value): reported in one line with exit status 2."""
+
+
+USAGE = 2
+"""Exit status for a user's mistake (as argparse uses for a bad option)."""
+FAULT = 1
+"""Exit status for a fault while working."""
+INTERRUPTED = 130
+"""Exit status after Ctrl-C (128 + SIGINT, as a shell reports it)."""
+DEBUG_ENV = "ESTIMATOR_SVC_DEBUG"
+"""Set (to 1) by ``--debug``, for the processes a command starts."""
+
+
+def add_debug_option(
+    parser: argparse.ArgumentParser,
+    sub: argparse._SubParsersAction,
+) -> None:
+    """``--debug``, before or after the sub-command (call once every sub-command is added)."""
+    text = "show the traceback of an unexpected error"
+    parser.add_argument("--debug", action="store_true", help=text)
+    for cmd in sub.choices.values():  # SUPPRESS: not given there, the top level's value stands
+        cmd.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help=text)
+
+
+def error_boundary(prog: str, command: Callable[[], int], debug: bool) -> int:
+    """Run a command, answering whatever escapes it in one line on standard error: a user's
+    mistake (`ConfigError`, `UsageError`) with status 2, Ctrl-C with 130, anything else as a
+    fault with status 1. With ``debug``, faults keep their traceback."""
+    import sys
+
+    try:
+        return command()
+    except KeyboardInterrupt:
+        sys.stderr.write(f"{prog}: interrupted\n")
+        return INTERRUPTED
+    except (ConfigError, UsageError) as exc:
+        if debug:
+            raise
+        sys.stderr.write(f"{prog}: {exc}\n")
+        return USAGE
+    except Exception as exc:
+        if debug:
+            raise
+        text = " ".join(str(exc).split()) or "no message"
+        sys.stderr.write(f"{prog}: {type(exc).__name__}: {text} (--debug shows where)\n")
+        return FAULT

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import signal
 import sys
 import threading
@@ -26,7 +27,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from estimator_svc.errors import number_in, out_problem
+from estimator_svc.errors import add_debug_option, error_boundary, number_in, out_problem
+from estimator_svc.files import atomic_path
 
 from .car_scenarios import (
     CAR_SCENARIOS,
@@ -108,8 +110,8 @@ def _list() -> None:
         )
 
 
-def main(argv: list[str] | None = None) -> int:
-    """Entry point of ``sim-ecu``."""
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of ``sim-ecu``."""
     parser = argparse.ArgumentParser(
         prog="sim-ecu", description="Simulated vehicle ECU for the friction estimator."
     )
@@ -125,7 +127,17 @@ def main(argv: list[str] | None = None) -> int:
     )
     rec.add_argument("--out", type=Path, required=True, help="CSV file to write")
     _add_run_parser(sub)
-    args = parser.parse_args(argv)
+    add_debug_option(parser, sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of ``sim-ecu``."""
+    args = build_parser().parse_args(argv)
+    return error_boundary(f"sim-ecu {args.command}", lambda: _command(args), args.debug)
+
+
+def _command(args: argparse.Namespace) -> int:
     if args.command == "run":
         return _run(args)
     if args.command == "list":
@@ -136,17 +148,26 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as exc:
         print(f"sim-ecu: {exc}", file=sys.stderr)
         return 2
+    problem = out_problem(args.out, folder=False)
+    if problem is not None:
+        print(f"sim-ecu: {problem}", file=sys.stderr)
+        return 2
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    if isinstance(scenario, CarScenario):
-        car_truth = run_car(scenario, args.rate_hz)
-        write_car_truth_csv(args.out, car_truth)
-        samples = car_truth.t_s.size
-    else:
-        truth = run_plant(scenario, args.rate_hz)
-        write_truth_csv(args.out, truth)
-        samples = truth.t_s.size
+    with atomic_path(args.out) as tmp:
+        if isinstance(scenario, CarScenario):
+            car_truth = run_car(scenario, args.rate_hz)
+            write_car_truth_csv(tmp, car_truth)
+            samples = car_truth.t_s.size
+        else:
+            truth = run_plant(scenario, args.rate_hz)
+            write_truth_csv(tmp, truth)
+            samples = truth.t_s.size
     print(f"wrote {samples} samples of {scenario.name} to {args.out}")
     return 0
+
+
+MAX_CYCLE_MS = 60_000.0
+"""Longest cycle time a message may be given [ms] (a minute: beyond any input's timeout)."""
 
 
 def _window(text: str) -> tuple[float, float]:
@@ -155,8 +176,8 @@ def _window(text: str) -> tuple[float, float]:
         a, b = float(start), float(dur) if dur else float("inf")
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected START[:DURATION] in s, got {text!r}") from None
-    if a < 0 or not b > 0:
-        raise argparse.ArgumentTypeError(f"need START >= 0 and DURATION > 0, got {text!r}")
+    if not (math.isfinite(a) and a >= 0 and b > 0):  # an open-ended DURATION may be inf
+        raise argparse.ArgumentTypeError(f"need a finite START >= 0 and DURATION > 0, got {text!r}")
     return a, b
 
 
@@ -177,8 +198,10 @@ def _cycle(text: str) -> tuple[str, float]:
         value = float(ms)
     except ValueError:
         value = -1.0
-    if not eq or not value > 0:
-        raise argparse.ArgumentTypeError(f"expected MESSAGE=MS with MS > 0, got {text!r}")
+    if not eq or not 0 < value <= MAX_CYCLE_MS:
+        raise argparse.ArgumentTypeError(
+            f"expected MESSAGE=MS with MS in (0, {MAX_CYCLE_MS:g}], got {text!r}"
+        )
     return name, value * 1e-3
 
 
@@ -237,7 +260,7 @@ def _add_run_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[ty
     )
     run.add_argument(
         "--all-cycles-ms",
-        type=number_in(0.1, 60_000.0),
+        type=number_in(0.1, MAX_CYCLE_MS),
         help="cycle time of every plant message [ms]",
     )
     run.add_argument(

@@ -12,6 +12,8 @@ from typing import Protocol
 
 import numpy as np
 
+from estimator_svc.files import atomic_path
+
 TRUTH_TOPIC = "/sim_ecu/truth"
 TRUTH_SCHEMA = "friction_estimator.SimTruth"
 CAR_TRUTH_TOPIC = "/sim_ecu/car_truth"
@@ -36,12 +38,13 @@ def write_truth(path: Path, ecu: TruthSource) -> None:
     """Write the truth rows of a run; the suffix picks the format (.mcap, else CSV)."""
     rows = ecu.truth_rows()
     path.parent.mkdir(parents=True, exist_ok=True)
-    if path.suffix == ".mcap":
-        _write_mcap(path, rows, ecu)
-        return
-    np.savetxt(
-        path, rows, delimiter=",", header=",".join(ecu.truth_fields), comments="", fmt="%.9g"
-    )
+    with atomic_path(path) as tmp:
+        if path.suffix == ".mcap":
+            _write_mcap(tmp, rows, ecu)
+        else:
+            np.savetxt(
+                tmp, rows, delimiter=",", header=",".join(ecu.truth_fields), comments="", fmt="%.9g"
+            )
 
 
 def _write_mcap(path: Path, rows: np.ndarray, ecu: TruthSource) -> None:

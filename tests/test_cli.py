@@ -6,6 +6,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 from estimator_svc.apps.simulate import TRACE_COLUMNS
 
 
@@ -162,3 +164,37 @@ def test_an_output_place_that_cannot_take_the_results_is_refused_before_the_work
     )
     assert res.returncode == 2 and "is a folder, not a file" in res.stderr, res.stderr
     assert a_file.read_text() == "mine\n"
+
+
+def test_a_fault_is_one_line_with_status_1_and_its_traceback_only_with_debug(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str], tmp_path: Path
+) -> None:
+    from estimator_svc.apps import cli
+
+    def broken(args: object) -> int:
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(cli, "_run_check_config", broken)
+    assert cli.main(["check-config", str(tmp_path / "x.toml")]) == 1
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "No space left on device" in err and "--debug" in err
+    for argv in (["--debug", "check-config", "x.toml"], ["check-config", "x.toml", "--debug"]):
+        with pytest.raises(OSError, match="No space left"):
+            cli.main(argv)
+
+
+def test_sim_ecu_answers_a_fault_in_one_line_too(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from sim_ecu import cli
+
+    def broken() -> None:
+        raise RuntimeError("the plant\nwould not integrate")
+
+    monkeypatch.setattr(cli, "_list", broken)
+    assert cli.main(["list"]) == 1
+    err = capsys.readouterr().err
+    text = "sim-ecu list: RuntimeError: the plant would not integrate (--debug shows where)\n"
+    assert err == text
+    with pytest.raises(RuntimeError):
+        cli.main(["list", "--debug"])

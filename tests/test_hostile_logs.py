@@ -10,6 +10,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import can
+
 from sim_ecu.ecu import EcuConfig, SimulatedEcu
 from sim_ecu.scenarios import default_sensors, get_scenario
 
@@ -154,3 +156,114 @@ def test_fail_fast_starts_no_input_after_the_first_bad_one(tmp_path: Path) -> No
     res = _playback([src / "junk.blf", src / "drive.log"], tmp_path, tmp_path / "out2")
     assert res.returncode == 1
     assert (tmp_path / "out2" / "drive" / "summary.json").exists()
+
+
+WRITERS = {
+    ".asc": can.ASCWriter,
+    ".blf": can.BLFWriter,
+    ".csv": can.CSVWriter,
+    ".log": can.CanutilsLogWriter,
+    ".trc": can.TRCWriter,
+    ".db": can.SqliteWriter,
+}
+"""Every format python-can both writes and reads (``.mf4`` needs asammdf, not installed: it is
+tried as random bytes only)."""
+
+
+def _damaged(data: bytes, how: str, rng: random.Random) -> bytes:
+    if how == "empty":
+        return b""
+    if how == "truncated":
+        return data[: len(data) // 3]
+    if how == "bitflips":  # 16 bits flipped in the middle half
+        out = bytearray(data)
+        for _ in range(16):
+            k = rng.randrange(len(out) // 4, 3 * len(out) // 4)
+            out[k] ^= 1 << rng.randrange(8)
+        return bytes(out)
+    return bytes(rng.randrange(256) for _ in range(len(data) // 4 or 100))  # random bytes
+
+
+def _service_mcap(tmp_path: Path) -> bytes:
+    """An MCAP the service wrote, of a 0.5 s run on the simulated ECU's frames."""
+    from estimator_svc.runtime import config as cfg_mod
+    from estimator_svc.runtime.service import Service
+    from sim_ecu.scheduled_bus import ScheduledBus, frame_table
+
+    cfg = cfg_mod.load(overrides={"log": {"enabled": True, "directory": str(tmp_path / "svc")}})
+    svc = Service(cfg)
+    sc = get_scenario("paper")
+    ecu = SimulatedEcu(EcuConfig(sc, default_sensors()), truth_of("paper", 1e3))
+    svc.bus = ScheduledBus(frame_table(ecu, svc.mapping.can_filters()))
+    svc.run(0.5)
+    assert svc.mcap is not None
+    (path,) = svc.mcap.files
+    return path.read_bytes()
+
+
+def test_every_format_damaged_every_way_ends_in_a_result_or_one_line(tmp_path: Path) -> None:
+    sc = get_scenario("paper")
+    ecu = SimulatedEcu(EcuConfig(sc, default_sensors(), duration_s=0.5), truth_of("paper", 1e3))
+    frames = _stamped(ecu, [0.0])
+    good = tmp_path / "good"
+    good.mkdir()
+    for suffix, writer_type in WRITERS.items():
+        writer = writer_type(str(good / f"drive{suffix}"))
+        for m in frames:
+            writer.on_message_received(m)
+        writer.stop()
+    (good / "drive.mcap").write_bytes(_service_mcap(tmp_path))
+    src = tmp_path / "in"
+    src.mkdir()
+    rng = random.Random(11)
+    inputs = []
+    for g in sorted(good.iterdir()):
+        data = g.read_bytes()
+        for how in ("good", "empty", "truncated", "bitflips", "random"):
+            p = src / f"{how}-{g.name}"
+            p.write_bytes(data if how == "good" else _damaged(data, how, rng))
+            inputs.append(p)
+    (src / "random.mf4").write_bytes(_damaged(b"\x00" * 4000, "random", rng))
+    inputs.append(src / "random.mf4")
+    # Text formats with lines that are not frames mixed in, and a candump log whose stamps
+    # have a gap, a jump back and blocks out of order.
+    for g in sorted(good.glob("drive.*")):
+        if g.suffix in (".asc", ".csv", ".log", ".trc"):
+            lines = g.read_text().splitlines(keepends=True)
+            mixed = lines[:40] + ["hello world\n", "\x00\x01 ;;;\n", "1e999 x y\n"] + lines[40:]
+            (src / f"garbage-{g.name}").write_text("".join(mixed))
+            inputs.append(src / f"garbage-{g.name}")
+    later = _stamped(ecu, [3600.0])
+    earlier = _stamped(ecu, [-7200.0])
+    swapped = []
+    for k in range(0, len(frames) - 40, 40):  # blocks of 20 frames swapped pairwise
+        swapped += frames[k + 20 : k + 40] + frames[k : k + 20]
+    _write(src / "timeline.log", swapped + later + earlier)
+    inputs.append(src / "timeline.log")
+    (tmp_path / "svc.toml").write_text('[bus]\ninterface = "virtual"\n')
+    before = {p: p.stat().st_mtime_ns for p in tmp_path.rglob("*") if p.is_file()}
+    out = tmp_path / "out"
+    rss = tmp_path / "rss.txt"
+    res = _playback(inputs, tmp_path, out, rss=rss)
+    assert "Traceback" not in res.stderr + res.stdout, res.stderr
+    assert res.returncode in (0, 1), res.stderr
+    merged = json.loads((out / "summary.json").read_text())
+    played = {Path(r["input"]).name for r in merged["per_input"]}
+    failed = {Path(r["input"]).name for r in merged["failed"]}
+    # Every input either played or failed, never both, none lost.
+    assert played | failed == {p.name for p in inputs} and not played & failed
+    # Every good file of every format plays, and so do the garbage-mixed and timeline ones.
+    must_play = {p.name for p in inputs if p.name.startswith(("good-", "garbage-", "timeline"))}
+    assert must_play <= played, must_play - played
+    assert {p.name for p in inputs if p.name.startswith("empty-")} <= failed
+    errors = [line for line in res.stderr.splitlines() if line.startswith("estimator-svc: ")]
+    for name in failed:
+        assert sum(1 for line in errors if f" {name}: " in line) == 1, (name, res.stderr)
+    timeline = json.loads((out / "timeline" / "summary.json").read_text())["timeline"]
+    assert timeline["outages"] >= 1 and timeline["backward_jumps"] >= 1
+    assert timeline["reordered_frames"] > 0
+    peak_mb = int(rss.read_text()) / 1024.0
+    assert peak_mb < 600.0, peak_mb  # as in the corpus test above
+    after = {p: p.stat().st_mtime_ns for p in tmp_path.rglob("*") if p.is_file()}
+    outside = {p: t for p, t in after.items() if out not in p.parents and p != rss}
+    assert outside == before

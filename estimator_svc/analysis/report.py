@@ -18,6 +18,7 @@ matplotlib.use("Agg")  # files only, no display
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from estimator_svc.files import atomic_path  # noqa: E402
 from sim_ecu.scenarios import Truth  # noqa: E402
 
 from .offline import EstimatorRun  # noqa: E402
@@ -25,6 +26,12 @@ from .offline import EstimatorRun  # noqa: E402
 STATE_LABELS = ("v [m/s]", "ww [rad/s]", "wr [rad/s]", "theta [rad]", "z [m]")
 STATE_SCALES = np.array([1.0, 1.0, 1.0, 1e-4, 1e-4])
 """Scales that make the state error norm of Fig. 3 dimensionless."""
+
+
+def _save(fig: plt.Figure, path: Path) -> None:
+    """Write a figure whole or not at all."""
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=110)
 
 
 def _shade_valid(ax: plt.Axes, t: np.ndarray, valid: np.ndarray) -> None:
@@ -72,7 +79,7 @@ def write_figures(
     axes[-1].set_xlabel("t [s]")
     paths.append(out_dir / "fig2_states.png")
     fig.tight_layout()
-    fig.savefig(paths[-1], dpi=110)
+    _save(fig, paths[-1])
     plt.close(fig)
 
     fig, (a1, a2) = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
@@ -91,7 +98,7 @@ def write_figures(
     a2.set_title("Fig. 3b: unknown input reconstructed from the injection", fontsize=9)
     paths.append(out_dir / "fig3_error_f3.png")
     fig.tight_layout()
-    fig.savefig(paths[-1], dpi=110)
+    _save(fig, paths[-1])
     plt.close(fig)
 
     fig, (a1, a2) = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
@@ -100,7 +107,7 @@ def write_figures(
     a2.set_xlabel("t [s]")
     paths.append(out_dir / "fig4_xi.png")
     fig.tight_layout()
-    fig.savefig(paths[-1], dpi=110)
+    _save(fig, paths[-1])
     plt.close(fig)
 
     fig, ax = plt.subplots(1, 1, figsize=(8, 4))
@@ -121,6 +128,6 @@ def write_figures(
     ax.legend(fontsize=7)
     paths.append(out_dir / "fig5_comparison.png")
     fig.tight_layout()
-    fig.savefig(paths[-1], dpi=110)
+    _save(fig, paths[-1])
     plt.close(fig)
     return paths

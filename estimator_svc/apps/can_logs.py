@@ -5,6 +5,7 @@ malformed lines skipped and counted.
 * A candump log (``(1700000000.000000) can0 123#0011...``) is known by its first frame line,
   whatever its name (``.log``, ``.candump``, ``.txt``). Lines that are not frames (a comment,
   a truncated line, ``(nan)``, ``#ZZ``) are skipped and counted; python-can parses the rest.
+  So are python-can's CSV logs (its ASC and TRC readers skip such lines themselves).
 * Anything else goes to python-can's reader for its suffix, lower-cased. Where that reader
   fails on the content, reading stops there with `LogError`: one line saying what and where.
 """
@@ -14,9 +15,10 @@ from __future__ import annotations
 import re
 import sqlite3
 import struct
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import can
 from can.io.blf import BLFParseError
@@ -29,6 +31,13 @@ CANDUMP_LINE = re.compile(
 )
 """One frame line of ``candump -L``, whole: a finite decimal stamp, an interface, a hex ID, and
 whole bytes of hex data (FD: ``##F`` then data; remote: ``R`` and a length)."""
+
+CSV_LINE = re.compile(
+    r"\s*[-+]?\d+(?:\.\d*)?(?:[eE][-+]?\d+)?,(?:0[xX])?[0-9A-Fa-f]{1,8},[01],[01],[01],\d{1,2},"
+    r"[A-Za-z0-9+/]*={0,2}\s*"
+)
+"""One frame line of python-can's CSV format (after its header line): timestamp, hex ID, the
+extended, remote and error flags, the length, and the data in base64."""
 
 SNIFF_LINES = 20
 """Lines looked at for a candump frame before a text file counts as not candump."""
@@ -63,10 +72,13 @@ def kind_of(path: Path) -> str:
     return path.suffix.lower()
 
 
-def _candump_lines(path: Path, skipped: Skipped) -> Iterator[str]:
+def _frame_lines(
+    path: Path, pattern: re.Pattern[str], skipped: Skipped, header: int = 0
+) -> Iterator[str]:
+    """The lines of a text log that are whole frames (and its first ``header`` lines)."""
     with path.open("r", encoding="utf-8", errors="replace") as f:
         for number, line in enumerate(f, start=1):
-            if CANDUMP_LINE.fullmatch(line.rstrip("\n")):
+            if number <= header or pattern.fullmatch(line.rstrip("\n")):
                 yield line
             elif line.strip():
                 skipped.lines += 1
@@ -79,19 +91,30 @@ def frames_of(path: Path, skipped: Skipped | None = None) -> Iterator[can.Messag
     kind = kind_of(path)
     if kind == "mcap":
         raise LogError(f"{path.name}: an MCAP, not a CAN log")
+    skipped = skipped if skipped is not None else Skipped()
     if kind == "candump":
         reader: Iterable[can.Message] = can.CanutilsLogReader(
-            _candump_lines(path, skipped if skipped is not None else Skipped())  # type: ignore[arg-type]
+            _frame_lines(path, CANDUMP_LINE, skipped)  # type: ignore[arg-type]
         )
         yield from reader
+        return
+    if kind == ".csv":  # python-can's reader stops at the first line it cannot split
+        lines = _frame_lines(path, CSV_LINE, skipped, header=1)
+        yield from _read(path, lambda: can.CSVReader(lines))  # type: ignore[arg-type]
         return
     readers = can.io.player.MESSAGE_READERS
     if kind not in readers:
         known = ", ".join(sorted(k for k in readers if k))
         raise LogError(f"{path.name}: not a CAN log python-can reads ({known}, or candump text)")
+    yield from _read(path, lambda: readers[kind](str(path)))
+
+
+def _read(path: Path, open_reader: Callable[[], Any]) -> Iterator[can.Message]:
+    """The frames of a python-can reader, or `LogError` where it (or opening it) fails on the
+    content."""
     count = 0
     try:
-        with readers[kind](str(path)) as reader:
+        with open_reader() as reader:
             for msg in reader:
                 count += 1
                 yield msg

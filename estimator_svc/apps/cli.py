@@ -23,7 +23,14 @@ from estimator_svc.apps import strict_json
 from estimator_svc.core.design import DesignError, SlidingOutput
 from estimator_svc.core.estimator import TESTED_RATES_HZ, EstimatorKind
 from estimator_svc.core.model import ModelKind
-from estimator_svc.errors import number_in, out_problem
+from estimator_svc.errors import (
+    DEBUG_ENV,
+    INTERRUPTED,
+    add_debug_option,
+    error_boundary,
+    number_in,
+    out_problem,
+)
 
 if TYPE_CHECKING:
     from estimator_svc.adapters.can.mapping import Mapping
@@ -31,8 +38,6 @@ if TYPE_CHECKING:
     from estimator_svc.runtime.config import ServiceConfig
 
 
-INTERRUPTED = 130
-"""Exit status after Ctrl-C (128 + SIGINT, as a shell reports it)."""
 SEED_MAX = 2**32 - 1
 RUN_MAX_S = 1e9
 """Longest ``run --duration`` (about 30 years: any finite run)."""
@@ -116,6 +121,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sim.add_argument("--no-progress", action="store_true", help="no progress bar")
     _add_service_parsers(sub)
+    add_debug_option(parser, sub)
     return parser
 
 
@@ -277,8 +283,11 @@ def _run_service(args: argparse.Namespace) -> int:
         summary_["loop"]["overruns"],
     )
     if args.stats_out is not None:
+        from estimator_svc.files import atomic_path
+
         args.stats_out.parent.mkdir(parents=True, exist_ok=True)
-        args.stats_out.write_text(strict_json.dumps(summary_))
+        with atomic_path(args.stats_out) as tmp:
+            tmp.write_text(strict_json.dumps(summary_))
     return 0
 
 
@@ -288,7 +297,6 @@ def _run_playback(args: argparse.Namespace) -> int:
 
     from .playback import (
         OutputError,
-        atomic_path,
         check_outputs,
         claim_out_dir,
         merge_summaries,
@@ -325,11 +333,18 @@ def _run_playback(args: argparse.Namespace) -> int:
         )
     finally:
         bar.close()
+    from estimator_svc.files import atomic_path
+
     merged = merge_summaries(summaries)
     with atomic_path(args.out / "summary.json") as tmp:
         tmp.write_text(strict_json.dumps(merged))
     for row in merged["failed"]:
         print(f"estimator-svc: {row['error']}", file=sys.stderr)
+    if merged["interrupted"]:
+        print(
+            f"estimator-svc playback: interrupted; what had played is in {args.out}",
+            file=sys.stderr,
+        )
     print(f"{'input':40s} {'duration':>9s} {'valid':>6s}  surfaces (median xi)")
     for row in merged["per_input"]:
         surf = ", ".join(f"{k} {v:.2f}" for k, v in row["surfaces"].items()) or "-"
@@ -342,6 +357,8 @@ def _run_playback(args: argparse.Namespace) -> int:
         f"{100 * merged['valid_fraction']:.1f}%, {merged['validity_gaps']} validity gaps"
         + (f"; {len(merged['failed'])} failed" if merged["failed"] else "")
     )
+    if merged["interrupted"]:
+        return INTERRUPTED
     return 1 if merged["failed"] else 0
 
 
@@ -494,11 +511,11 @@ def main(argv: list[str] | None = None) -> int:
         "mcap-recover": _run_mcap_recover,
         "playback": _run_playback,
     }
-    try:
-        return commands[args.command](args)
-    except KeyboardInterrupt:
-        print(f"estimator-svc {args.command}: interrupted", file=sys.stderr)
-        return INTERRUPTED
+    if args.debug:  # seen by playback's worker processes too
+        os.environ[DEBUG_ENV] = "1"
+    return error_boundary(
+        f"estimator-svc {args.command}", lambda: commands[args.command](args), args.debug
+    )
 
 
 if __name__ == "__main__":

@@ -18,6 +18,7 @@ from typing import Any, TextIO
 import numpy as np
 
 from estimator_svc.apps import strict_json
+from estimator_svc.files import atomic_path
 from estimator_svc.runtime.service import Service, TickRecord
 from sim_ecu.ecu import cached_truth
 from sim_ecu.scenarios import NoiseModel, default_sensors, get_scenario
@@ -192,8 +193,11 @@ def run_demo(
         "service": s,
         "interrupted": interrupted.is_set(),
     }
-    (out_dir / "summary.json").write_text(strict_json.dumps(result))
-    if not plot(run, out_dir / "xi.png"):
+    with atomic_path(out_dir / "summary.json") as tmp:
+        tmp.write_text(strict_json.dumps(result))
+    with atomic_path(out_dir / "xi.png") as tmp:
+        drawn = plot(run, tmp)
+    if not drawn:
         from estimator_svc.analysis.plotting import EXTRA_HINT
 
         stream.write(f"xi.png not drawn: matplotlib is missing ({EXTRA_HINT})\n")

@@ -31,6 +31,8 @@ import can
 from estimator_svc.adapters.can.mapping import resolve
 from estimator_svc.adapters.can.rx import InputParser
 from estimator_svc.apps import strict_json
+from estimator_svc.errors import DEBUG_ENV
+from estimator_svc.files import atomic_path
 from estimator_svc.runtime.config import ServiceConfig
 from estimator_svc.runtime.pipeline import PeriodResult
 from estimator_svc.runtime.service import (
@@ -45,6 +47,7 @@ from estimator_svc.runtime.service import (
 )
 
 from .can_logs import LogError, Skipped, frames_of, kind_of
+from .results import LogComparison, ResultSink
 
 
 @dataclass
@@ -221,23 +224,25 @@ def periods_of(path: Path, period_s: float, timeline: Timeline | None = None) ->
     return periods_from_can_log(path, period_s, timeline)
 
 
-def replay(
+def replay_into(
     cfg: ServiceConfig,
     periods: Iterator[Period],
-    times_ns: list[int] | None = None,
+    sink: Callable[[list[TickRecord], int], None],
     progress: Any = None,
     on_result: Callable[[PeriodResult], None] | None = None,
-) -> list[TickRecord]:
-    """Run the service's pipeline over recorded periods; the records, one per period and
-    corner (in the configuration's corner order).
+    stop: Callable[[], bool] | None = None,
+) -> bool:
+    """Run the service's pipeline over recorded periods, handing ``sink`` each period's
+    records (one per corner, in the configuration's corner order) and its time (wall clock
+    for a CAN log, the logged time for a service MCAP). True if ``stop`` ended it early.
 
     The frames of each period go through the service's receive path and the pipeline at
     the period's time, exactly as the live loop drains and steps them (the output frames
     are not built: only the estimates matter here).
 
-    ``times_ns``, if given, receives each record's period time (wall clock for a CAN log,
-    the logged time for a service MCAP); ``progress`` is called with 1000 every 1000 periods;
-    ``on_result`` with each period's whole result (its decoded inputs and ground speed too).
+    ``progress`` is called with 1000 every 1000 periods; ``on_result`` with each period's
+    whole result (its decoded inputs and ground speed too); ``stop``, if given, every 256
+    periods.
     """
     mapping = resolve(cfg.can_spec())
     parser = InputParser(mapping)
@@ -246,7 +251,6 @@ def replay(
     every = status_every(cfg, mapping)
     window = HealthWindow()
     corners = cfg.corners
-    records: list[TickRecord] = []
     for done, p in enumerate(periods, start=1):
         for msg in p.frames:
             parser.feed(msg, p.now_ns)
@@ -260,11 +264,11 @@ def replay(
         if every and p.index % every == 0:
             window.restart(p.overruns, bad)
         rows = TickRecord.rows(p.index * cfg.loop.period_s, p.periods, state, result, corners)
-        records += rows
-        if times_ns is not None:
-            times_ns += [p.now_ns] * len(rows)
+        sink(rows, p.now_ns)
         if progress is not None and done % 1000 == 0:
             progress(1000)
+        if stop is not None and done % 256 == 0 and stop():
+            return True
     st = parser.stats
     if st.frames == 0:
         raise LogError("no CAN frame in it")
@@ -275,149 +279,48 @@ def replay(
         )
     if derived_speed(pipeline):
         log.warning("%s", DERIVED_SPEED_NOTICE)
+    return False
+
+
+def replay(
+    cfg: ServiceConfig,
+    periods: Iterator[Period],
+    on_result: Callable[[PeriodResult], None] | None = None,
+) -> list[TickRecord]:
+    """`replay_into`, with every record kept in a list (for short recordings: playback itself
+    streams them to disk)."""
+    records: list[TickRecord] = []
+    replay_into(cfg, periods, lambda rows, _: records.extend(rows), on_result=on_result)
     return records
 
 
-def logged_estimates(path: Path) -> list[dict[str, Any]]:
-    """The ``/estimate`` records of a service MCAP, in order."""
-    from mcap.reader import make_reader
-
-    with path.open("rb") as f:
-        return [
-            json.loads(m.data)
-            for _, _, m in make_reader(f).iter_messages(topics=["/estimate"], log_time_order=False)
-        ]
+def compare_with_log(path: Path, records: list[TickRecord]) -> int | None:
+    """Records whose replayed estimate differs from the one logged in a service MCAP, plus
+    those on one side only (0: bit for bit)."""
+    cmp = LogComparison(path)
+    cmp.add(records)
+    return cmp.finish()
 
 
-def compare_with_log(path: Path, records: list[TickRecord]) -> int:
-    """Periods whose replayed estimate differs from the logged one (0: bit for bit)."""
-    logged = logged_estimates(path)
-    if len(logged) != len(records):
-        return abs(len(logged) - len(records)) + min(len(logged), len(records))
-    differ = 0
-    for d, r in zip(logged, records, strict=True):
-        xi = d["xi"] if d["xi"] is not None else float("nan")
-        same_xi = (xi == r.xi) or (xi != xi and r.xi != r.xi)
-        if not (same_xi and d["valid"] == r.valid and d["observable"] == r.observable):
-            differ += 1
-    return differ
-
-
-def _corner_summary(records: list[TickRecord], period: float) -> dict[str, Any]:
-    """Validity and xi/mu statistics per surface class of one corner's records."""
-    import numpy as np
-
-    from estimator_svc.core.recovery import SurfaceClass
-
-    n = len(records)
-    valid = np.array([r.valid for r in records], dtype=bool)
-    observable = np.array([r.observable for r in records], dtype=bool)
-    xi = np.array([r.xi for r in records])
-    mu = np.array([r.mu for r in records])
-    surface = np.array([int(r.surface) for r in records])
-    per_class = {}
-    for cls in SurfaceClass:
-        sel = valid & (surface == int(cls))
-        if not sel.any():
-            continue
-        per_class[cls.name.lower()] = {
-            "periods": int(sel.sum()),
-            "xi": {
-                q: float(np.percentile(xi[sel], p))
-                for q, p in (("p5", 5), ("median", 50), ("p95", 95))
-            },
-            "mu": {
-                q: float(np.percentile(mu[sel], p))
-                for q, p in (("p5", 5), ("median", 50), ("p95", 95))
-            },
-        }
-    # Validity gaps: runs of invalid periods after the first valid one.
-    gaps = []
-    run = 0
-    seen_valid = False
-    for v in valid:
-        if v:
-            if seen_valid and run:
-                gaps.append(run)
-            run = 0
-            seen_valid = True
-        else:
-            run += 1
-    return {
-        "observable_fraction": float(observable.mean()) if n else 0.0,
-        "valid_fraction": float(valid.mean()) if n else 0.0,
-        "validity_gaps": {"count": len(gaps), "longest_s": max(gaps, default=0) * period},
-        "per_surface": per_class,
-    }
-
-
-def summarise(path: Path, cfg: ServiceConfig, records: list[TickRecord]) -> dict[str, Any]:
+def summarise(path: Path, cfg: ServiceConfig, sink: ResultSink) -> dict[str, Any]:
     """Duration, validity, and xi/mu statistics per surface class of one played-back input:
     for its first (or only) corner at the top, and for every corner under ``per_corner``."""
     period = cfg.loop.period_s
     corners = cfg.corners
-    by_corner = {c: [r for r in records if r.corner == c] for c in corners}
-    first = _corner_summary(by_corner[corners[0]], period)
-    n = len(by_corner[corners[0]])
+    per_corner = {c: sink.stats[c].summary(period) for c in corners}
+    n = sink.stats[corners[0]].n
     out: dict[str, Any] = {
         "input": str(path),
         "periods": n,
         "duration_s": n * period,
-        **first,
+        **per_corner[corners[0]],
     }
     if len(corners) > 1:
-        out["per_corner"] = {c: _corner_summary(rs, period) for c, rs in by_corner.items()}
-        out["valid_fraction"] = sum(v["valid_fraction"] for v in out["per_corner"].values()) / (
-            len(corners)
-        )
-    if kind_of(path) == "mcap":
-        out["replay_differs_from_log"] = compare_with_log(path, records)
+        out["per_corner"] = per_corner
+        out["valid_fraction"] = sum(v["valid_fraction"] for v in per_corner.values()) / len(corners)
+    if sink.comparison is not None:
+        out["replay_differs_from_log"] = sink.comparison.finish()
     return out
-
-
-def write_estimates_csv(path: Path, records: list[TickRecord]) -> None:
-    """One row per period and corner."""
-    import csv
-
-    with path.open("w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(
-            [
-                "t_s",
-                "corner",
-                "v_mps",
-                "wr_radps",
-                "tb_nm",
-                "xi",
-                "xi_lo",
-                "xi_hi",
-                "mu",
-                "valid",
-                "observable",
-                "surface",
-                "state",
-                "v_sigma_mps",
-            ]
-        )
-        for r in records:
-            w.writerow(
-                [
-                    f"{r.t_s:.6f}",
-                    r.corner,
-                    f"{r.v_mps:.9g}",
-                    f"{r.wr_radps:.9g}",
-                    f"{r.tb_nm:.9g}",
-                    f"{r.xi:.9g}",
-                    f"{r.xi_lo:.9g}",
-                    f"{r.xi_hi:.9g}",
-                    f"{r.mu:.9g}",
-                    int(r.valid),
-                    int(r.observable),
-                    r.surface.name.lower(),
-                    r.state.name.lower(),
-                    f"{r.v_sigma_mps:.9g}",
-                ]
-            )
 
 
 CORNER_COLOURS = {"FL": "tab:blue", "FR": "tab:orange", "RL": "tab:green", "RR": "tab:purple"}
@@ -571,74 +474,33 @@ def truth_metrics(
     return {"truth": str(truth_path), "scenario": name, **m.as_dict()}
 
 
-RESULT_TOPIC = "/playback/estimate"
-RESULT_SCHEMA = {
-    "type": "object",
-    "title": "friction_estimator.PlaybackEstimate",
-    "properties": {
-        **{
-            name: {"type": ["number", "null"]}
-            for name in ("t_s", "v_mps", "wr_radps", "tb_nm", "xi", "xi_lo", "xi_hi", "mu")
-        },
-        **{name: {"type": "boolean"} for name in ("inputs_valid", "valid", "observable")},
-        "surface": {"type": "string"},
-        "state": {"type": "string"},
-        "corner": {"type": "string"},
-        "v_sigma_mps": {"type": ["number", "null"]},
-    },
-}
-
-
-def write_results_mcap(
-    path: Path, source: Path, records: list[TickRecord], times_ns: list[int]
-) -> None:
-    """The played-back estimates as an MCAP (one message per period and corner at the period's
-    recorded time)."""
-    from mcap.writer import CompressionType, Writer
-
-    def num(x: float) -> float | None:
-        return None if x != x else x
-
-    with path.open("wb") as f:
-        w = Writer(f, compression=CompressionType.ZSTD)
-        w.start(profile="", library="estimator-svc playback")
-        sid = w.register_schema(
-            str(RESULT_SCHEMA["title"]), "jsonschema", json.dumps(RESULT_SCHEMA).encode()
-        )
-        cid = w.register_channel(RESULT_TOPIC, "json", sid)
-        w.add_metadata("playback", {"source": str(source), "periods": str(len(records))})
-        for r, t_ns in zip(records, times_ns, strict=True):
-            body = {
-                "t_s": r.t_s,
-                "v_mps": num(r.v_mps),
-                "wr_radps": num(r.wr_radps),
-                "tb_nm": num(r.tb_nm),
-                "xi": num(r.xi),
-                "xi_lo": num(r.xi_lo),
-                "xi_hi": num(r.xi_hi),
-                "mu": num(r.mu),
-                "inputs_valid": r.inputs_valid,
-                "valid": r.valid,
-                "observable": r.observable,
-                "surface": r.surface.name.lower(),
-                "state": r.state.name.lower(),
-                "corner": r.corner,
-                "v_sigma_mps": num(r.v_sigma_mps),
-            }
-            w.add_message(cid, log_time=t_ns, data=json.dumps(body).encode(), publish_time=t_ns)
-        w.finish()
-
-
 def play_one(
-    path: Path, cfg: ServiceConfig, out: Path, bar_position: int | None = None
+    path: Path,
+    cfg: ServiceConfig,
+    out: Path,
+    bar_position: int | None = None,
+    stop: Callable[[], bool] | None = None,
 ) -> dict[str, Any]:
     """Play one input back and write its estimates.csv, results.mcap, summary.json and
-    report.png to out;
-    with a recorded truth beside the input (`truth_of`), its accuracy metrics too."""
+    report.png to out; with a recorded truth beside the input (`truth_of`), its accuracy
+    metrics too.
+
+    The estimates are written as they come (memory does not grow with the recording). If
+    ``stop`` returns True, the input ends there: what played is written, finished, and the
+    summary says ``"interrupted": true``.
+    """
     from .progress import bar as progress_bar
 
-    times_ns: list[int] = []
     timeline = Timeline()
+    truth = truth_of(path)
+    created = claim_result_dir(out)
+    sink = ResultSink(
+        out,
+        path,
+        cfg.corners,
+        keep_all=truth is not None,
+        compare=path if kind_of(path) == "mcap" else None,
+    )
     bar = progress_bar(
         None,
         path.name,
@@ -649,35 +511,59 @@ def play_one(
         mininterval=0.5,
     )
     try:
-        records = replay(cfg, periods_of(path, cfg.loop.period_s, timeline), times_ns, bar.update)
-    except LogError as exc:
-        text = str(exc)
-        raise LogError(text if text.startswith(path.name) else f"{path.name}: {text}") from None
+        interrupted = replay_into(
+            cfg, periods_of(path, cfg.loop.period_s, timeline), sink.add, bar.update, stop=stop
+        )
+        sink.finish()
+    except BaseException as exc:
+        sink.discard()
+        if created:
+            release_result_dir(out)
+        if isinstance(exc, LogError):
+            text = str(exc)
+            raise LogError(text if text.startswith(path.name) else f"{path.name}: {text}") from None
+        raise
     finally:
         bar.close()
-    claim_result_dir(out)
-    with atomic_path(out / "estimates.csv") as tmp:
-        write_estimates_csv(tmp, records)
-    with atomic_path(out / "results.mcap") as tmp:
-        write_results_mcap(tmp, path, records, times_ns)
-    summary = summarise(path, cfg, records)
+    summary = summarise(path, cfg, sink)
+    if interrupted:
+        summary["interrupted"] = True
     notes = timeline.notes()
     for note in notes:
         log.warning("%s: %s", path.name, note)
     summary["timeline"] = {**asdict(timeline), "notes": notes}
-    truth = truth_of(path)
-    if truth is not None and records:
-        summary["accuracy"] = truth_metrics(truth, records, times_ns)
+    if truth is not None and sink.records:
+        summary["accuracy"] = truth_metrics(truth, sink.records, sink.times_ns or [])
     from estimator_svc.analysis.plotting import EXTRA_HINT, pyplot
 
     if pyplot() is None:
         summary["report"] = f"not drawn: matplotlib is missing ({EXTRA_HINT})"
     else:
+        thinned = sink.thinned[cfg.corners[0]].stride
+        title = path.name + (f" (every {thinned}th period drawn)" if thinned > 1 else "")
         with atomic_path(out / "report.png") as tmp:
-            plot_report(tmp, records, corner_radii(cfg), path.name)
+            plot_report(tmp, sink.report_rows(), corner_radii(cfg), title)
     with atomic_path(out / "summary.json") as tmp:
         tmp.write_text(strict_json.dumps(summary))
     return summary
+
+
+class _Stop:
+    """Whether the batch was asked to stop (Ctrl-C): an event shared with the worker
+    processes, which ignore SIGINT themselves and end their input cleanly when it is set."""
+
+    event: Any = None
+
+    @classmethod
+    def requested(cls) -> bool:
+        return cls.event is not None and cls.event.is_set()
+
+
+def _worker_init(event: Any) -> None:
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    _Stop.event = event
 
 
 def _play_in_worker(
@@ -686,11 +572,27 @@ def _play_in_worker(
     from estimator_svc.runtime import config as cfg_mod
 
     path, cfg_path, overrides, out, bar_position = args
+    if _Stop.requested():
+        return {
+            "input": str(path),
+            "error": f"{path.name}: not played (interrupted)",
+            "interrupted": True,
+        }
     try:
-        return play_one(path, cfg_mod.load(cfg_path, overrides), out, bar_position)
+        return play_one(
+            path, cfg_mod.load(cfg_path, overrides), out, bar_position, stop=_Stop.requested
+        )
     except LogError as exc:
         log.error("%s", exc)
         return {"input": str(path), "error": str(exc)}
+    except Exception as exc:  # a fault of ours: one line for this input, the batch plays on
+        if os.environ.get(DEBUG_ENV):
+            import traceback
+
+            traceback.print_exc()
+        text = f"{path.name}: internal error ({type(exc).__name__}: {exc}); please report it"
+        log.error("%s", text)
+        return {"input": str(path), "error": text}
 
 
 MARKER = ".estimator-svc-playback"
@@ -710,11 +612,21 @@ def _check_result_dir(d: Path) -> None:
         raise OutputError(f"{d} holds files playback did not write; choose another --out")
 
 
-def claim_result_dir(d: Path) -> None:
-    """Make ``d`` a result folder: create it, or accept it if empty or written by playback."""
+def claim_result_dir(d: Path) -> bool:
+    """Make ``d`` a result folder: create it, or accept it if empty or written by playback.
+    True if it was created here."""
     _check_result_dir(d)
+    created = not d.exists()
     d.mkdir(parents=True, exist_ok=True)
     (d / MARKER).touch()
+    return created
+
+
+def release_result_dir(d: Path) -> None:
+    """Remove a result folder `claim_result_dir` created, if nothing but its marker is in it."""
+    (d / MARKER).unlink(missing_ok=True)
+    with contextlib.suppress(OSError):
+        d.rmdir()
 
 
 def claim_out_dir(d: Path) -> None:
@@ -726,22 +638,6 @@ def claim_out_dir(d: Path) -> None:
         raise OutputError(f"{d / 'summary.json'} was not written by playback; choose another --out")
     d.mkdir(parents=True, exist_ok=True)
     (d / MARKER).touch()
-
-
-@contextlib.contextmanager
-def atomic_path(dst: Path) -> Iterator[Path]:
-    """A temporary path beside ``dst`` to write to; renamed to ``dst`` only on success.
-
-    An interrupted or failed write leaves ``dst`` as it was (the partial file is removed).
-    The temporary name keeps ``dst``'s suffix, for writers that choose a format by it.
-    """
-    tmp = dst.with_name(f".{dst.stem}.{os.getpid()}.part{dst.suffix}")
-    try:
-        yield tmp
-        os.replace(tmp, dst)
-    finally:
-        with contextlib.suppress(FileNotFoundError):
-            tmp.unlink()
 
 
 def output_dirs(paths: list[Path], out_dir: Path) -> list[Path]:
@@ -803,8 +699,6 @@ def play_many(
     One result per input, in the inputs' order: its summary, or ``{"input", "error"}``. With
     ``fail_fast`` the inputs not yet played after the first error are not played (their
     error says so)."""
-    from concurrent.futures import ProcessPoolExecutor
-
     # A bar per file under the overall one (line 0), one line per parallel slot.
     slots = max(1, jobs)
     work = [
@@ -830,30 +724,72 @@ def play_many(
                 if done(index[fut.key], fut.result()):
                     client.cancel(futures)
                     break
-    elif jobs <= 1 or len(paths) == 1:
-        for i, w in enumerate(work):
-            if done(i, _play_in_worker(w)):
-                break
     else:
-        from concurrent.futures import as_completed as completed
-
-        with ProcessPoolExecutor(max_workers=jobs) as pool:
-            pending = {pool.submit(_play_in_worker, w): i for i, w in enumerate(work)}
-            for fut in completed(pending):
-                if done(pending[fut], fut.result()):
-                    for other in pending:
-                        other.cancel()
-                    break
-        # Those already running when the batch stopped have finished: their results count.
-        for fut, i in pending.items():
-            if results[i] is None and not fut.cancelled():
-                results[i] = fut.result()
+        with _stop_on_ctrl_c(parallel=jobs > 1 and len(paths) > 1) as event:
+            if jobs <= 1 or len(paths) == 1:
+                for i, w in enumerate(work):
+                    if done(i, _play_in_worker(w)):
+                        break
+            else:
+                _play_in_pool(work, jobs, event, done, results)
     return [
         r
         if r is not None
         else {"input": str(paths[i]), "error": f"{paths[i].name}: not played (--fail-fast)"}
         for i, r in enumerate(results)
     ]
+
+
+def _play_in_pool(
+    work: list[Any],
+    jobs: int,
+    event: Any,
+    done: Callable[[int, dict[str, Any]], bool],
+    results: list[dict[str, Any] | None],
+) -> None:
+    """Play ``work`` on ``jobs`` local processes, storing each result with ``done`` until it
+    says to stop."""
+    from concurrent.futures import ProcessPoolExecutor
+    from concurrent.futures import as_completed as completed
+
+    with ProcessPoolExecutor(max_workers=jobs, initializer=_worker_init, initargs=(event,)) as pool:
+        pending = {pool.submit(_play_in_worker, w): i for i, w in enumerate(work)}
+        for fut in completed(pending):
+            if done(pending[fut], fut.result()):
+                for other in pending:
+                    other.cancel()
+                break
+    # Those already running when the batch stopped have finished: their results count.
+    for fut, i in pending.items():
+        if results[i] is None and not fut.cancelled():
+            results[i] = fut.result()
+
+
+@contextlib.contextmanager
+def _stop_on_ctrl_c(parallel: bool) -> Iterator[Any]:
+    """While inside, the first Ctrl-C asks every input to end cleanly (each writes what has
+    played, and inputs not started are not played); a second one abandons the batch."""
+    import multiprocessing
+    import signal
+    import threading
+
+    event = multiprocessing.get_context().Event() if parallel else threading.Event()
+
+    def on_sigint(signum: int, frame: Any) -> None:
+        if event.is_set():
+            raise KeyboardInterrupt
+        event.set()
+        log.warning("interrupted: writing what has played (Ctrl-C again to abandon it)")
+
+    main = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGINT, on_sigint) if main else None
+    _Stop.event = event
+    try:
+        yield event
+    finally:
+        _Stop.event = None
+        if main:
+            signal.signal(signal.SIGINT, previous)
 
 
 def merge_summaries(results: list[dict[str, Any]]) -> dict[str, Any]:
@@ -879,8 +815,10 @@ def merge_summaries(results: list[dict[str, Any]]) -> dict[str, Any]:
                 "duration_s": s["duration_s"],
                 "valid_fraction": s["valid_fraction"],
                 "surfaces": {k: v["xi"]["median"] for k, v in s["per_surface"].items()},
+                **({"interrupted": True} if s.get("interrupted") else {}),
             }
             for s in summaries
         ],
         "failed": [{"input": s["input"], "error": s["error"]} for s in results if "error" in s],
+        "interrupted": any(s.get("interrupted", False) for s in results),
     }

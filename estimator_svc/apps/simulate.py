@@ -27,6 +27,7 @@ from estimator_svc.core.design import NoiseSpec, SlidingOutput, declared_noise
 from estimator_svc.core.estimator import Estimator, EstimatorKind
 from estimator_svc.core.model import ModelKind
 from estimator_svc.core.params import paper_parameters
+from estimator_svc.files import atomic_path
 from sim_ecu.scenarios import NoiseModel, Scenario, SensorSpec, Truth, get_scenario, run_plant
 from sim_ecu.sensors import Measurements, measure, sensor_sigmas
 
@@ -190,7 +191,8 @@ def write_trace(path: Path, truth: Truth, meas: Measurements, run: EstimatorRun)
     ]
     data = np.column_stack(cols)
     fmt = ["%.6f"] + ["%.9g"] * (len(TRACE_COLUMNS) - 3) + ["%d", "%d"]
-    np.savetxt(path, data, delimiter=",", header=",".join(TRACE_COLUMNS), comments="", fmt=fmt)
+    with atomic_path(path) as tmp:
+        np.savetxt(tmp, data, delimiter=",", header=",".join(TRACE_COLUMNS), comments="", fmt=fmt)
 
 
 def simulate(opts: SimulateOptions) -> dict[str, object]:
@@ -279,5 +281,6 @@ def simulate(opts: SimulateOptions) -> dict[str, object]:
     }
     if opts.figures and run_paper is not run:
         result["paper_noise_metrics"] = metrics_of(scenario, truth, run_paper).as_dict()
-    (opts.out_dir / "metrics.json").write_text(strict_json.dumps(result))
+    with atomic_path(opts.out_dir / "metrics.json") as tmp:
+        tmp.write_text(strict_json.dumps(result))
     return result
