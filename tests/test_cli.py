@@ -143,6 +143,8 @@ def test_an_output_place_that_cannot_take_the_results_is_refused_before_the_work
 ) -> None:
     a_file = tmp_path / "a_file"
     a_file.write_text("mine\n")
+    cfg = tmp_path / "svc.toml"
+    cfg.write_text('[bus]\ninterface = "virtual"\n')
     cases = [
         (("demo", "--seconds", "0.5", "--no-live", "--out", str(a_file)), "is not a folder"),
         (("simulate", "--no-figures", "--out", str(a_file)), "is not a folder"),
@@ -150,6 +152,8 @@ def test_an_output_place_that_cannot_take_the_results_is_refused_before_the_work
         (("mcap-recover", str(a_file), "--out", str(tmp_path)), "is a folder, not a file"),
         (("mcap-recover", str(a_file), "--out", "/proc/x.mcap"), "cannot write in /proc"),
         (("run", "--config", "x.toml", "--stats-out", str(tmp_path)), "is a folder, not a file"),
+        (("playback", str(a_file), "--config", str(cfg), "--out", "/proc/x"), "cannot write in"),
+        (("playback", str(a_file), "--config", str(cfg), "--out", f"{a_file}/x"), "not a folder"),
     ]
     for argv, reason in cases:
         res = run_cli(*argv)

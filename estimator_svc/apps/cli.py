@@ -309,9 +309,15 @@ def _run_playback(args: argparse.Namespace) -> int:
     except ConfigError as exc:
         print(f"estimator-svc: config error: {exc}", file=sys.stderr)
         return 2
-    missing = [str(p) for p in args.inputs if not p.is_file()]
+    missing = [str(p) for p in args.inputs if not p.exists()]
     if missing:
         print(f"estimator-svc: no such input: {', '.join(missing)}", file=sys.stderr)
+        return 2
+    odd = [str(p) for p in args.inputs if not p.is_file()]
+    if odd:
+        print(f"estimator-svc: not a file: {', '.join(odd)}", file=sys.stderr)
+        return 2
+    if _refuse_out(args.out, folder=True):
         return 2
     try:
         check_outputs(args.inputs, args.out)
