@@ -97,13 +97,22 @@ def _playback(
     )
 
 
+def _no_traceback(res: subprocess.CompletedProcess[str]) -> None:
+    """No traceback in a run's output; if there is one, its last lines are the message (pytest
+    cuts long messages short, and the exception is at the end)."""
+    text = res.stderr + res.stdout
+    if "Traceback" in text:
+        tail = text[text.index("Traceback") :].splitlines()[-4:]
+        raise AssertionError(" | ".join(tail))
+
+
 def test_every_hostile_input_ends_in_a_result_or_one_line(tmp_path: Path) -> None:
     src = _corpus(tmp_path)
     before = {p: p.stat().st_mtime_ns for p in tmp_path.rglob("*") if p.is_file()}
     out = tmp_path / "out"
     rss = tmp_path / "rss.txt"
     res = _playback([src / n for n in GOOD + BAD], tmp_path, out, rss=rss)
-    assert "Traceback" not in res.stderr + res.stdout, res.stderr
+    _no_traceback(res)
     assert res.returncode == 1, res.stderr  # some inputs failed
     merged = json.loads((out / "summary.json").read_text())
     played = {Path(r["input"]).name for r in merged["per_input"]}
@@ -245,7 +254,7 @@ def test_every_format_damaged_every_way_ends_in_a_result_or_one_line(tmp_path: P
     out = tmp_path / "out"
     rss = tmp_path / "rss.txt"
     res = _playback(inputs, tmp_path, out, rss=rss)
-    assert "Traceback" not in res.stderr + res.stdout, res.stderr
+    _no_traceback(res)
     assert res.returncode in (0, 1), res.stderr
     merged = json.loads((out / "summary.json").read_text())
     played = {Path(r["input"]).name for r in merged["per_input"]}
@@ -267,3 +276,31 @@ def test_every_format_damaged_every_way_ends_in_a_result_or_one_line(tmp_path: P
     after = {p: p.stat().st_mtime_ns for p in tmp_path.rglob("*") if p.is_file()}
     outside = {p: t for p, t in after.items() if out not in p.parents and p != rss}
     assert outside == before
+
+
+def test_bit_flipped_service_mcaps_end_in_a_result_or_a_log_error(tmp_path: Path) -> None:
+    from estimator_svc.apps.can_logs import LogError
+    from estimator_svc.apps.playback import play_one
+    from estimator_svc.runtime import config as cfg_mod
+
+    good = _service_mcap(tmp_path)
+    cfg = cfg_mod.load()
+    rng = random.Random(5)
+    outcomes = {"played": 0, "refused": 0}
+    # A flip may land in a zstd chunk, a length, an opcode, the JSON or the index: the
+    # readers fail in their own ways (McapError, ZstdError, JSON, keys), every one of which
+    # must come out as a LogError naming the file.
+    for k in range(60):
+        data = bytearray(good)
+        for _ in range(rng.choice([1, 4, 16])):
+            i = rng.randrange(len(data))
+            data[i] ^= 1 << rng.randrange(8)
+        path = tmp_path / f"flip{k}.mcap"
+        path.write_bytes(bytes(data))
+        try:
+            play_one(path, cfg, tmp_path / "out" / str(k))
+            outcomes["played"] += 1
+        except LogError as exc:
+            assert str(exc).startswith(path.name) and "\n" not in str(exc)
+            outcomes["refused"] += 1
+    assert outcomes["refused"] > 0  # (the flips do damage)

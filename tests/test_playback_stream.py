@@ -161,3 +161,37 @@ def test_ctrl_c_on_playback_finishes_the_files_of_what_had_played(
         assert sum(1 for _ in make_reader(f).iter_messages()) == summary["periods"]
     assert any("drive2.log: not played (interrupted)" in r["error"] for r in merged["failed"])
     assert not list(out.rglob(".*part*"))
+
+
+def test_a_killed_playback_process_is_one_line_not_a_traceback(tmp_path: Path) -> None:
+    logs = _long_logs(tmp_path, 2, 40.0)
+    cfg = tmp_path / "svc.toml"
+    cfg.write_text('[bus]\ninterface = "virtual"\n')
+    out = tmp_path / "out"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "estimator_svc", "playback", *map(str, logs)]
+        + ["--config", str(cfg), "--out", str(out), "--jobs", "2"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    deadline = time.monotonic() + DEADLINE_S
+    while not list(out.glob("drive0/.estimates.*")) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    # The pool's worker processes are the playback's children (a manager or resource tracker
+    # may be one too: the one with the biggest memory plays an input).
+    children = subprocess.run(
+        ["pgrep", "-P", str(proc.pid)], capture_output=True, text=True
+    ).stdout.split()
+    assert children, "no worker process"
+    rss = {c: int(Path(f"/proc/{c}/statm").read_text().split()[1]) for c in children}
+    victim = max(rss, key=lambda c: rss[c])
+    import os
+
+    os.kill(int(victim), signal.SIGKILL)  # as the OOM killer would
+    stdout, err = proc.communicate(timeout=120)
+    assert "Traceback" not in err + stdout, err[-2000:]
+    assert proc.returncode == 1, err
+    assert "a playback process died" in err
+    merged = json.loads((out / "summary.json").read_text())
+    assert any("a playback process died" in r["error"] for r in merged["failed"])

@@ -20,7 +20,6 @@ import json
 import logging
 import math
 import os
-import struct
 from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -77,7 +76,6 @@ def _frame(d: dict[str, Any]) -> can.Message:
 def periods_from_mcap(path: Path) -> Iterator[Period]:
     """The periods of a service MCAP, in the order they ran (`LogError` where it cannot be
     read on: truncated, corrupt, or not written by the service)."""
-    from mcap.exceptions import McapError
     from mcap.reader import make_reader
 
     periods = 0
@@ -101,7 +99,8 @@ def periods_from_mcap(path: Path) -> Iterator[Period]:
                         int(d["overruns"]),
                     )
                     frames = []
-    except (McapError, ValueError, KeyError, TypeError, struct.error) as exc:
+    except Exception as exc:  # a damaged file fails in the readers' own ways: McapError,
+        # a decompressor's error, a JSON or key error, struct.error, ...
         what = " ".join(str(exc).split()) or type(exc).__name__
         raise LogError(
             f"{path.name}: unreadable MCAP after {periods} periods ({what}); "
@@ -751,18 +750,27 @@ def _play_in_pool(
     says to stop."""
     from concurrent.futures import ProcessPoolExecutor
     from concurrent.futures import as_completed as completed
+    from concurrent.futures.process import BrokenProcessPool
+
+    def result(fut: Any, i: int) -> dict[str, Any]:
+        try:
+            r: dict[str, Any] = fut.result()
+        except BrokenProcessPool:  # killed (by the OOM killer, or a user): one line an input
+            name = work[i][0].name
+            return {"input": str(work[i][0]), "error": f"{name}: a playback process died"}
+        return r
 
     with ProcessPoolExecutor(max_workers=jobs, initializer=_worker_init, initargs=(event,)) as pool:
         pending = {pool.submit(_play_in_worker, w): i for i, w in enumerate(work)}
         for fut in completed(pending):
-            if done(pending[fut], fut.result()):
+            if done(pending[fut], result(fut, pending[fut])):
                 for other in pending:
                     other.cancel()
                 break
     # Those already running when the batch stopped have finished: their results count.
     for fut, i in pending.items():
         if results[i] is None and not fut.cancelled():
-            results[i] = fut.result()
+            results[i] = result(fut, i)
 
 
 @contextlib.contextmanager

@@ -13,7 +13,7 @@ import csv
 import json
 import math
 import os
-import struct
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -225,25 +225,35 @@ class LogComparison:
     damaged file), the comparison stops and `finish` says None."""
 
     def __init__(self, path: Path) -> None:
+        self._path = path
+        self._f: Any = None
+        self._logged: Iterator[dict[str, Any]] = iter(())
+        self.differ = 0
+        self._extra = 0  # records with no logged estimate to compare with
+        self.broken = False
+        self._opened = False
+
+    def _open(self) -> None:
         from mcap.reader import make_reader
 
-        self._f = path.open("rb")
+        self._opened = True
+        self._f = self._path.open("rb")
         self._logged = (
             json.loads(m.data)
             for _, _, m in make_reader(self._f).iter_messages(
                 topics=["/estimate"], log_time_order=False
             )
         )
-        self.differ = 0
-        self._extra = 0  # records with no logged estimate to compare with
-        self.broken = False
 
     def _next(self) -> dict[str, Any] | None:
-        from mcap.exceptions import McapError
-
         try:
-            return next(self._logged, None)
-        except (McapError, ValueError, KeyError, TypeError, struct.error):
+            if not self._opened:
+                self._open()
+            d = next(self._logged, None)
+            if d is not None and not isinstance(d, dict):
+                raise TypeError("an /estimate record that is not an object")
+            return d
+        except Exception:  # a damaged file fails in the readers' own ways
             self.broken = True
             return None
 
@@ -266,7 +276,8 @@ class LogComparison:
         left = 0
         while not self.broken and self._next() is not None:
             left += 1
-        self._f.close()
+        if self._f is not None:
+            self._f.close()
         return None if self.broken else self.differ + self._extra + left
 
 
