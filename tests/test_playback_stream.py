@@ -6,6 +6,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+import os
 import signal
 import subprocess
 import sys
@@ -116,11 +117,9 @@ def _long_logs(tmp_path: Path, n: int, seconds: float) -> list[Path]:
     return logs
 
 
-@pytest.mark.parametrize("jobs", [1, 2])
-def test_ctrl_c_on_playback_finishes_the_files_of_what_had_played(
-    tmp_path: Path, jobs: int
-) -> None:
-    logs = _long_logs(tmp_path, 3, 40.0)  # each plays for several seconds on this host
+def _playing(tmp_path: Path, logs: list[Path], jobs: int) -> tuple[subprocess.Popen[str], Path]:
+    """Playback of ``logs`` in a child process, once its first input is being written (its
+    temporary estimates file exists); the process and its output folder."""
     cfg = tmp_path / "svc.toml"
     cfg.write_text('[bus]\ninterface = "virtual"\n')
     out = tmp_path / "out"
@@ -131,10 +130,18 @@ def test_ctrl_c_on_playback_finishes_the_files_of_what_had_played(
         stderr=subprocess.PIPE,
         text=True,
     )
-    # The first input is being written (its temporary estimates file exists): playing.
     deadline = time.monotonic() + DEADLINE_S
     while not list(out.glob("drive0/.estimates.*")) and time.monotonic() < deadline:
         time.sleep(0.05)
+    return proc, out
+
+
+@pytest.mark.parametrize("jobs", [1, 2])
+def test_ctrl_c_on_playback_finishes_the_files_of_what_had_played(
+    tmp_path: Path, jobs: int
+) -> None:
+    logs = _long_logs(tmp_path, 3, 40.0)  # each plays for several seconds on this host
+    proc, out = _playing(tmp_path, logs, jobs)
     time.sleep(0.5)
     assert proc.poll() is None, "playback ended before it could be interrupted"
     proc.send_signal(signal.SIGINT)
@@ -165,19 +172,7 @@ def test_ctrl_c_on_playback_finishes_the_files_of_what_had_played(
 
 def test_a_killed_playback_process_is_one_line_not_a_traceback(tmp_path: Path) -> None:
     logs = _long_logs(tmp_path, 2, 40.0)
-    cfg = tmp_path / "svc.toml"
-    cfg.write_text('[bus]\ninterface = "virtual"\n')
-    out = tmp_path / "out"
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "estimator_svc", "playback", *map(str, logs)]
-        + ["--config", str(cfg), "--out", str(out), "--jobs", "2"],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
-    deadline = time.monotonic() + DEADLINE_S
-    while not list(out.glob("drive0/.estimates.*")) and time.monotonic() < deadline:
-        time.sleep(0.05)
+    proc, out = _playing(tmp_path, logs, 2)
     # The pool's worker processes are the playback's children (a manager or resource tracker
     # may be one too: the one with the biggest memory plays an input).
     children = subprocess.run(
@@ -186,8 +181,6 @@ def test_a_killed_playback_process_is_one_line_not_a_traceback(tmp_path: Path) -
     assert children, "no worker process"
     rss = {c: int(Path(f"/proc/{c}/statm").read_text().split()[1]) for c in children}
     victim = max(rss, key=lambda c: rss[c])
-    import os
-
     os.kill(int(victim), signal.SIGKILL)  # as the OOM killer would
     stdout, err = proc.communicate(timeout=120)
     assert "Traceback" not in err + stdout, err[-2000:]
