@@ -100,10 +100,13 @@ def _playback(
 def _no_traceback(res: subprocess.CompletedProcess[str]) -> None:
     """No traceback in a run's output; if there is one, its last lines are the message (pytest
     cuts long messages short, and the exception is at the end)."""
-    text = res.stderr + res.stdout
-    if "Traceback" in text:
-        tail = text[text.index("Traceback") :].splitlines()[-4:]
-        raise AssertionError(" | ".join(tail))
+    for text in (res.stderr, res.stdout):
+        if "Traceback" in text:
+            lines = text[text.index("Traceback") :].splitlines()
+            end = next(
+                (k for k in range(1, len(lines)) if not lines[k].startswith(" ")), len(lines) - 1
+            )
+            raise AssertionError(" | ".join(lines[max(1, end - 2) : end + 1]))
 
 
 def test_every_hostile_input_ends_in_a_result_or_one_line(tmp_path: Path) -> None:
@@ -210,7 +213,9 @@ def _service_mcap(tmp_path: Path) -> bytes:
     return path.read_bytes()
 
 
-def test_every_format_damaged_every_way_ends_in_a_result_or_one_line(tmp_path: Path) -> None:
+def _good_logs(tmp_path: Path) -> tuple[Path, list[can.Message]]:
+    """A folder with the same 0.5 s drive in every format python-can writes, and a service
+    MCAP; and the drive's frames."""
     sc = get_scenario("paper")
     ecu = SimulatedEcu(EcuConfig(sc, default_sensors(), duration_s=0.5), truth_of("paper", 1e3))
     frames = _stamped(ecu, [0.0])
@@ -222,6 +227,13 @@ def test_every_format_damaged_every_way_ends_in_a_result_or_one_line(tmp_path: P
             writer.on_message_received(m)
         writer.stop()
     (good / "drive.mcap").write_bytes(_service_mcap(tmp_path))
+    return good, frames
+
+
+def test_every_format_damaged_every_way_ends_in_a_result_or_one_line(tmp_path: Path) -> None:
+    sc = get_scenario("paper")
+    ecu = SimulatedEcu(EcuConfig(sc, default_sensors(), duration_s=0.5), truth_of("paper", 1e3))
+    good, frames = _good_logs(tmp_path)
     src = tmp_path / "in"
     src.mkdir()
     rng = random.Random(11)
@@ -255,6 +267,7 @@ def test_every_format_damaged_every_way_ends_in_a_result_or_one_line(tmp_path: P
     rss = tmp_path / "rss.txt"
     res = _playback(inputs, tmp_path, out, rss=rss)
     _no_traceback(res)
+    assert "internal error" not in res.stderr  # a damaged file is the file's error, not ours
     assert res.returncode in (0, 1), res.stderr
     merged = json.loads((out / "summary.json").read_text())
     played = {Path(r["input"]).name for r in merged["per_input"]}
@@ -278,29 +291,32 @@ def test_every_format_damaged_every_way_ends_in_a_result_or_one_line(tmp_path: P
     assert outside == before
 
 
-def test_bit_flipped_service_mcaps_end_in_a_result_or_a_log_error(tmp_path: Path) -> None:
+def test_bit_flipped_logs_of_every_format_end_in_a_result_or_a_log_error(tmp_path: Path) -> None:
     from estimator_svc.apps.can_logs import LogError
     from estimator_svc.apps.playback import play_one
     from estimator_svc.runtime import config as cfg_mod
 
-    good = _service_mcap(tmp_path)
+    good, _ = _good_logs(tmp_path)
     cfg = cfg_mod.load()
     rng = random.Random(5)
-    outcomes = {"played": 0, "refused": 0}
-    # A flip may land in a zstd chunk, a length, an opcode, the JSON or the index: the
-    # readers fail in their own ways (McapError, ZstdError, JSON, keys), every one of which
-    # must come out as a LogError naming the file.
-    for k in range(60):
-        data = bytearray(good)
-        for _ in range(rng.choice([1, 4, 16])):
-            i = rng.randrange(len(data))
-            data[i] ^= 1 << rng.randrange(8)
-        path = tmp_path / f"flip{k}.mcap"
-        path.write_bytes(bytes(data))
-        try:
-            play_one(path, cfg, tmp_path / "out" / str(k))
-            outcomes["played"] += 1
-        except LogError as exc:
-            assert str(exc).startswith(path.name) and "\n" not in str(exc)
-            outcomes["refused"] += 1
-    assert outcomes["refused"] > 0  # (the flips do damage)
+    refused = dict.fromkeys((g.suffix for g in good.iterdir()), 0)
+    # A flip may land in compressed data (zstd in an MCAP, zlib in a BLF), a length, an
+    # opcode, a JSON record, a text line or a sqlite page: the readers fail in their own
+    # ways, every one of which must come out as a LogError naming the file (not as one of
+    # ours: the batch would call it an internal error).
+    for g in sorted(good.iterdir()):
+        data = g.read_bytes()
+        for k in range(20):
+            flipped = bytearray(data)
+            for _ in range(rng.choice([1, 4, 16, 64])):
+                i = rng.randrange(len(flipped))
+                flipped[i] ^= 1 << rng.randrange(8)
+            path = tmp_path / f"flip{k}{g.suffix}"
+            path.write_bytes(bytes(flipped))
+            try:
+                play_one(path, cfg, tmp_path / "out" / f"{g.suffix[1:]}{k}")
+            except LogError as exc:
+                assert str(exc).startswith(path.name) and "\n" not in str(exc)
+                refused[g.suffix] += 1
+    # (the flips do damage: the binary formats refuse some)
+    assert refused[".mcap"] > 0 and refused[".blf"] > 0, refused

@@ -13,15 +13,12 @@ malformed lines skipped and counted.
 from __future__ import annotations
 
 import re
-import sqlite3
-import struct
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import can
-from can.io.blf import BLFParseError
 
 MCAP_MAGIC = b"\x89MCAP"
 
@@ -118,16 +115,7 @@ def _read(path: Path, open_reader: Callable[[], Any]) -> Iterator[can.Message]:
             for msg in reader:
                 count += 1
                 yield msg
-    except (
-        ValueError,
-        UnicodeDecodeError,
-        struct.error,
-        IndexError,
-        KeyError,
-        OSError,
-        BLFParseError,
-        sqlite3.Error,
-        ImportError,
-    ) as exc:
+    except Exception as exc:  # a damaged file fails in each reader's own way: ValueError,
+        # struct.error, zlib.error (BLF), BLFParseError, sqlite3.Error, ImportError (MF4), ...
         what = " ".join(str(exc).split()) or type(exc).__name__
         raise LogError(f"{path.name}: unreadable after {count} frames ({what})") from None
