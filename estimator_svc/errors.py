@@ -8,6 +8,17 @@ import tempfile
 from collections.abc import Callable
 from pathlib import Path
 
+MESSAGE_LIMIT = 300
+"""Longest text of a library's error quoted in one of our lines [characters]."""
+
+
+def one_line(text: str, limit: int = MESSAGE_LIMIT) -> str:
+    """A library's error text as one printable line: whitespace runs folded to a space, other
+    unprintable characters (bytes of a damaged file quoted back) as ``?``, cut at ``limit``."""
+    folded = " ".join(text.split())
+    clean = "".join(c if c.isprintable() else "?" for c in folded)
+    return clean if len(clean) <= limit else clean[: limit - 3] + "..."
+
 
 class ConfigError(ValueError):
     """A configuration that the service refuses; the message names the key.
@@ -125,6 +136,6 @@ def error_boundary(prog: str, command: Callable[[], int], debug: bool) -> int:
     except Exception as exc:
         if debug:
             raise
-        text = " ".join(str(exc).split()) or "no message"
+        text = one_line(str(exc)) or "no message"
         sys.stderr.write(f"{prog}: {type(exc).__name__}: {text} (--debug shows where)\n")
         return FAULT

@@ -291,7 +291,7 @@ def test_every_format_damaged_every_way_ends_in_a_result_or_one_line(tmp_path: P
     assert outside == before
 
 
-def test_bit_flipped_logs_of_every_format_end_in_a_result_or_a_log_error(tmp_path: Path) -> None:
+def test_damaged_logs_of_every_format_end_in_a_result_or_a_log_error(tmp_path: Path) -> None:
     from estimator_svc.apps.can_logs import LogError
     from estimator_svc.apps.playback import play_one
     from estimator_svc.runtime import config as cfg_mod
@@ -304,19 +304,32 @@ def test_bit_flipped_logs_of_every_format_end_in_a_result_or_a_log_error(tmp_pat
     # opcode, a JSON record, a text line or a sqlite page: the readers fail in their own
     # ways, every one of which must come out as a LogError naming the file (not as one of
     # ours: the batch would call it an internal error).
+    # A cut anywhere likewise (a cut sqlite log holds rows with NULL in them).
     for g in sorted(good.iterdir()):
         data = g.read_bytes()
         for k in range(20):
-            flipped = bytearray(data)
-            for _ in range(rng.choice([1, 4, 16, 64])):
-                i = rng.randrange(len(flipped))
-                flipped[i] ^= 1 << rng.randrange(8)
-            path = tmp_path / f"flip{k}{g.suffix}"
-            path.write_bytes(bytes(flipped))
+            damaged = bytearray(data)
+            if k < 12:
+                for _ in range(rng.choice([1, 4, 16, 64])):
+                    i = rng.randrange(len(damaged))
+                    damaged[i] ^= 1 << rng.randrange(8)
+            else:
+                damaged = damaged[: rng.randrange(1, len(damaged))]
+            path = tmp_path / f"damaged{k}{g.suffix}"
+            path.write_bytes(bytes(damaged))
             try:
                 play_one(path, cfg, tmp_path / "out" / f"{g.suffix[1:]}{k}")
             except LogError as exc:
-                assert str(exc).startswith(path.name) and "\n" not in str(exc)
+                # One printable line (no bytes of the file quoted back raw).
+                assert str(exc).startswith(path.name) and str(exc).isprintable(), str(exc)
                 refused[g.suffix] += 1
     # (the flips do damage: the binary formats refuse some)
     assert refused[".mcap"] > 0 and refused[".blf"] > 0, refused
+
+
+def test_an_input_gone_before_its_turn_is_its_own_one_line_error(tmp_path: Path) -> None:
+    from estimator_svc.apps.playback import _play_in_worker
+
+    gone = tmp_path / "drive.log"  # listed in the batch, deleted before a worker reached it
+    r = _play_in_worker((gone, None, {}, tmp_path / "out" / "drive", None))
+    assert r["error"] == "drive.log: No such file or directory", r

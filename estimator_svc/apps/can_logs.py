@@ -20,6 +20,8 @@ from typing import Any
 
 import can
 
+from estimator_svc.errors import one_line
+
 MCAP_MAGIC = b"\x89MCAP"
 
 CANDUMP_LINE = re.compile(
@@ -106,6 +108,17 @@ def frames_of(path: Path, skipped: Skipped | None = None) -> Iterator[can.Messag
     yield from _read(path, lambda: readers[kind](str(path)))
 
 
+def _well_formed(msg: Any) -> bool:
+    """Whether a reader's message has a numeric time, an integer ID and bytes of data (a
+    damaged sqlite log can hold NULLs and text in any column)."""
+    return (
+        isinstance(msg, can.Message)
+        and isinstance(msg.timestamp, int | float)
+        and isinstance(msg.arbitration_id, int)
+        and isinstance(msg.data, bytes | bytearray)
+    )
+
+
 def _read(path: Path, open_reader: Callable[[], Any]) -> Iterator[can.Message]:
     """The frames of a python-can reader, or `LogError` where it (or opening it) fails on the
     content."""
@@ -113,9 +126,11 @@ def _read(path: Path, open_reader: Callable[[], Any]) -> Iterator[can.Message]:
     try:
         with open_reader() as reader:
             for msg in reader:
+                if not _well_formed(msg):
+                    raise ValueError(f"frame {count + 1} has no time, ID or data")
                 count += 1
                 yield msg
     except Exception as exc:  # a damaged file fails in each reader's own way: ValueError,
         # struct.error, zlib.error (BLF), BLFParseError, sqlite3.Error, ImportError (MF4), ...
-        what = " ".join(str(exc).split()) or type(exc).__name__
+        what = one_line(str(exc)) or type(exc).__name__
         raise LogError(f"{path.name}: unreadable after {count} frames ({what})") from None

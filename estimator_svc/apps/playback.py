@@ -30,7 +30,7 @@ import can
 from estimator_svc.adapters.can.mapping import resolve
 from estimator_svc.adapters.can.rx import InputParser
 from estimator_svc.apps import strict_json
-from estimator_svc.errors import DEBUG_ENV
+from estimator_svc.errors import DEBUG_ENV, one_line
 from estimator_svc.files import atomic_path
 from estimator_svc.runtime.config import ServiceConfig
 from estimator_svc.runtime.pipeline import PeriodResult
@@ -101,7 +101,7 @@ def periods_from_mcap(path: Path) -> Iterator[Period]:
                     frames = []
     except Exception as exc:  # a damaged file fails in the readers' own ways: McapError,
         # a decompressor's error, a JSON or key error, struct.error, ...
-        what = " ".join(str(exc).split()) or type(exc).__name__
+        what = one_line(str(exc)) or type(exc).__name__
         raise LogError(
             f"{path.name}: unreadable MCAP after {periods} periods ({what}); "
             "if the service was killed while writing it, try estimator-svc mcap-recover"
@@ -584,12 +584,18 @@ def _play_in_worker(
     except LogError as exc:
         log.error("%s", exc)
         return {"input": str(path), "error": str(exc)}
+    except OSError as exc:  # the input gone or unreadable, or a result that cannot be written
+        where = f" ({exc.filename})" if exc.filename and str(exc.filename) != str(path) else ""
+        text = f"{path.name}: {exc.strerror or one_line(str(exc))}{where}"
+        log.error("%s", text)
+        return {"input": str(path), "error": text}
     except Exception as exc:  # a fault of ours: one line for this input, the batch plays on
         if os.environ.get(DEBUG_ENV):
             import traceback
 
             traceback.print_exc()
-        text = f"{path.name}: internal error ({type(exc).__name__}: {exc}); please report it"
+        what = f"{type(exc).__name__}: {one_line(str(exc))}"
+        text = f"{path.name}: internal error ({what}); please report it"
         log.error("%s", text)
         return {"input": str(path), "error": text}
 
