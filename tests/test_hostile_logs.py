@@ -278,9 +278,9 @@ def test_every_format_damaged_every_way_ends_in_a_result_or_one_line(tmp_path: P
     must_play = {p.name for p in inputs if p.name.startswith(("good-", "garbage-", "timeline"))}
     assert must_play <= played, must_play - played
     assert {p.name for p in inputs if p.name.startswith("empty-")} <= failed
-    errors = [line for line in res.stderr.splitlines() if line.startswith("estimator-svc: ")]
-    for name in failed:
-        assert sum(1 for line in errors if f" {name}: " in line) == 1, (name, res.stderr)
+    for name in failed:  # one line each in all of stderr, naming the input
+        lines = [line for line in res.stderr.splitlines() if f"{name}: " in line]
+        assert len(lines) == 1 and lines[0].startswith("estimator-svc: "), (name, lines)
     timeline = json.loads((out / "timeline" / "summary.json").read_text())["timeline"]
     assert timeline["outages"] >= 1 and timeline["backward_jumps"] >= 1
     assert timeline["reordered_frames"] > 0

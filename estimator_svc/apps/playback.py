@@ -582,12 +582,10 @@ def _play_in_worker(
             path, cfg_mod.load(cfg_path, overrides), out, bar_position, stop=_Stop.requested
         )
     except LogError as exc:
-        log.error("%s", exc)
         return {"input": str(path), "error": str(exc)}
     except OSError as exc:  # the input gone or unreadable, or a result that cannot be written
         where = f" ({exc.filename})" if exc.filename and str(exc.filename) != str(path) else ""
         text = f"{path.name}: {exc.strerror or one_line(str(exc))}{where}"
-        log.error("%s", text)
         return {"input": str(path), "error": text}
     except Exception as exc:  # a fault of ours: one line for this input, the batch plays on
         if os.environ.get(DEBUG_ENV):
@@ -596,7 +594,6 @@ def _play_in_worker(
             traceback.print_exc()
         what = f"{type(exc).__name__}: {one_line(str(exc))}"
         text = f"{path.name}: internal error ({what}); please report it"
-        log.error("%s", text)
         return {"input": str(path), "error": text}
 
 
