@@ -226,3 +226,25 @@ def test_frames_out_of_order_are_counted_and_played(tmp_path: Path) -> None:
     periods = list(periods_of(log, 1e-3, timeline))
     assert timeline.reordered_frames > 0 and timeline.outages == timeline.backward_jumps == 0
     assert sum(len(p.frames) for p in periods) == len(swapped)
+
+
+def test_frames_stamped_before_the_epoch_or_past_2255_are_skipped_and_counted(
+    tmp_path: Path,
+) -> None:
+    sc = get_scenario("paper")
+    ecu = SimulatedEcu(EcuConfig(sc, default_sensors(), duration_s=0.3), truth_of("paper", 1e3))
+    frames = _stamped(ecu, [0.0])
+    for k, stamp in ((50, -5.0), (60, 1e12), (70, float("nan"))):
+        frames[k].timestamp = stamp  # a damaged log's stamps (a 64-bit ns time ends at 2262)
+    log = tmp_path / "drive.csv"
+    writer = can.CSVWriter(str(log))
+    for m in frames:
+        writer.on_message_received(m)
+    writer.stop()
+    timeline = Timeline()
+    periods = list(periods_of(log, 1e-3, timeline))
+    # The nan is not even a CSV frame line: skipped as such (line 72: the header, then 70).
+    assert timeline.bad_timestamps == 2 and timeline.skipped.lines == 1
+    assert timeline.skipped.first_line == 72
+    assert timeline.outages == timeline.backward_jumps == 0
+    assert sum(len(p.frames) for p in periods) == len(frames) - 3

@@ -18,7 +18,6 @@ import base64
 import contextlib
 import json
 import logging
-import math
 import os
 from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass, field
@@ -116,6 +115,11 @@ restarts after it, as the live service does after a stall) instead of stepping a
 every silent period. Longer than any input's timeout, so the inputs time out first."""
 
 
+MAX_STAMP_S = 9.0e9
+"""Frames stamped later than this [s since the epoch, about the year 2255] are skipped: a
+damaged stamp, and beyond what a nanosecond time of 64 bits (MCAP's) holds."""
+
+
 @dataclass
 class Timeline:
     """What a CAN log's timestamps did: silences jumped over, jumps back, frames out of order."""
@@ -125,7 +129,8 @@ class Timeline:
     backward_jumps: int = 0
     reordered_frames: int = 0
     bad_timestamps: int = 0
-    """Frames whose timestamp is not a finite number (skipped)."""
+    """Frames whose timestamp is not a time: negative, beyond `MAX_STAMP_S` or not a number
+    (skipped)."""
     skipped: Skipped = field(default_factory=Skipped)
     """Lines of a candump log that are not frames."""
 
@@ -145,7 +150,10 @@ class Timeline:
         if self.reordered_frames:
             out.append(f"{self.reordered_frames} frame(s) out of order, played in their period")
         if self.bad_timestamps:
-            out.append(f"{self.bad_timestamps} frame(s) with no finite timestamp skipped")
+            out.append(
+                f"{self.bad_timestamps} frame(s) with a timestamp that is not a time "
+                f"(negative, beyond {MAX_STAMP_S:.0e} s or not a number) skipped"
+            )
         if self.skipped.lines:
             out.append(
                 f"{self.skipped.lines} line(s) that are not CAN frames skipped, the first "
@@ -174,7 +182,7 @@ def periods_from_can_log(
     steps = 1  # periods the next yielded period stands for
     frames: list[can.Message] = []
     for msg in reader:
-        if not math.isfinite(msg.timestamp):
+        if not 0.0 <= msg.timestamp < MAX_STAMP_S:  # nan fails this too
             tl.bad_timestamps += 1
             continue
         t = int(round(msg.timestamp * 1e9)) + offset
