@@ -188,3 +188,20 @@ def test_a_killed_playback_process_is_one_line_not_a_traceback(tmp_path: Path) -
     assert "a playback process died" in err
     merged = json.loads((out / "summary.json").read_text())
     assert any("a playback process died" in r["error"] for r in merged["failed"])
+
+
+def test_an_interrupted_service_mcap_is_not_called_different_from_its_log(tmp_path: Path) -> None:
+    from estimator_svc.apps.playback import play_one
+    from estimator_svc.runtime import config as cfg_mod
+
+    from .test_hostile_logs import _service_mcap
+
+    mcap = tmp_path / "drive.mcap"
+    mcap.write_bytes(_service_mcap(tmp_path))
+    whole = play_one(mcap, cfg_mod.load(), tmp_path / "whole")
+    assert whole["replay_differs_from_log"] == 0  # bit for bit
+    # Stopped at the first check (after 256 periods): the rest of the log was never replayed,
+    # so it is not compared (nor counted as differing).
+    part = play_one(mcap, cfg_mod.load(), tmp_path / "part", stop=lambda: True)
+    assert part["interrupted"] is True and part["replay_differs_from_log"] is None
+    assert part["periods"] == 256 < whole["periods"]

@@ -309,7 +309,9 @@ def compare_with_log(path: Path, records: list[TickRecord]) -> int | None:
     return cmp.finish()
 
 
-def summarise(path: Path, cfg: ServiceConfig, sink: ResultSink) -> dict[str, Any]:
+def summarise(
+    path: Path, cfg: ServiceConfig, sink: ResultSink, interrupted: bool = False
+) -> dict[str, Any]:
     """Duration, validity, and xi/mu statistics per surface class of one played-back input:
     for its first (or only) corner at the top, and for every corner under ``per_corner``."""
     period = cfg.loop.period_s
@@ -325,8 +327,9 @@ def summarise(path: Path, cfg: ServiceConfig, sink: ResultSink) -> dict[str, Any
     if len(corners) > 1:
         out["per_corner"] = per_corner
         out["valid_fraction"] = sum(v["valid_fraction"] for v in per_corner.values()) / len(corners)
-    if sink.comparison is not None:
-        out["replay_differs_from_log"] = sink.comparison.finish()
+    if sink.comparison is not None:  # (not compared to the end: an interrupted replay)
+        out["replay_differs_from_log"] = None if interrupted else sink.comparison.finish()
+        sink.comparison.close()
     return out
 
 
@@ -532,7 +535,7 @@ def play_one(
         raise
     finally:
         bar.close()
-    summary = summarise(path, cfg, sink)
+    summary = summarise(path, cfg, sink, interrupted)
     if interrupted:
         summary["interrupted"] = True
     notes = timeline.notes()

@@ -276,9 +276,16 @@ class LogComparison:
         left = 0
         while not self.broken and self._next() is not None:
             left += 1
+        differ = None if self.broken else self.differ + self._extra + left
+        self.close()
+        return differ
+
+    def close(self) -> None:
+        """Close the log (without comparing the rest)."""
         if self._f is not None:
             self._f.close()
-        return None if self.broken else self.differ + self._extra + left
+            self._f = None
+        self.broken = True  # nothing more is read
 
 
 class ResultSink:
@@ -384,4 +391,4 @@ class ResultSink:
         for p in self._parts:
             p.unlink(missing_ok=True)
         if self.comparison is not None:
-            self.comparison.finish()
+            self.comparison.close()
