@@ -127,7 +127,9 @@ def test_validity_clears_after_the_ecu_stops_and_returns_when_it_resumes(
 ) -> None:
     dump = procs.candump()
     svc = _start_service(procs, workdir)
-    ecu = procs.ecu("--scenario", "paper", "--duration", "3.5", "--pause", "1.5:1.0")
+    # Two seconds after the pause for validity to return: with one second, a guest starved by
+    # a second guest on the host's two cores once ended before it did.
+    ecu = procs.ecu("--scenario", "paper", "--duration", "4.5", "--pause", "1.5:1.0")
     d, stats, _ = _finish(procs, svc, dump, ecu)
     wheel = np.array([m.timestamp for m, _ in d.of("WheelSpeedsFront")])
     gaps = np.diff(wheel)
@@ -143,8 +145,10 @@ def test_validity_clears_after_the_ecu_stops_and_returns_when_it_resumes(
     assert held and all(v["FrictionValid"] == 0 for v in held)
     assert len({v["FrictionXi"] for v in held}) == 1  # held, not extrapolated
     back = next(m.timestamp for m, v in est if m.timestamp > t_resume and v["FrictionValid"] == 1)
-    # The observer restarts after the long gap and re-converges (~0.3 s on snow offline).
-    assert back - t_resume < 1.0, back - t_resume
+    # The observer restarts after the long gap and re-converges: ~0.3 s on snow offline, and
+    # within the 2 s left of the drive in a guest (UML time is not real time: a starved guest
+    # steps fewer periods a wall-clock second).
+    assert back - t_resume < 1.8, back - t_resume
     assert stats["rx"]["timeouts"] >= 3 and stats["restarts"] == 1
 
 
