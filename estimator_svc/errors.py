@@ -119,8 +119,9 @@ def add_debug_option(
 
 def error_boundary(prog: str, command: Callable[[], int], debug: bool) -> int:
     """Run a command, answering whatever escapes it in one line on standard error: a user's
-    mistake (`ConfigError`, `UsageError`) with status 2, Ctrl-C with 130, anything else as a
-    fault with status 1. With ``debug``, faults keep their traceback."""
+    mistake (`ConfigError` as ``PROG: config error: ...``, `UsageError`) with status 2,
+    Ctrl-C with 130, anything else as a fault with status 1. With ``debug``, faults keep their
+    traceback."""
     import sys
 
     try:
@@ -128,7 +129,12 @@ def error_boundary(prog: str, command: Callable[[], int], debug: bool) -> int:
     except KeyboardInterrupt:
         sys.stderr.write(f"{prog}: interrupted\n")
         return INTERRUPTED
-    except (ConfigError, UsageError) as exc:
+    except ConfigError as exc:  # the same words in every command, as journald shows them
+        if debug:
+            raise
+        sys.stderr.write(f"{prog.split()[0]}: config error: {exc}\n")
+        return USAGE
+    except UsageError as exc:
         if debug:
             raise
         sys.stderr.write(f"{prog}: {exc}\n")

@@ -217,13 +217,7 @@ def _load_checked(path: Path) -> tuple[ServiceConfig, Mapping, Estimator]:
 
 
 def _run_check_config(args: argparse.Namespace) -> int:
-    from estimator_svc.runtime.config import ConfigError
-
-    try:
-        cfg, mapping, _ = _load_checked(args.config)
-    except ConfigError as exc:
-        print(f"estimator-svc: config error: {exc}", file=sys.stderr)
-        return 2
+    cfg, mapping, _ = _load_checked(args.config)  # a ConfigError goes to the error boundary
     ins = ", ".join(
         f"{b.name}={b.message}.{b.signal.name} [{b.unit or '-'}]" for b in mapping.inputs.values()
     )
@@ -244,12 +238,11 @@ def _run_service(args: argparse.Namespace) -> int:
     log = logging.getLogger("estimator_svc")
     if _refuse_out(args.stats_out, folder=False):
         return 2
+    cfg, mapping, estimator = _load_checked(args.config)
     try:
-        cfg, mapping, estimator = _load_checked(args.config)
         svc = Service(cfg, mapping=mapping, estimator=estimator)
-    except (ConfigError, DesignError) as exc:
-        print(f"estimator-svc: config error: {exc}", file=sys.stderr)
-        return 2
+    except DesignError as exc:
+        raise ConfigError("vehicle", str(exc)) from None
     svc.install_signal_handlers()
     apply_realtime(cfg.loop.realtime_priority, cfg.loop.cpu_affinity)
     try:
@@ -293,8 +286,6 @@ def _run_service(args: argparse.Namespace) -> int:
 
 def _run_playback(args: argparse.Namespace) -> int:
 
-    from estimator_svc.runtime.config import ConfigError
-
     from .playback import (
         OutputError,
         check_outputs,
@@ -304,11 +295,7 @@ def _run_playback(args: argparse.Namespace) -> int:
     )
     from .progress import Progress
 
-    try:
-        _load_checked(args.config)
-    except ConfigError as exc:
-        print(f"estimator-svc: config error: {exc}", file=sys.stderr)
-        return 2
+    _load_checked(args.config)
     missing = [str(p) for p in args.inputs if not p.exists()]
     if missing:
         print(f"estimator-svc: no such input: {', '.join(missing)}", file=sys.stderr)
