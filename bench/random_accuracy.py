@@ -22,7 +22,10 @@ Each plateau is scored against its own causal Cramer-Rao bound
 (`analysis.crlb.causal_bounds`: every sample from the run's start to the plateau's end, the
 initial speed and bristle state and every earlier plateau's xi unknown): the share of the
 plateau published valid, the median error and the band's coverage over the valid samples
-(the 0.5 s after the change included). Pooled per rate, the targets are checked.
+(the 0.5 s after the change included). Pooled per rate, the targets are checked. A second
+bound has the drag and the Stribeck velocity unknown as well, spread as the runs draw them:
+the table's second line per rate says how much larger it is and how available the estimate
+is where that bound is within 3%.
 """
 
 from __future__ import annotations
@@ -72,6 +75,9 @@ AVAILABILITY = {1000.0: 0.60, 200.0: 0.50, 100.0: 0.40}
 """Valid share on plateaus whose bound is <= 3% (200 Hz: between the two rates the targets name)."""
 ERROR_FLOOR = 0.02
 BOUND_FACTOR = 3.0
+TYRE_PRIOR_SD = tuple((hi - lo) / math.sqrt(12.0) for lo, hi in (DRAG_RANGE, STRIBECK_RANGE))
+"""Standard deviations of the uniform draws of the drag and the Stribeck velocity: the prior
+of the bound with the tyre unknown (`analysis.crlb.causal_bounds`)."""
 
 
 def random_scenario(seed: int) -> Scenario:
@@ -140,11 +146,12 @@ def score_run(args: tuple[int, tuple[float, ...], bool]) -> list[dict[str, Any]]
     seed, rates, known_tyre = args
     sc = random_scenario(seed)
     spec = sc.sensors
-    sens = causal_sensitivities(sc)
+    sens = causal_sensitivities(sc, tyre=True)
     truth_1k = run_plant(sc, 1000.0)
     rows = []
     for rate in rates:
         bounds = causal_bounds(sens, spec, rate)
+        tyre_bounds = causal_bounds(sens, spec, rate, tyre_prior_sd=TYRE_PRIOR_SD)
         truth = truth_1k if rate == 1000.0 else run_plant(sc, rate)
         est = known_tyre_estimator(sc, rate) if known_tyre else None
         _, run = estimate(sc, truth, spec, EstimatorKind.IMPLICIT_STA, rate, est=est)
@@ -166,6 +173,7 @@ def score_run(args: tuple[int, tuple[float, ...], bool]) -> list[dict[str, Any]]
                     "end_s": t1,
                     "stribeck_mps": dict(sc.plant_changes)["stribeck_mps"],
                     "bound": bounds[j],
+                    "bound_tyre_unknown": tyre_bounds[j],
                     "samples": int(sel.sum()),
                     "valid_samples": int(v.sum()),
                     "valid_fraction": float(v.mean()) if sel.any() else 0.0,
@@ -189,6 +197,7 @@ def summarise(rows: list[dict[str, Any]], rate: float) -> dict[str, Any]:
         if r["median_err"] is not None and r["median_err"] > 3.0 * r["median_half_band"]
     ]
     informative = [r for r in rs if r["bound"] <= AVAILABLE_BOUND]
+    informative_tyre = [r for r in rs if r["bound_tyre_unknown"] <= AVAILABLE_BOUND]
     accurate = [
         r
         for r in rs
@@ -216,6 +225,20 @@ def summarise(rows: list[dict[str, Any]], rate: float) -> dict[str, Any]:
         "median_bound_informative": (
             float(np.median([r["bound"] for r in informative])) if informative else None
         ),
+        # The same with the tyre unknown to the bound as it is to the estimator (its drag and
+        # Stribeck velocity spread as the runs draw them): what not knowing the tyre costs
+        # the data themselves, apart from what it costs the estimator.
+        "informative_plateaus_tyre_unknown": len(informative_tyre),
+        "availability_informative_tyre_unknown": (
+            float(np.mean([r["valid_fraction"] for r in informative_tyre]))
+            if informative_tyre
+            else None
+        ),
+        "median_bound_ratio_tyre_unknown": float(
+            np.median([r["bound_tyre_unknown"] / r["bound"] for r in rs if r["bound"] > 0.0])
+        )
+        if rs
+        else None,
     }
 
 
@@ -257,6 +280,12 @@ def main() -> int:
             f"{s['plateaus_valid_and_wrong']:6d} "
             f"{_pct(s['availability_informative']):>9s} of {s['informative_plateaus']:3d}    "
             f"{_pct(s['accurate_fraction']):>9s} {_pct(s['median_err_pooled']):>11s}"
+        )
+        print(
+            f"{'':6s} tyre unknown to the bound too: bound x"
+            f"{s['median_bound_ratio_tyre_unknown']:.2f} (median), valid "
+            f"{_pct(s['availability_informative_tyre_unknown'])} of "
+            f"{s['informative_plateaus_tyre_unknown']} plateaus whose bound is <= 3%"
         )
         cov = s["coverage_pooled"]
         targets[f"{rate:g} Hz: pooled coverage >= 90%"] = cov is not None and cov >= 0.9

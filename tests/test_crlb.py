@@ -1,6 +1,7 @@
 """Cramer-Rao bounds on a short two-plateau scenario."""
 
 import numpy as np
+import pytest
 
 from estimator_svc.analysis.crlb import causal_bounds, causal_sensitivities, plateau_bounds
 from sim_ecu.scenarios import NoiseModel, RoadSegment, Scenario, default_sensors, run_plant
@@ -58,3 +59,29 @@ def test_the_causal_bound_lies_between_the_per_plateau_ones() -> None:
         assert k <= c * (1.0 + 1e-9)
     # On the first plateau nothing earlier exists: both causal bounds are the same.
     assert known_before[0] == causal[0]
+
+
+def test_a_tyre_unknown_within_its_spread_costs_information_and_a_known_one_none() -> None:
+    sc = _short()
+    spec = sc.with_sensors(model=NoiseModel.REALISTIC).sensors
+    sens = causal_sensitivities(sc, tyre=True)
+    causal = causal_bounds(sens, spec, 1000.0)
+    spread = causal_bounds(sens, spec, 1000.0, tyre_prior_sd=(0.029, 2.9))
+    pinned = causal_bounds(sens, spec, 1000.0, tyre_prior_sd=(1e-9, 1e-9))
+    for c, u, k in zip(causal, spread, pinned, strict=True):
+        # More unknowns can only lose information; the prior keeps the loss finite.
+        assert c * (1.0 - 1e-9) <= u < np.inf
+        # A prior a billion times tighter than the data's own information on the tyre is
+        # knowing it: the same bound to well within the finite differences' 1e-6.
+        assert abs(k - c) <= 1e-6 * c
+    # Snow's friction is strongly excited at 150 N m: the Stribeck velocity, which moves
+    # xi's effect on the force by a few percent, matters most where slip is lowest (dry).
+    assert spread[1] > causal[1] * (1.0 + 1e-3)
+
+
+def test_a_tyre_prior_needs_the_tyre_sensitivities() -> None:
+    sc = _short()
+    spec = sc.with_sensors(model=NoiseModel.REALISTIC).sensors
+    sens = causal_sensitivities(sc)
+    with pytest.raises(ValueError, match="tyre=True"):
+        causal_bounds(sens, spec, 1000.0, tyre_prior_sd=(0.03, 3.0))

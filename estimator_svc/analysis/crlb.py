@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 
@@ -42,6 +42,8 @@ BRISTLE_STEP_M = 1e-6
 """Perturbation of the initial bristle state [m]."""
 CRB_INTERNAL_STEP_S = 2e-4
 """Integrator step of the perturbed runs [s]; differences share the same steps."""
+TYRE_STEPS = (("drag_kg_per_m", 1e-3), ("stribeck_mps", 1e-2))
+"""The plant parameters a user does not know, and their perturbations [kg/m, m/s]."""
 
 
 @dataclass(frozen=True)
@@ -187,11 +189,14 @@ class CausalSensitivity:
     """d y / d (xi_1 .. xi_P, v0, z0), (K, 2, P + 2): each plateau's xi over its own span."""
     plateaus: tuple[tuple[str, float, float, float], ...]
     """(label, start, end, xi) of each plateau."""
+    tyre: np.ndarray | None = None
+    """d y / d (air drag, Stribeck velocity), (K, 2, 2), if asked for."""
 
 
-def causal_sensitivities(scenario: Scenario) -> CausalSensitivity:
+def causal_sensitivities(scenario: Scenario, tyre: bool = False) -> CausalSensitivity:
     """Finite-difference sensitivities of a run's outputs to every plateau's xi and to the
-    run's initial speed and bristle state (P + 3 plant runs from the start)."""
+    run's initial speed and bristle state (P + 3 plant runs from the start); with ``tyre``,
+    to the plant's air drag and Stribeck velocity too (two runs more)."""
     base_rate = 1000.0
     starts = [seg.start_s for seg in scenario.road]
     ends = starts[1:] + [scenario.duration_s]
@@ -223,15 +228,39 @@ def causal_sensitivities(scenario: Scenario) -> CausalSensitivity:
     plateaus = tuple(
         (seg.label, t0, t1, seg.xi) for seg, t0, t1 in zip(scenario.road, starts, ends, strict=True)
     )
-    return CausalSensitivity(t, y0, np.stack(cols, axis=-1), plateaus)
+    tyre_sens = None
+    if tyre:
+        state0 = np.array(
+            plant_initial_state(scenario.initial_speed_mps, scenario.plant_params()), dtype=float
+        )
+        base = asdict(scenario.plant_params())
+        tyre_cols = []
+        for name, step in TYRE_STEPS:
+            changed = {**dict(scenario.plant_changes), name: base[name] + step}
+            other = replace(scenario, plant_changes=tuple(changed.items()))
+            tr = run_plant(other, base_rate, CRB_INTERNAL_STEP_S, state0=state0)
+            tyre_cols.append((_outputs(tr)[1:] - y0) / step)
+        tyre_sens = np.stack(tyre_cols, axis=-1)
+    return CausalSensitivity(t, y0, np.stack(cols, axis=-1), plateaus, tyre_sens)
 
 
 def causal_bounds(
-    sens: CausalSensitivity, spec: SensorSpec, rate_hz: float, earlier_known: bool = False
+    sens: CausalSensitivity,
+    spec: SensorSpec,
+    rate_hz: float,
+    earlier_known: bool = False,
+    tyre_prior_sd: tuple[float, float] | None = None,
 ) -> list[float]:
     """The causal bound on each plateau's xi, relative [-]: every sample from the run's start
     to the plateau's end at ``rate_hz`` (dividing 1 kHz), the run's initial speed and bristle
-    state unknown, and the earlier plateaus' xi unknown too unless ``earlier_known``."""
+    state unknown, and the earlier plateaus' xi unknown too unless ``earlier_known``.
+
+    With ``tyre_prior_sd`` (standard deviations of the air drag [kg/m] and the Stribeck
+    velocity [m/s] about their true values; needs ``causal_sensitivities(..., tyre=True)``)
+    those two are unknown too, known only to that spread before the data: the Bayesian
+    (van Trees) form, the Fisher information plus the prior's. Without the prior the data of
+    one gentle plateau barely separate the Stribeck velocity from xi, and the bound would
+    charge for values of it far outside any tyre's."""
     if spec.model is NoiseModel.NONE:
         raise ValueError("a Cramer-Rao bound needs a noise model")
     every = int(round(1000.0 / rate_hz))
@@ -240,13 +269,23 @@ def causal_bounds(
     s = sens.sens[every - 1 :: every]
     var = _noise_variances(spec, y)
     n_p = len(sens.plateaus)
+    prior_info: list[float] = []
+    if tyre_prior_sd is not None:
+        if sens.tyre is None:
+            raise ValueError("a tyre prior needs causal_sensitivities(..., tyre=True)")
+        s = np.concatenate([s, sens.tyre[every - 1 :: every]], axis=-1)
+        prior_info = [1.0 / (sd * sd) for sd in tyre_prior_sd]
     out = []
     for j, (_, _, t1, xi) in enumerate(sens.plateaus):
         upto = t <= t1 + 0.5 / rate_hz
         first = j if earlier_known else 0
-        cols = [*range(first, j + 1), n_p, n_p + 1]
+        extra = [n_p + 2 + k for k in range(len(prior_info))]
+        cols = [*range(first, j + 1), n_p, n_p + 1, *extra]
         sj = s[upto][:, :, cols]
         fisher = np.einsum("koi,ko,koj->ij", sj, 1.0 / var[upto], sj)
+        for k, info in enumerate(prior_info):
+            i = len(cols) - len(prior_info) + k
+            fisher[i, i] += info
         try:
             inv = np.linalg.inv(fisher)
             out.append(math.sqrt(max(float(inv[j - first, j - first]), 0.0)) / xi)
