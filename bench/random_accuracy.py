@@ -1,7 +1,8 @@
 """Randomised accuracy: gentle braking on random roads, each plateau against its causal bound.
 
     python bench/random_accuracy.py [--runs 50] [--rates 1000 200 100] [--jobs 2]
-                                    [--known-tyre] [--out bench/results/random_accuracy.json]
+                                    [--known-tyre] [--estimator service|ekf]
+                                    [--out bench/results/random_accuracy.json]
 
 No single scenario is tuned to: every run draws its own drive (seeded by its index):
 
@@ -16,7 +17,8 @@ No single scenario is tuned to: every run draws its own drive (seeded by its ind
 
 With ``--known-tyre`` the estimator is given each run's Stribeck velocity and drag (and no
 Stribeck range in its band): the difference between the two runs is the cost of not knowing
-the tyre.
+the tyre. ``--estimator ekf`` scores the joint extended Kalman filter (`core.ekf`, not yet
+in the service) instead of the service's estimator, on the same measurements.
 
 Each plateau is scored against its own causal Cramer-Rao bound
 (`analysis.crlb.causal_bounds`: every sample from the run's start to the plateau's end, the
@@ -46,6 +48,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from bench._report import finish  # noqa: E402
 from estimator_svc.analysis.crlb import causal_bounds, causal_sensitivities  # noqa: E402
 from estimator_svc.apps.simulate import estimate, sensor_noise  # noqa: E402
+from estimator_svc.core import ekf  # noqa: E402
 from estimator_svc.core import estimator as est_mod  # noqa: E402
 from estimator_svc.core.estimator import EstimatorKind  # noqa: E402
 from estimator_svc.core.params import paper_parameters  # noqa: E402
@@ -53,9 +56,11 @@ from sim_ecu.scenarios import (  # noqa: E402
     NoiseModel,
     RoadSegment,
     Scenario,
+    Truth,
     default_sensors,
     run_plant,
 )
+from sim_ecu.sensors import measure  # noqa: E402
 
 XI_RANGE = (0.8, 10.0)
 STRIBECK_RANGE = (5.0, 15.0)
@@ -141,9 +146,28 @@ def known_tyre_estimator(sc: Scenario, rate: float) -> est_mod.Estimator:
     return est_mod.build_estimator(cfg, params)
 
 
-def score_run(args: tuple[int, tuple[float, ...], bool]) -> list[dict[str, Any]]:
+def ekf_run(sc: Scenario, truth: Truth, rate: float, known_tyre: bool) -> dict[str, np.ndarray]:
+    """The joint filter over the run's measurements: xi, its band and validity per sample."""
+    spec = sc.sensors
+    meas = measure(truth, spec, rate)
+    noise = sensor_noise(sc, spec)
+    params = paper_parameters()
+    cfg = ekf.EkfConfig(
+        period_s=1.0 / rate,
+        speed_sigma_mps=noise.speed_sigma_mps,
+        wheel_sigma_radps=noise.wheel_sigma_radps,
+    )
+    if known_tyre:
+        tyre = dict(sc.plant_changes)
+        vs = tyre["stribeck_mps"]
+        params = replace(params, stribeck_velocity_mps=vs, air_drag_kg_per_m=tyre["drag_kg_per_m"])
+        cfg = replace(cfg, stribeck_range_mps=(vs, vs), drag_prior_sd_kg_per_m=0.0, drag_walk=0.0)
+    return ekf.run(cfg, params, meas.v_mps, meas.wr_radps, meas.tb_nm)
+
+
+def score_run(args: tuple[int, tuple[float, ...], bool, str]) -> list[dict[str, Any]]:
     """Every plateau of one run at every rate."""
-    seed, rates, known_tyre = args
+    seed, rates, known_tyre, estimator = args
     sc = random_scenario(seed)
     spec = sc.sensors
     sens = causal_sensitivities(sc, tyre=True)
@@ -153,15 +177,19 @@ def score_run(args: tuple[int, tuple[float, ...], bool]) -> list[dict[str, Any]]
         bounds = causal_bounds(sens, spec, rate)
         tyre_bounds = causal_bounds(sens, spec, rate, tyre_prior_sd=TYRE_PRIOR_SD)
         truth = truth_1k if rate == 1000.0 else run_plant(sc, rate)
-        est = known_tyre_estimator(sc, rate) if known_tyre else None
-        _, run = estimate(sc, truth, spec, EstimatorKind.IMPLICIT_STA, rate, est=est)
+        if estimator == "ekf":
+            out = ekf_run(sc, truth, rate, known_tyre)
+        else:
+            est = known_tyre_estimator(sc, rate) if known_tyre else None
+            _, run = estimate(sc, truth, spec, EstimatorKind.IMPLICIT_STA, rate, est=est)
+            out = {"xi": run.xi, "xi_lo": run.xi_lo, "xi_hi": run.xi_hi, "valid": run.valid}
         t = truth.t_s
         for j, (label, t0, t1, xi) in enumerate(sens.plateaus):
             sel = (t >= t0) & (t < t1)
-            v = run.valid[sel]
-            err = np.abs(run.xi[sel] - xi) / xi
-            inside = (run.xi_lo[sel] <= xi) & (xi <= run.xi_hi[sel])
-            half = 0.5 * (run.xi_hi[sel] - run.xi_lo[sel]) / xi
+            v = out["valid"][sel]
+            err = np.abs(out["xi"][sel] - xi) / xi
+            inside = (out["xi_lo"][sel] <= xi) & (xi <= out["xi_hi"][sel])
+            half = 0.5 * (out["xi_hi"][sel] - out["xi_lo"][sel]) / xi
             rows.append(
                 {
                     "seed": seed,
@@ -255,11 +283,20 @@ def main() -> int:
     parser.add_argument(
         "--known-tyre", action="store_true", help="give the estimator each run's tyre"
     )
+    parser.add_argument(
+        "--estimator",
+        choices=("service", "ekf"),
+        default="service",
+        help="the service's estimator (default) or the joint extended Kalman filter",
+    )
     parser.add_argument("--out", type=Path, default=Path("bench/results/random_accuracy.json"))
     args = parser.parse_args()
     rates = tuple(args.rates)
     wall = time.perf_counter()
-    work = [(seed, rates, args.known_tyre) for seed in range(args.first, args.first + args.runs)]
+    work = [
+        (seed, rates, args.known_tyre, args.estimator)
+        for seed in range(args.first, args.first + args.runs)
+    ]
     rows: list[dict[str, Any]] = []
     with multiprocessing.get_context("spawn").Pool(args.jobs) as pool:
         for done, part in enumerate(pool.imap_unordered(score_run, work), start=1):
@@ -310,6 +347,7 @@ def main() -> int:
         "runs": args.runs,
         "first_seed": args.first,
         "known_tyre": args.known_tyre,
+        "estimator": args.estimator,
         "wall_s": time.perf_counter() - wall,
         "summaries": summaries,
         "plateaus": rows,

@@ -1,0 +1,108 @@
+"""The joint extended Kalman filter: its model, a surface change, a slow rate, its inputs."""
+
+import math
+
+import numpy as np
+import pytest
+
+from estimator_svc.core import ekf
+from estimator_svc.core.params import paper_parameters
+from sim_ecu.scenarios import NoiseModel, RoadSegment, Scenario, default_sensors, run_plant
+from sim_ecu.sensors import measure
+
+
+def _snow_then_wet() -> Scenario:
+    """4 s at 25 m/s, 120 N m from 0.2 s: snow (xi 4), wet (xi 2.5) from 2 s."""
+    return Scenario(
+        "snow-wet",
+        "",
+        4.0,
+        25.0,
+        (RoadSegment(0.0, 4.0, "snow"), RoadSegment(2.0, 2.5, "wet")),
+        ((0.0, 0.0), (0.2, 120.0)),
+        default_sensors(NoiseModel.REALISTIC, seed=3),
+    )
+
+
+def _config(rate_hz: float) -> ekf.EkfConfig:
+    return ekf.EkfConfig(period_s=1.0 / rate_hz, speed_sigma_mps=0.05, wheel_sigma_radps=0.02)
+
+
+def test_the_model_step_follows_the_plant_and_tells_xi_apart() -> None:
+    sc = _snow_then_wet()
+    truth = run_plant(sc, 1000.0)
+    p = paper_parameters()
+    x = truth.x
+    k0 = 1000  # 1 s in: the brake is applied, snow
+
+    def drift(xi_factor: float) -> float:
+        s = np.array([x[k0, 0], x[k0, 2], x[k0, 4], math.log(4.0 * xi_factor), 0.0, 12.5])
+        for k in range(k0 + 1, k0 + 801):
+            s = ekf.transition(s, 0.5 * (x[k - 1, 5] + x[k, 5]), 1e-3, p)
+        return abs(p.wheel_radius_m * s[1] - p.wheel_radius_m * x[k0 + 800, 2])
+
+    # Over 0.8 s the rigid model with its exact bristle step stays within 0.5 mm/s of the
+    # plant's wheel (0.1 mm/s measured; the sensor's noise is 6 mm/s a sample), while a xi
+    # 8% off moves it by millimetres: the model is what the filter's information rests on.
+    right = drift(1.0)
+    assert right < 5e-4
+    assert drift(0.92) > 5.0 * right
+
+
+def test_a_surface_change_at_constant_torque_is_followed_and_the_band_holds() -> None:
+    sc = _snow_then_wet()
+    truth = run_plant(sc, 1000.0)
+    m = measure(truth, sc.sensors, 1000.0)
+    out = ekf.run(_config(1000.0), paper_parameters(), m.v_mps, m.wr_radps, m.tb_nm)
+    t = truth.t_s
+    for t0, t1, xi in ((0.0, 2.0, 4.0), (2.0, 4.0, 2.5)):
+        sel = (t >= t0) & (t < t1)
+        valid = out["valid"][sel]
+        inside = (out["xi_lo"][sel] <= xi) & (xi <= out["xi_hi"][sel])
+        late = (t >= t1 - 1.0) & (t < t1)
+        # Measured: valid on 86% and 97% of the plateaus, the band holding xi in 99.8% or
+        # more of the valid samples, a median error under 1% in each plateau's last second.
+        assert valid.mean() >= 0.7
+        assert inside[valid].mean() >= 0.95
+        assert np.median(np.abs(out["xi"][late] - xi) / xi) < 0.02
+    # The change is seen within 0.3 s (measured 0.26 s with the tyre unknown): 5% of wet
+    # from then on.
+    after = (t >= 2.3) & (t < 4.0)
+    assert np.all(np.abs(out["xi"][after] - 2.5) / 2.5 < 0.05)
+
+
+def test_at_100_hz_it_sub_steps_and_stays_honest() -> None:
+    sc = _snow_then_wet()
+    truth = run_plant(sc, 100.0)
+    m = measure(truth, sc.sensors, 100.0)
+    cfg = _config(100.0)
+    assert cfg.substeps == 10
+    out = ekf.run(cfg, paper_parameters(), m.v_mps, m.wr_radps, m.tb_nm)
+    t = truth.t_s
+    sel = t >= 2.0
+    valid = out["valid"][sel]
+    inside = (out["xi_lo"][sel] <= 2.5) & (out["xi_hi"][sel] >= 2.5)
+    # Ten times fewer samples: a wider band (14% measured, 6% at 1 kHz), valid on 72% of
+    # the wet plateau with 94.5% coverage; 85% leaves room for the noise's draw.
+    assert valid.mean() >= 0.5
+    assert inside[valid].mean() >= 0.85
+
+
+def test_a_step_leaves_its_input_state_as_it_was() -> None:
+    cfg, p = _config(1000.0), paper_parameters()
+    state = ekf.initial_state(cfg, p, 25.0, 25.0 / 0.3, 0.0)
+    state, _ = ekf.step(state, 25.0, 83.2, 50.0, cfg, p)
+    before = [a.copy() for a in (state.main.x, state.main.p)]
+    ekf.step(state, 25.0, 83.1, 60.0, cfg, p)
+    np.testing.assert_array_equal(state.main.x, before[0])
+    np.testing.assert_array_equal(state.main.p, before[1])
+
+
+@pytest.mark.parametrize(
+    "changes",
+    [{"period_s": 0.0}, {"speed_sigma_mps": math.nan}, {"stribeck_range_mps": (15.0, 5.0)}],
+)
+def test_an_impossible_configuration_is_refused(changes: dict[str, object]) -> None:
+    base: dict[str, object] = {"period_s": 1e-3, "speed_sigma_mps": 0.05, "wheel_sigma_radps": 0.02}
+    with pytest.raises(ValueError):
+        ekf.EkfConfig(**{**base, **changes})  # type: ignore[arg-type]
