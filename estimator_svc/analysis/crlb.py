@@ -202,7 +202,10 @@ def causal_sensitivities(scenario: Scenario, tyre: bool = False) -> CausalSensit
     ends = starts[1:] + [scenario.duration_s]
 
     def run(
-        xi_of: Callable[[float], float] | None = None, dv: float = 0.0, dz: float = 0.0
+        xi_of: Callable[[float], float] | None = None,
+        dv: float = 0.0,
+        dz: float = 0.0,
+        plant: Scenario = scenario,
     ) -> np.ndarray:
         # The car rolls freely at an unknown speed: its wheels with it.
         state = np.array(
@@ -210,7 +213,7 @@ def causal_sensitivities(scenario: Scenario, tyre: bool = False) -> CausalSensit
             dtype=float,
         )
         state[PlantState.Z] += dz
-        tr = run_plant(scenario, base_rate, CRB_INTERNAL_STEP_S, state0=state, xi_override=xi_of)
+        tr = run_plant(plant, base_rate, CRB_INTERNAL_STEP_S, state0=state, xi_override=xi_of)
         return _outputs(tr)[1:]
 
     y0 = run()
@@ -230,16 +233,13 @@ def causal_sensitivities(scenario: Scenario, tyre: bool = False) -> CausalSensit
     )
     tyre_sens = None
     if tyre:
-        state0 = np.array(
-            plant_initial_state(scenario.initial_speed_mps, scenario.plant_params()), dtype=float
-        )
+        # The same start as the nominal run (the plant's own parameters set it), a changed plant.
         base = asdict(scenario.plant_params())
         tyre_cols = []
         for name, step in TYRE_STEPS:
             changed = {**dict(scenario.plant_changes), name: base[name] + step}
             other = replace(scenario, plant_changes=tuple(changed.items()))
-            tr = run_plant(other, base_rate, CRB_INTERNAL_STEP_S, state0=state0)
-            tyre_cols.append((_outputs(tr)[1:] - y0) / step)
+            tyre_cols.append((run(plant=other) - y0) / step)
         tyre_sens = np.stack(tyre_cols, axis=-1)
     return CausalSensitivity(t, y0, np.stack(cols, axis=-1), plateaus, tyre_sens)
 
@@ -275,11 +275,11 @@ def causal_bounds(
             raise ValueError("a tyre prior needs causal_sensitivities(..., tyre=True)")
         s = np.concatenate([s, sens.tyre[every - 1 :: every]], axis=-1)
         prior_info = [1.0 / (sd * sd) for sd in tyre_prior_sd]
+    extra = [n_p + 2 + k for k in range(len(prior_info))]
     out = []
     for j, (_, _, t1, xi) in enumerate(sens.plateaus):
         upto = t <= t1 + 0.5 / rate_hz
         first = j if earlier_known else 0
-        extra = [n_p + 2 + k for k in range(len(prior_info))]
         cols = [*range(first, j + 1), n_p, n_p + 1, *extra]
         sj = s[upto][:, :, cols]
         fisher = np.einsum("koi,ko,koj->ij", sj, 1.0 / var[upto], sj)

@@ -30,6 +30,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from .model import stribeck
 from .params import QuarterVehicleParams
 
 V, W, Z, LOG_XI, DRAG, STRIBECK = range(6)
@@ -150,11 +151,6 @@ class EkfOutput(NamedTuple):
     mu: float
 
 
-def _stribeck_level(p: QuarterVehicleParams, vr_abs: float, vs: float) -> float:
-    dmu = p.static_friction - p.coulomb_friction
-    return p.coulomb_friction + dmu * math.exp(-math.sqrt(vr_abs / vs))
-
-
 def transition(x: np.ndarray, tb_nm: float, h: float, p: QuarterVehicleParams) -> np.ndarray:
     """The rigid-wheel LuGre model over one step h with the brake torque held.
 
@@ -166,7 +162,7 @@ def transition(x: np.ndarray, tb_nm: float, h: float, p: QuarterVehicleParams) -
     r = p.wheel_radius_m
     vr = v - r * w
     vr_abs = abs(vr)
-    level = _stribeck_level(p, vr_abs, max(vs, 1e-3))
+    level = stribeck(vr_abs, p, max(vs, 1e-3))
     rate = p.lugre_stiffness_per_m * xi * vr_abs / level + p.load_distribution_per_m * r * abs(w)
     if rate * h > 1e-9:
         z_eq = vr / rate
@@ -322,7 +318,7 @@ def _output(
     lo = math.exp(log_xi - Z90 * sd)
     hi = math.exp(log_xi + Z90 * sd)
     vr = float(f.x[V] - p.wheel_radius_m * f.x[W])
-    level = _stribeck_level(p, abs(vr), max(float(f.x[STRIBECK]), 1e-3))
+    level = stribeck(vr, p, max(float(f.x[STRIBECK]), 1e-3))
     valid = 0.5 * (hi - lo) / xi <= cfg.valid_half_width
     if challenger is not None:
         # The agile challenger follows a change of surface within milliseconds; until it

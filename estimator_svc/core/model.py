@@ -60,10 +60,16 @@ class Output(IntEnum):
 
 
 @overload
-def stribeck(vr_mps: float, p: QuarterVehicleParams) -> float: ...
+def stribeck(
+    vr_mps: float, p: QuarterVehicleParams, velocity_mps: float | None = None
+) -> float: ...
 @overload
-def stribeck(vr_mps: np.ndarray, p: QuarterVehicleParams) -> np.ndarray: ...
-def stribeck(vr_mps: _num.Num, p: QuarterVehicleParams) -> _num.Num:
+def stribeck(
+    vr_mps: np.ndarray, p: QuarterVehicleParams, velocity_mps: float | None = None
+) -> np.ndarray: ...
+def stribeck(
+    vr_mps: _num.Num, p: QuarterVehicleParams, velocity_mps: float | None = None
+) -> _num.Num:
     """Stribeck curve h(vr) [-] of the LuGre model (4).
 
     Parameters
@@ -72,8 +78,11 @@ def stribeck(vr_mps: _num.Num, p: QuarterVehicleParams) -> _num.Num:
         Slip velocity v - r wr [m/s].
     p : QuarterVehicleParams
         Model parameters.
+    velocity_mps : float, optional
+        Stribeck velocity in place of ``p``'s (an estimate of it) [m/s].
     """
-    ratio = abs(vr_mps) / p.stribeck_velocity_mps
+    vs = p.stribeck_velocity_mps if velocity_mps is None else velocity_mps
+    ratio = abs(vr_mps) / vs
     return p.coulomb_friction + (p.static_friction - p.coulomb_friction) * _num.exp(
         -_num.sqrt(ratio)
     )
