@@ -612,7 +612,7 @@ def _monitor(
     innov_mean = state.innov_mean + c * (innov - state.innov_mean)
     sliding_mean = state.sliding_mean + c * (_num.absolute(res.e_sliding) - state.sliding_mean)
     se = est.innovation_se
-    acquire = abs(innov_mean) > ACQUIRE_SIGMAS * se
+    acquire = _num.absolute(innov_mean) > ACQUIRE_SIGMAS * se
     if one:
         if acquire:
             x = x + design.reacquire_dir * innov_mean
