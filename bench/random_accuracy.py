@@ -1,7 +1,7 @@
 """Randomised accuracy: gentle braking on random roads, each plateau against its causal bound.
 
     python bench/random_accuracy.py [--runs 50] [--rates 1000 200 100] [--jobs 2]
-                                    [--known-tyre] [--estimator service|ekf]
+                                    [--known-tyre] [--estimator service|joint|ekf]
                                     [--out bench/results/random_accuracy.json]
 
 No single scenario is tuned to: every run draws its own drive (seeded by its index):
@@ -17,8 +17,9 @@ No single scenario is tuned to: every run draws its own drive (seeded by its ind
 
 With ``--known-tyre`` the estimator is given each run's Stribeck velocity and drag (and no
 Stribeck range in its band): the difference between the two runs is the cost of not knowing
-the tyre. ``--estimator ekf`` scores the joint extended Kalman filter (`core.ekf`, not yet
-in the service) instead of the service's estimator, on the same measurements.
+the tyre. ``--estimator joint`` scores the service's estimator with the joint extended
+Kalman filter (`core.ekf`) beside the observer (``xi_filter = "joint"``), ``--estimator ekf``
+the joint filter alone, on the same measurements.
 
 Each plateau is scored against its own causal Cramer-Rao bound
 (`analysis.crlb.causal_bounds`: every sample from the run's start to the plateau's end, the
@@ -132,17 +133,22 @@ def random_scenario(seed: int) -> Scenario:
     )
 
 
-def known_tyre_estimator(sc: Scenario, rate: float) -> est_mod.Estimator:
-    """The service's estimator with the run's own Stribeck velocity and drag."""
-    tyre = dict(sc.plant_changes)
-    params = replace(
-        paper_parameters(),
-        stribeck_velocity_mps=tyre["stribeck_mps"],
-        air_drag_kg_per_m=tyre["drag_kg_per_m"],
-    )
+def service_estimator(
+    sc: Scenario, rate: float, known_tyre: bool, joint: bool
+) -> est_mod.Estimator:
+    """The service's estimator (with the joint filter beside the observer if ``joint``),
+    told the run's own Stribeck velocity and drag if ``known_tyre``."""
+    params = paper_parameters()
     cfg = est_mod.default_config(EstimatorKind.IMPLICIT_STA, rate, sensor_noise(sc, sc.sensors))
-    vs = tyre["stribeck_mps"]
-    cfg = replace(cfg, recovery=replace(cfg.recovery, stribeck_range_mps=(vs, vs)))
+    if known_tyre:
+        tyre = dict(sc.plant_changes)
+        vs = tyre["stribeck_mps"]
+        params = replace(params, stribeck_velocity_mps=vs, air_drag_kg_per_m=tyre["drag_kg_per_m"])
+        cfg = replace(cfg, recovery=replace(cfg.recovery, stribeck_range_mps=(vs, vs)))
+    if joint:
+        cfg = est_mod.with_joint(cfg)
+        if known_tyre and cfg.joint is not None:
+            cfg = replace(cfg, joint=replace(cfg.joint, drag_prior_sd_kg_per_m=0.0, drag_walk=0.0))
     return est_mod.build_estimator(cfg, params)
 
 
@@ -180,7 +186,7 @@ def score_run(args: tuple[int, tuple[float, ...], bool, str]) -> list[dict[str, 
         if estimator == "ekf":
             out = ekf_run(sc, truth, rate, known_tyre)
         else:
-            est = known_tyre_estimator(sc, rate) if known_tyre else None
+            est = service_estimator(sc, rate, known_tyre, estimator == "joint")
             _, run = estimate(sc, truth, spec, EstimatorKind.IMPLICIT_STA, rate, est=est)
             out = {"xi": run.xi, "xi_lo": run.xi_lo, "xi_hi": run.xi_hi, "valid": run.valid}
         t = truth.t_s
@@ -285,9 +291,12 @@ def main() -> int:
     )
     parser.add_argument(
         "--estimator",
-        choices=("service", "ekf"),
+        choices=("service", "joint", "ekf"),
         default="service",
-        help="the service's estimator (default) or the joint extended Kalman filter",
+        help=(
+            "the service's estimator (default), the same with the joint filter beside the "
+            "observer (xi_filter = joint), or the joint extended Kalman filter alone"
+        ),
     )
     parser.add_argument("--out", type=Path, default=Path("bench/results/random_accuracy.json"))
     args = parser.parse_args()

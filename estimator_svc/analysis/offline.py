@@ -135,8 +135,9 @@ def build(
     params: QuarterVehicleParams,
     model: ModelKind = ModelKind.RIGID,
     sliding: SlidingOutput = SlidingOutput.WHEEL_SPEED,
+    joint: bool = False,
 ) -> est_mod.Estimator:
-    """Build an estimator with the project's defaults."""
-    return est_mod.build_estimator(
-        est_mod.default_config(kind, rate_hz, noise, model, sliding), params
-    )
+    """Build an estimator with the project's defaults (and the joint filter beside the
+    observer if ``joint``)."""
+    cfg = est_mod.default_config(kind, rate_hz, noise, model, sliding)
+    return est_mod.build_estimator(est_mod.with_joint(cfg) if joint else cfg, params)

@@ -99,6 +99,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="estimator (default implicit-sta)",
     )
     sim.add_argument(
+        "--xi-filter",
+        default="observer",
+        choices=("observer", "joint"),
+        help="xi from the observer's recovery (default) or the joint Kalman filter beside it",
+    )
+    sim.add_argument(
         "--model",
         default=ModelKind.RIGID.value,
         choices=[k.value for k in ModelKind],
@@ -449,6 +455,7 @@ def _run_simulate(args: argparse.Namespace) -> int:
         out_dir=args.out,
         figures=not args.no_figures,
         progress=not args.no_progress,
+        xi_filter=args.xi_filter,
     )
     try:
         result = simulate(opts)

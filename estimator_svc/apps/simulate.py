@@ -76,6 +76,7 @@ class SimulateOptions:
     out_dir: Path
     figures: bool
     progress: bool
+    xi_filter: str = "observer"
 
 
 def sensor_spec(
@@ -215,6 +216,7 @@ def simulate(opts: SimulateOptions) -> dict[str, object]:
         paper_parameters(),
         opts.model,
         opts.sliding,
+        joint=opts.xi_filter == "joint",
     )
     meas, run = estimate(
         scenario, truth, spec, opts.estimator, opts.rate_hz, opts.model, opts.sliding, progress, est
@@ -248,6 +250,7 @@ def simulate(opts: SimulateOptions) -> dict[str, object]:
     write_trace(opts.out_dir / "trace.csv", truth, meas, run)
     label = (
         f"{scenario.name}, {spec.model.value} noise, {opts.rate_hz:g} Hz, {opts.estimator.value}"
+        + (", joint filter" if opts.xi_filter == "joint" else "")
     )
     figures: list[str] = []
     from estimator_svc.analysis.plotting import EXTRA_HINT, pyplot
@@ -268,6 +271,7 @@ def simulate(opts: SimulateOptions) -> dict[str, object]:
         "noise": {"model": spec.model.value, "level": spec.level, "seed": spec.seed},
         "rate_hz": opts.rate_hz,
         "estimator": opts.estimator.value,
+        "xi_filter": opts.xi_filter,
         "model": opts.model.value,
         "sliding": opts.sliding.value,
         "design": est.design.describe().splitlines(),

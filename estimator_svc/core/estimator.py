@@ -17,12 +17,12 @@ from __future__ import annotations
 
 import enum
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import NamedTuple
 
 import numpy as np
 
-from . import _num
+from . import _num, ekf
 from . import observer as obs
 from . import recovery as rec
 from .design import (
@@ -83,6 +83,11 @@ class EstimatorConfig:
         STA gain schedule.
     recovery : RecoveryConfig
         xi recovery tuning; the SMO baseline always uses the pointwise recovery.
+    joint : ekf.EkfConfig or None
+        With a configuration, the joint extended Kalman filter (`ekf`) runs beside the
+        observer on the same measurements, and the published xi is the narrower valid
+        band of the two; where their bands exclude each other, neither is valid. Without,
+        the observer's recovery alone.
     max_internal_step_s : float
         Longest internal observer step [s]. A longer period is split into equal
         sub-steps on measurements interpolated linearly between the period's two
@@ -99,6 +104,7 @@ class EstimatorConfig:
     schedule: GainSchedule
     recovery: rec.RecoveryConfig
     max_internal_step_s: float = 1e-3
+    joint: ekf.EkfConfig | None = None
 
     def __post_init__(self) -> None:
         if not (self.period_s > 0.0 and math.isfinite(self.period_s)):
@@ -216,6 +222,8 @@ class EstimatorState(NamedTuple):
     """New samples of the other output seen so far."""
     anchor: EstimatorState | None = None
     pending: tuple[obs.Measurement, ...] = ()
+    joint: ekf.EkfState | None = None
+    """The joint filter's state, where the configuration has one."""
 
 
 class EstimatorOutput(NamedTuple):
@@ -247,6 +255,22 @@ def default_config(
         schedule=default_gain_schedule(),
         recovery=rec.default_recovery_config(),
     )
+
+
+def with_joint(config: EstimatorConfig) -> EstimatorConfig:
+    """The configuration with the joint filter beside the observer, told the same sensor
+    noise, period, validity width and Stribeck range (one corner's models only)."""
+    if config.model is ModelKind.CORNER:
+        raise ValueError("the joint filter models one quarter car, not a corner of a car")
+    rc = config.recovery
+    joint = ekf.EkfConfig(
+        period_s=config.period_s,
+        speed_sigma_mps=config.noise.speed_sigma_mps,
+        wheel_sigma_radps=config.noise.wheel_sigma_radps,
+        stribeck_range_mps=rc.stribeck_range_mps,
+        valid_half_width=rc.valid_relative_std * ekf.Z90,
+    )
+    return replace(config, joint=joint)
 
 
 def build_estimator(config: EstimatorConfig, params: QuarterVehicleParams) -> Estimator:
@@ -364,7 +388,13 @@ def initial_state(
     start_var = (
         est.innovation_sigma**2 if x0_given is False else (ACQUIRE_SIGMAS * est.innovation_se) ** 2
     )
+    joint = None
+    if est.config.joint is not None:
+        joint = ekf.initial_state(
+            est.config.joint, est.params, first.v_mps, first.wr_radps, first.tb_nm
+        )
     return EstimatorState(
+        joint=joint,
         obs=ost,
         rec=rst,
         lpf=lpf,
@@ -412,7 +442,56 @@ def _uniform(flag: bool | np.ndarray) -> bool | None:
 def step(
     state: EstimatorState, meas: obs.Measurement, est: Estimator
 ) -> tuple[EstimatorState, EstimatorOutput]:
-    """Advance the estimator by one period.
+    """Advance the estimator by one period: the observer (`_observer_step`), and the joint
+    filter where the configuration has one."""
+    new, out = _observer_step(state, meas, est)
+    if state.joint is None or est.config.joint is None:
+        return new, out
+    joint, jout = ekf.step(
+        state.joint,
+        meas.v_mps,
+        meas.wr_radps,
+        meas.tb_nm,
+        est.config.joint,
+        est.params,
+        fresh_w=meas.fresh_sliding if est.design.sliding is SlidingOutput.WHEEL_SPEED else None,
+        fresh_v=meas.fresh_sliding if est.design.sliding is SlidingOutput.VEHICLE_SPEED else None,
+    )
+    fused = fuse(out.estimate, jout, np.ndim(meas.v_mps) == 0)
+    return new._replace(joint=joint), out._replace(estimate=fused)
+
+
+def fuse(o: rec.Estimate, e: ekf.EkfOutput, scalar: bool) -> rec.Estimate:
+    """The observer's estimate and the joint filter's as one: the narrower of the valid
+    bands (the joint filter's where neither is valid); not valid where the two bands
+    exclude each other, since one of them then fails to hold xi."""
+    o_lo, o_hi = np.asarray(o.xi_lo, float), np.asarray(o.xi_hi, float)
+    o_valid = np.asarray(o.valid, bool)
+    disjoint = (o_hi < e.xi_lo) | (e.xi_hi < o_lo)
+    o_width = np.where(np.isfinite(o_hi - o_lo), o_hi - o_lo, np.inf)
+    use_o = o_valid & (~e.valid | (o_width < e.xi_hi - e.xi_lo))
+    valid = (o_valid | e.valid) & ~disjoint
+
+    def pick(a: _num.FloatOrArray, b: np.ndarray) -> _num.FloatOrArray:
+        out = np.where(use_o, np.asarray(a, float), b)
+        return float(out[0]) if scalar else out
+
+    return rec.Estimate(
+        xi=pick(o.xi, e.xi),
+        xi_lo=pick(o.xi_lo, e.xi_lo),
+        xi_hi=pick(o.xi_hi, e.xi_hi),
+        mu=pick(o.mu, e.mu),
+        f3=o.f3,
+        observable=o.observable,
+        valid=bool(valid[0]) if scalar else valid,
+        rel_std=pick(o.rel_std, e.rel_std),
+    )
+
+
+def _observer_step(
+    state: EstimatorState, meas: obs.Measurement, est: Estimator
+) -> tuple[EstimatorState, EstimatorOutput]:
+    """Advance the observer and its recovery by one period.
 
     The sliding output may arrive more slowly than the period. Between its
     samples the estimator predicts (the injection held, the output published as

@@ -65,10 +65,10 @@ def stribeck(
 ) -> float: ...
 @overload
 def stribeck(
-    vr_mps: np.ndarray, p: QuarterVehicleParams, velocity_mps: float | None = None
+    vr_mps: np.ndarray, p: QuarterVehicleParams, velocity_mps: float | np.ndarray | None = None
 ) -> np.ndarray: ...
 def stribeck(
-    vr_mps: _num.Num, p: QuarterVehicleParams, velocity_mps: float | None = None
+    vr_mps: _num.Num, p: QuarterVehicleParams, velocity_mps: float | np.ndarray | None = None
 ) -> _num.Num:
     """Stribeck curve h(vr) [-] of the LuGre model (4).
 
@@ -78,8 +78,9 @@ def stribeck(
         Slip velocity v - r wr [m/s].
     p : QuarterVehicleParams
         Model parameters.
-    velocity_mps : float, optional
-        Stribeck velocity in place of ``p``'s (an estimate of it) [m/s].
+    velocity_mps : float or ndarray, optional
+        Stribeck velocity in place of ``p``'s (an estimate of it, or one per slip
+        velocity) [m/s].
     """
     vs = p.stribeck_velocity_mps if velocity_mps is None else velocity_mps
     ratio = abs(vr_mps) / vs

@@ -147,6 +147,9 @@ class LoopConfig:
         return self.period_ms * 1e-3
 
 
+XI_FILTERS = ("observer", "joint")
+
+
 @dataclass(frozen=True)
 class EstimatorSection:
     kind: EstimatorKind
@@ -160,6 +163,9 @@ class EstimatorSection:
     """Widest 90% band, as a fraction of xi_hat either side, of a valid estimate."""
     stribeck_range_mps: tuple[float, float]
     """Where the tyre's Stribeck velocity may lie; the band carries the bias of any value in it."""
+    xi_filter: str = "observer"
+    """``observer`` (the HOSM observer's recovery) or ``joint`` (the joint extended Kalman
+    filter beside it, cross-checked by it; one corner only)."""
 
     @property
     def valid_relative_std(self) -> float:
@@ -646,7 +652,13 @@ def _estimator(t: _Table) -> EstimatorSection:
         wheel_sigma_radps=t.number("wheel_sigma_radps", lo=0.0, lo_open=True, hi=10.0),
         valid_half_width=t.number("valid_half_width", lo=0.0, lo_open=True, hi=1.0),
         stribeck_range_mps=_stribeck_range(t),
+        xi_filter=t.string("xi_filter", choices=XI_FILTERS),
     )
+    if es.xi_filter == "joint" and es.corners:
+        raise ConfigError(
+            t.key("xi_filter"),
+            '"joint" models one quarter car: give it with estimator.corner, not estimator.corners',
+        )
     t.done()
     return es
 

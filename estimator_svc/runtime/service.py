@@ -226,7 +226,10 @@ def build_estimator(cfg: ServiceConfig) -> est_mod.Estimator:
         valid_relative_std=cfg.estimator.valid_relative_std,
         stribeck_range_mps=cfg.estimator.stribeck_range_mps,
     )
-    return est_mod.build_estimator(replace(ecfg, recovery=recovery), cfg.vehicle)
+    ecfg = replace(ecfg, recovery=recovery)
+    if cfg.estimator.xi_filter == "joint":
+        ecfg = est_mod.with_joint(ecfg)
+    return est_mod.build_estimator(ecfg, cfg.vehicle)
 
 
 def build_pipeline(

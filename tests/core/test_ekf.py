@@ -7,7 +7,14 @@ import pytest
 
 from estimator_svc.core import ekf
 from estimator_svc.core.params import paper_parameters
-from sim_ecu.scenarios import NoiseModel, RoadSegment, Scenario, default_sensors, run_plant
+from sim_ecu.scenarios import (
+    NoiseModel,
+    RoadSegment,
+    Scenario,
+    default_sensors,
+    get_scenario,
+    run_plant,
+)
 from sim_ecu.sensors import measure
 
 
@@ -92,10 +99,10 @@ def test_a_step_leaves_its_input_state_as_it_was() -> None:
     cfg, p = _config(1000.0), paper_parameters()
     state = ekf.initial_state(cfg, p, 25.0, 25.0 / 0.3, 0.0)
     state, _ = ekf.step(state, 25.0, 83.2, 50.0, cfg, p)
-    before = [a.copy() for a in (state.main.x, state.main.p)]
+    before = [a.copy() for a in (state.bank.x, state.bank.p, state.llr, state.age)]
     ekf.step(state, 25.0, 83.1, 60.0, cfg, p)
-    np.testing.assert_array_equal(state.main.x, before[0])
-    np.testing.assert_array_equal(state.main.p, before[1])
+    for a, b in zip(before, (state.bank.x, state.bank.p, state.llr, state.age), strict=True):
+        np.testing.assert_array_equal(a, b)
 
 
 @pytest.mark.parametrize(
@@ -106,3 +113,65 @@ def test_an_impossible_configuration_is_refused(changes: dict[str, object]) -> N
     base: dict[str, object] = {"period_s": 1e-3, "speed_sigma_mps": 0.05, "wheel_sigma_radps": 0.02}
     with pytest.raises(ValueError):
         ekf.EkfConfig(**{**base, **changes})  # type: ignore[arg-type]
+
+
+def test_a_sudden_loss_of_grip_under_a_hard_brake_is_followed_not_diverged_from() -> None:
+    # Dry to snow at 2 s under 250 N m: the wheel starts to slide within a tenth of a second.
+    # Unbounded, ln xi chased the force out to 1e26 and never came back; held inside
+    # xi_range the filter is on snow (xi 4) within 0.1 s (measured: 3.98 at 2.1 s).
+    sc = get_scenario("mu-jump")
+    truth = run_plant(sc, 1000.0)
+    m = measure(truth, sc.with_sensors(model=NoiseModel.REALISTIC).sensors, 1000.0)
+    out = ekf.run(_config(1000.0), paper_parameters(), m.v_mps, m.wr_radps, m.tb_nm)
+    t = truth.t_s
+    assert np.all((out["xi"] >= 0.5) & (out["xi"] <= 20.0))
+    snow = (t >= 2.3) & (t < 4.0)
+    assert np.all(np.abs(out["xi"][snow] - 4.0) / 4.0 < 0.05)
+    assert out["valid"][snow].mean() > 0.9
+
+
+def test_a_batch_gives_each_trace_what_it_gets_alone() -> None:
+    sc = _snow_then_wet()
+    truth = run_plant(sc, 1000.0)
+    cfg, p = _config(1000.0), paper_parameters()
+    ms = [measure(truth, sc.with_sensors(seed=s).sensors, 1000.0) for s in (3, 4)]
+    n = 600
+    batch = ekf.run(
+        cfg,
+        p,
+        np.stack([m.v_mps[:n] for m in ms]),
+        np.stack([m.wr_radps[:n] for m in ms]),
+        np.stack([m.tb_nm[:n] for m in ms]),
+    )
+    for i, m in enumerate(ms):
+        alone = ekf.run(cfg, p, m.v_mps[:n], m.wr_radps[:n], m.tb_nm[:n])
+        # The same arithmetic on stacked arrays: equal to round-off.
+        np.testing.assert_allclose(batch["xi"][i], alone["xi"], rtol=1e-12)
+        np.testing.assert_array_equal(batch["valid"][i], alone["valid"])
+
+
+def test_a_held_sample_carries_no_information() -> None:
+    cfg, p = _config(1000.0), paper_parameters()
+    state = ekf.initial_state(cfg, p, 25.0, 25.0 / 0.3, 50.0)
+    for _ in range(20):
+        state, _ = ekf.step(state, 25.0, 25.0 / 0.3 - 0.05, 50.0, cfg, p)
+    # Whatever value a held (not fresh) wheel sample has, the step ignores it: its variance
+    # (1e12) against the filter's (1e-4 or less) leaves it a weight of 1e-16 or less, so
+    # 10 rad/s of difference moves nothing by more than 1e-12 relative.
+    a, _ = ekf.step(state, 25.0, 80.0, 50.0, cfg, p, fresh_w=False)
+    b, _ = ekf.step(state, 25.0, 90.0, 50.0, cfg, p, fresh_w=False)
+    np.testing.assert_allclose(a.bank.x, b.bank.x, rtol=1e-12, atol=1e-15)
+    c, _ = ekf.step(state, 25.0, 90.0, 50.0, cfg, p)
+    assert not np.allclose(a.bank.x, c.bank.x)
+
+
+def test_the_odds_of_a_change_grow_where_the_data_cannot_tell_and_fall_where_they_can() -> None:
+    cfg = _config(1000.0)
+    life = int(round(cfg.challenger_s / cfg.period_s))
+    prior = np.array([0.01])
+    age = np.array([life])
+    silent = ekf.change_odds(prior, np.array([0.0]), age, cfg)
+    # No evidence either way: the prior plus the changes the hazard allows in a life.
+    assert silent[0] == pytest.approx(0.01 + cfg.change_rate_per_s * cfg.challenger_s)
+    confirmed = ekf.change_odds(prior, np.array([-5.0]), age, cfg)
+    assert confirmed[0] == pytest.approx(silent[0] * math.exp(-5.0))
