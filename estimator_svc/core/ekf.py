@@ -14,12 +14,15 @@ value lacks, Stribeck velocity) on the rigid-wheel LuGre model, with the brake t
 input and v and w measured. xi is a slow random walk; a surface change is caught by a
 challenger: every `EkfConfig.challenger_s` a copy of the filter starts with xi's uncertainty
 reset, and replaces the filter when the measurements favour it by `challenger_llr` in log
-likelihood. The published band is the filter's xi variance times `band_inflation`: the
-linearisation of a filter that pins xi to a few percent from millimetres per second of
-slip is itself a few percent wrong, and the bench measures the factor
-(``python bench/random_accuracy.py --estimator ekf``).
+likelihood. The odds that xi has changed unseen are carried from one challenger to the
+next (`change_odds`). The published band is the filter's xi deviation times a factor
+(`EkfConfig.inflation`): a filter that pins xi to a few percent from millimetres per
+second of slip is now and then a few percent wrong, and the bench measures the factor
+(``python bench/random_accuracy.py --estimator ekf``). Every function takes a batch: B
+traces' filters are stacked arrays, and one trace is a batch of one.
 
-It is an evaluation back-end: the bench runs it; the service does not yet.
+The service runs it beside the observer with ``[estimator] xi_filter = "joint"``
+(`estimator.with_joint`, `estimator.fuse`).
 """
 
 from __future__ import annotations
@@ -92,8 +95,12 @@ class EkfConfig:
         filter's exceeds this. The challengers' likelihood ratios carry it from one to the
         next: where the data cannot tell a change (too little excitation), it grows at
         `change_rate_per_s`, and where they confirm the filter's xi it falls.
-    band_inflation : float
-        Factor on xi's standard deviation in the published band.
+    band_inflation : float, optional
+        Factor on xi's standard deviation in the published band. By default 1.3 at 1 kHz
+        rising to 2 at 100 Hz (linear in the log of the period): the random bench
+        measured the bulk of the filter's errors within its own deviation (median
+        |error| / deviation 0.58 at 1 kHz, 0.67 if exact) and these factors as the least
+        that keep the plateaus' coverage at each rate (runs 0-19).
     valid_half_width : float
         The estimate is valid while its 90% band is within this fraction of xi.
     """
@@ -115,14 +122,14 @@ class EkfConfig:
     challenger_log_xi_sd: float = 1.0
     challenger_llr: float = 4.0
     challenger_log_xi_walk: float = 0.5
-    challenger_doubt: float = 1.0
+    challenger_doubt: float = 1.5
     change_rate_per_s: float = 0.3
     change_doubt: float = 0.1
-    band_inflation: float = 2.0
+    band_inflation: float | None = None
     valid_half_width: float = 0.165
 
     def __post_init__(self) -> None:
-        for name in ("period_s", "speed_sigma_mps", "wheel_sigma_radps", "band_inflation"):
+        for name in ("period_s", "speed_sigma_mps", "wheel_sigma_radps", "inflation"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0.0):
                 raise ValueError(f"ekf {name} must be finite and > 0, got {value!r}")
@@ -134,6 +141,14 @@ class EkfConfig:
         lo, hi = self.stribeck_range_mps
         if not 0.0 < lo <= hi:
             raise ValueError(f"ekf stribeck_range_mps must be 0 < lo <= hi, got {lo!r}, {hi!r}")
+
+    @property
+    def inflation(self) -> float:
+        """The factor on xi's standard deviation in the published band."""
+        if self.band_inflation is not None:
+            return self.band_inflation
+        period_ms = self.period_s * 1e3
+        return min(max(1.3 + 0.7 * math.log10(max(period_ms, 1e-9)), 1.3), 2.0)
 
     @property
     def substeps(self) -> int:
@@ -384,7 +399,7 @@ def change_odds(prior: np.ndarray, llr: np.ndarray, age: np.ndarray, cfg: EkfCon
 def _output(state: EkfState, cfg: EkfConfig, p: QuarterVehicleParams) -> EkfOutput:
     x, cov = state.bank.x, state.bank.p
     log_xi = x[0, :, LOG_XI]
-    sd = cfg.band_inflation * np.sqrt(np.maximum(cov[0, :, LOG_XI, LOG_XI], 0.0))
+    sd = cfg.inflation * np.sqrt(np.maximum(cov[0, :, LOG_XI, LOG_XI], 0.0))
     xi = np.exp(log_xi)
     lo = np.exp(log_xi - Z90 * sd)
     hi = np.exp(log_xi + Z90 * sd)
