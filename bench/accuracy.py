@@ -1,6 +1,7 @@
 """Accuracy benchmark: every scenario x estimator x noise model x rate, against two bounds.
 
     python bench/accuracy.py [--out bench/results/accuracy.json] [--quick]
+                             [--xi-filter observer|joint]
 
 For each case it reports, per plateau (a stretch of constant xi): the median
 and 95th percentile of |xi_hat - xi| / xi while xi is reported observable,
@@ -32,9 +33,16 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from estimator_svc.analysis import metrics as met  # noqa: E402
 from estimator_svc.analysis.crlb import bounds_from, plateau_sensitivities  # noqa: E402
-from estimator_svc.apps.simulate import estimate, metrics_of, sensor_spec  # noqa: E402
+from estimator_svc.analysis.offline import build  # noqa: E402
+from estimator_svc.apps.simulate import (  # noqa: E402
+    estimate,
+    metrics_of,
+    sensor_noise,
+    sensor_spec,
+)
 from estimator_svc.apps.strict_json import finite  # noqa: E402
 from estimator_svc.core.estimator import EstimatorKind  # noqa: E402
+from estimator_svc.core.params import paper_parameters  # noqa: E402
 from sim_ecu.scenarios import CORE_SCENARIOS, NoiseModel, get_scenario, run_plant  # noqa: E402
 
 RATES_HZ = (1000.0, 100.0)
@@ -62,8 +70,10 @@ def run_cases(
     noises: tuple[NoiseModel, ...],
     rates: tuple[float, ...],
     with_bounds: bool,
+    joint: bool = False,
 ) -> list[dict[str, object]]:
-    """Run every case; returns one record per (scenario, estimator, noise, rate)."""
+    """Run every case; returns one record per (scenario, estimator, noise, rate). With
+    ``joint`` the implicit STA runs with the joint filter beside it (``xi_filter = "joint"``)."""
     cases = []
     for name in scenarios:
         sc = get_scenario(name)
@@ -80,11 +90,19 @@ def run_cases(
                     bounds = bounds_from(sens, spec, rate)
                 for kind in estimators:
                     t1 = time.perf_counter()
-                    _, run = estimate(sc, truth, spec, kind, rate)
+                    est = None
+                    if joint and kind is EstimatorKind.IMPLICIT_STA:
+                        est = build(
+                            kind, rate, sensor_noise(sc, spec), paper_parameters(), joint=True
+                        )
+                    _, run = estimate(sc, truth, spec, kind, rate, est=est)
                     m = metrics_of(sc, truth, run)
                     record: dict[str, object] = {
                         "scenario": name,
                         "estimator": kind.value,
+                        "xi_filter": "joint"
+                        if joint and kind is EstimatorKind.IMPLICIT_STA
+                        else "observer",
                         "noise": noise.value,
                         "rate_hz": rate,
                         "metrics": m.as_dict(),
@@ -327,20 +345,33 @@ def main() -> int:
     parser.add_argument(
         "--quick", action="store_true", help="one scenario, implicit STA and SMO only, no bounds"
     )
+    parser.add_argument(
+        "--xi-filter",
+        choices=("observer", "joint"),
+        default="observer",
+        help="the implicit STA's xi from its recovery (default) or the joint filter beside it",
+    )
     args = parser.parse_args()
+    joint = args.xi_filter == "joint"
     started = time.perf_counter()
     if args.quick:
         cases = run_cases(
-            ("ice",), (EstimatorKind.IMPLICIT_STA, EstimatorKind.SMO_LPF), NOISES, RATES_HZ, False
+            ("ice",),
+            (EstimatorKind.IMPLICIT_STA, EstimatorKind.SMO_LPF),
+            NOISES,
+            RATES_HZ,
+            False,
+            joint,
         )
     else:
-        cases = run_cases(CORE_SCENARIOS, ESTIMATORS, NOISES, RATES_HZ, True)
+        cases = run_cases(CORE_SCENARIOS, ESTIMATORS, NOISES, RATES_HZ, True, joint)
         cases += run_cases(
             SENSITIVITY_SCENARIOS,
             (EstimatorKind.IMPLICIT_STA,),
             (NoiseModel.NONE, NoiseModel.REALISTIC),
             (1000.0,),
             False,
+            joint,
         )
     print_table(cases)
     targets = check_targets(cases)

@@ -101,6 +101,10 @@ class EkfConfig:
         measured the bulk of the filter's errors within its own deviation (median
         |error| / deviation 0.58 at 1 kHz, 0.67 if exact) and these factors as the least
         that keep the plateaus' coverage at each rate (runs 0-19).
+    model_error_floor : float
+        Standard deviation of ln xi that the model's own errors leave however much the data
+        say (added in quadrature to the published one): past the lock torque the filter's
+        deviation falls to 0.5% while its error stays at 1-3% (hard braking on dry).
     valid_half_width : float
         The estimate is valid while its 90% band is within this fraction of xi.
     """
@@ -126,6 +130,7 @@ class EkfConfig:
     change_rate_per_s: float = 0.3
     change_doubt: float = 0.1
     band_inflation: float | None = None
+    model_error_floor: float = 0.02
     valid_half_width: float = 0.165
 
     def __post_init__(self) -> None:
@@ -399,7 +404,9 @@ def change_odds(prior: np.ndarray, llr: np.ndarray, age: np.ndarray, cfg: EkfCon
 def _output(state: EkfState, cfg: EkfConfig, p: QuarterVehicleParams) -> EkfOutput:
     x, cov = state.bank.x, state.bank.p
     log_xi = x[0, :, LOG_XI]
-    sd = cfg.inflation * np.sqrt(np.maximum(cov[0, :, LOG_XI, LOG_XI], 0.0))
+    sd = np.sqrt(
+        cfg.inflation**2 * np.maximum(cov[0, :, LOG_XI, LOG_XI], 0.0) + cfg.model_error_floor**2
+    )
     xi = np.exp(log_xi)
     lo = np.exp(log_xi - Z90 * sd)
     hi = np.exp(log_xi + Z90 * sd)

@@ -85,9 +85,9 @@ class EstimatorConfig:
         xi recovery tuning; the SMO baseline always uses the pointwise recovery.
     joint : ekf.EkfConfig or None
         With a configuration, the joint extended Kalman filter (`ekf`) runs beside the
-        observer on the same measurements, and the published xi is the narrower valid
-        band of the two; where their bands exclude each other, neither is valid. Without,
-        the observer's recovery alone.
+        observer on the same measurements, and the published xi is the observer's where
+        it is valid, else the joint filter's; where their bands exclude each other, neither
+        is valid (`fuse`). Without, the observer's recovery alone.
     max_internal_step_s : float
         Longest internal observer step [s]. A longer period is split into equal
         sub-steps on measurements interpolated linearly between the period's two
@@ -462,14 +462,14 @@ def step(
 
 
 def fuse(o: rec.Estimate, e: ekf.EkfOutput, scalar: bool) -> rec.Estimate:
-    """The observer's estimate and the joint filter's as one: the narrower of the valid
-    bands (the joint filter's where neither is valid); not valid where the two bands
-    exclude each other, since one of them then fails to hold xi."""
+    """The observer's estimate and the joint filter's as one: the observer's where it is
+    valid (past the lock torque it is the more accurate: 0.2-0.4% against 0.8-1.4% in hard
+    braking), else the joint filter's; not valid where the two bands exclude each other,
+    since one of them then fails to hold xi."""
     o_lo, o_hi = np.asarray(o.xi_lo, float), np.asarray(o.xi_hi, float)
     o_valid = np.asarray(o.valid, bool)
     disjoint = (o_hi < e.xi_lo) | (e.xi_hi < o_lo)
-    o_width = np.where(np.isfinite(o_hi - o_lo), o_hi - o_lo, np.inf)
-    use_o = o_valid & (~e.valid | (o_width < e.xi_hi - e.xi_lo))
+    use_o = o_valid
     valid = (o_valid | e.valid) & ~disjoint
 
     def pick(a: _num.FloatOrArray, b: np.ndarray) -> _num.FloatOrArray:

@@ -24,11 +24,11 @@ def _joint(xi: float, lo: float, hi: float, valid: bool) -> ekf.EkfOutput:
     )
 
 
-def test_the_narrower_valid_band_is_published() -> None:
+def test_the_observer_s_valid_band_is_published_first() -> None:
     out = est_mod.fuse(_observer(2.0, 1.9, 2.1, True), _joint(2.05, 1.8, 2.3, True), True)
     assert (out.xi, out.xi_lo, out.xi_hi, out.valid) == (2.0, 1.9, 2.1, True)
     out = est_mod.fuse(_observer(2.0, 1.5, 2.5, True), _joint(2.05, 1.9, 2.2, True), True)
-    assert (out.xi, out.xi_lo, out.xi_hi, out.valid) == (2.05, 1.9, 2.2, True)
+    assert (out.xi, out.xi_lo, out.xi_hi, out.valid) == (2.0, 1.5, 2.5, True)
 
 
 def test_a_valid_band_stands_alone_where_the_other_is_not_valid() -> None:
@@ -65,7 +65,7 @@ def test_a_batch_is_fused_trace_by_trace() -> None:
     )
     out = est_mod.fuse(o, e, False)
     np.testing.assert_array_equal(out.valid, [True, False])
-    np.testing.assert_array_equal(out.xi_lo, [1.95, 1.9])
+    np.testing.assert_array_equal(out.xi_lo, [1.9, 1.9])
 
 
 def test_the_joint_filter_takes_the_configured_noise_width_and_tyre() -> None:
