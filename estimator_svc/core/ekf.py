@@ -60,8 +60,13 @@ class EkfConfig:
         Standard deviations of the vehicle and wheel speed measurements.
     speed_walk_mps2 : float
         Unmodelled acceleration of the car, white [m/s^2 per sqrt(s)].
-    torque_walk_nm : float
-        Unmodelled torque on the wheel, white [N m per sqrt(s)].
+    torque_walk_nm : float, optional
+        Unmodelled torque on the wheel, white [N m per sqrt(s)]. By default 0.05 at 1 kHz
+        rising to 0.1 at 100 Hz (as the period to the power 0.3): between samples the
+        torque is interpolated and the actuator moves unseen. Less throws away less of
+        the low-slip information (paper's dry plateau: 3.9% at 0.05, 5.0% at 0.1, median
+        while valid); more is needed where the periods are long (100 Hz: 7 of the plateaus
+        of runs 0-19 under 80% coverage at 0.05, 2 at 0.1).
     bristle_walk_mps : float
         Unmodelled bristle rate, white [m/s per sqrt(s)].
     log_xi_walk : float
@@ -74,7 +79,8 @@ class EkfConfig:
     drag_prior_sd_kg_per_m, drag_walk : float
         Prior standard deviation of the air drag about the configured value, and its walk.
     stribeck_range_mps : tuple of float
-        Where the tyre's Stribeck velocity may lie: the prior is uniform's mean and spread.
+        Where the tyre's Stribeck velocity may lie: the prior is the model's value (held
+        inside the range) with the spread of a uniform draw from it.
     challenger_s : float
         Life of a challenger with xi's uncertainty reset [s].
     challenger_log_xi_sd : float
@@ -113,7 +119,7 @@ class EkfConfig:
     speed_sigma_mps: float
     wheel_sigma_radps: float
     speed_walk_mps2: float = 5e-4
-    torque_walk_nm: float = 0.1
+    torque_walk_nm: float | None = None
     bristle_walk_mps: float = 1e-6
     log_xi_walk: float = 0.02
     xi_start: float = 3.0
@@ -146,6 +152,13 @@ class EkfConfig:
         lo, hi = self.stribeck_range_mps
         if not 0.0 < lo <= hi:
             raise ValueError(f"ekf stribeck_range_mps must be 0 < lo <= hi, got {lo!r}, {hi!r}")
+
+    @property
+    def torque_walk(self) -> float:
+        """The unmodelled torque on the wheel [N m per sqrt(s)]."""
+        if self.torque_walk_nm is not None:
+            return self.torque_walk_nm
+        return 0.05 * max(self.period_s * 1e3, 1.0) ** math.log10(2.0)
 
     @property
     def inflation(self) -> float:
@@ -261,7 +274,7 @@ def _process_noise(cfg: EkfConfig, p: QuarterVehicleParams, h: float) -> np.ndar
     """Process noise per model step of the filter and of the challenger, shape (2, 1, 6, 6)."""
     q = np.zeros((2, N_STATES))
     q[:, V] = cfg.speed_walk_mps2**2
-    q[:, W] = (cfg.torque_walk_nm / p.wheel_inertia_kgm2) ** 2
+    q[:, W] = (cfg.torque_walk / p.wheel_inertia_kgm2) ** 2
     q[:, Z] = cfg.bristle_walk_mps**2
     q[:, LOG_XI] = (cfg.log_xi_walk**2, cfg.challenger_log_xi_walk**2)
     q[:, DRAG] = cfg.drag_walk**2
@@ -338,7 +351,7 @@ def initial_state(
     lo, hi = cfg.stribeck_range_mps
     x = np.zeros((b, N_STATES))
     x[:, LOG_XI] = math.log(cfg.xi_start)
-    x[:, STRIBECK] = 0.5 * (lo + hi)
+    x[:, STRIBECK] = min(max(p.stribeck_velocity_mps, lo), hi)
     spread = max(hi - lo, 1e-6 * hi) / math.sqrt(12.0)
     sd = [10.0, 10.0, 1e-4, cfg.log_xi_start_sd, cfg.drag_prior_sd_kg_per_m, spread]
     cov = np.broadcast_to(np.diag(np.square(sd)), (b, N_STATES, N_STATES))
