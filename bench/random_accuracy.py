@@ -1,7 +1,7 @@
 """Randomised accuracy: gentle braking on random roads, each plateau against its causal bound.
 
     python bench/random_accuracy.py [--runs 50] [--rates 1000 200 100] [--jobs 2]
-                                    [--known-tyre] [--estimator service|joint|ekf]
+                                    [--known-tyre] [--estimator joint|observer|ekf]
                                     [--out bench/results/random_accuracy.json]
 
 No single scenario is tuned to: every run draws its own drive (seeded by its index):
@@ -12,14 +12,15 @@ No single scenario is tuned to: every run draws its own drive (seeded by its ind
   change, and nowhere above half the lock torque of the surface under the wheel;
 * a Stribeck velocity on [5, 15] m/s and an air drag on [0.05, 0.15] kg/m in the plant,
   unknown to the estimator (which keeps its defaults, 12.5 m/s and 0.1 kg/m);
-* realistic sensor noise; the estimator (the service's default, the implicit STA with the
-  block Kalman recovery) at each rate.
+* realistic sensor noise; the estimator (the service's default for one corner: the implicit
+  STA with its block Kalman recovery and the joint filter beside it) at each rate.
 
 With ``--known-tyre`` the estimator is given each run's Stribeck velocity and drag (and no
 Stribeck range in its band): the difference between the two runs is the cost of not knowing
-the tyre. ``--estimator joint`` scores the service's estimator with the joint extended
-Kalman filter (`core.ekf`) beside the observer (``xi_filter = "joint"``), ``--estimator ekf``
-the joint filter alone, on the same measurements.
+the tyre. By default it scores the service's estimator for one corner: the joint extended
+Kalman filter (`core.ekf`) beside the observer (``xi_filter = "joint"``); ``--estimator
+observer`` the observer alone, ``--estimator ekf`` the joint filter alone, on the same
+measurements.
 
 Each plateau is scored against its own causal Cramer-Rao bound
 (`analysis.crlb.causal_bounds`: every sample from the run's start to the plateau's end, the
@@ -291,11 +292,11 @@ def main() -> int:
     )
     parser.add_argument(
         "--estimator",
-        choices=("service", "joint", "ekf"),
-        default="service",
+        choices=("joint", "observer", "ekf"),
+        default="joint",
         help=(
-            "the service's estimator (default), the same with the joint filter beside the "
-            "observer (xi_filter = joint), or the joint extended Kalman filter alone"
+            "the service's estimator for one corner (default: the joint filter beside the "
+            "observer), the observer alone (xi_filter = observer), or the joint filter alone"
         ),
     )
     parser.add_argument("--out", type=Path, default=Path("bench/results/random_accuracy.json"))

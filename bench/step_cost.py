@@ -2,7 +2,8 @@
 
     python bench/step_cost.py [--out bench/results/step_cost.json] [--quick]
 
-* One corner, CPython floats: microseconds per period for each estimator at
+* One corner, CPython floats: microseconds per period for each estimator (and for the
+  service's one-corner default, the implicit STA with the joint filter beside it) at
   1 kHz, at 100 Hz (ten internal sub-steps per period) and at 1 kHz with the
   wheel speed arriving at 100 Hz (a prediction per period, a re-run of the ten
   periods at each sample). Best and median of several repetitions: the
@@ -54,10 +55,15 @@ def _stream(n: int, rate_hz: float, wheel_every: int = 1) -> list[obs.Measuremen
 
 
 def time_single(
-    kind: EstimatorKind, rate_hz: float, steps: int, reps: int, wheel_every: int = 1
+    kind: EstimatorKind,
+    rate_hz: float,
+    steps: int,
+    reps: int,
+    wheel_every: int = 1,
+    joint: bool = False,
 ) -> dict[str, float]:
-    """Microseconds per period for one corner."""
-    est = build(kind, rate_hz, default_noise_spec(), paper_parameters())
+    """Microseconds per period for one corner (with the joint filter beside it if ``joint``)."""
+    est = build(kind, rate_hz, default_noise_spec(), paper_parameters(), joint=joint)
     stream = _stream(steps, rate_hz, wheel_every)
     samples = []
     for _ in range(reps):
@@ -115,17 +121,23 @@ def main() -> int:
     reference_ms = host_reference_ms(reps)
     print(f"host reference: one million pure-Python additions in {reference_ms:.1f} ms (best)\n")
     single = []
-    print(f"{'estimator':13s} {'case':28s} {'best us':>9s} {'median us':>10s}")
-    for kind in EstimatorKind:
+    print(f"{'estimator':22s} {'case':28s} {'best us':>9s} {'median us':>10s}")
+    # The observers alone, then the service's one-corner default: the implicit STA with the
+    # joint filter beside it (xi_filter = "joint").
+    cases = [(kind, False) for kind in EstimatorKind] + [(EstimatorKind.IMPLICIT_STA, True)]
+    for kind, joint in cases:
+        name = kind.value + (" + joint" if joint else "")
         for label, rate, every in (
             ("1 kHz", 1000.0, 1),
             ("100 Hz (10 sub-steps)", 100.0, 1),
             ("1 kHz, wheel speed 100 Hz", 1000.0, 10),
         ):
             n = steps if rate == 1000.0 else max(steps // 10, 50)
-            r = time_single(kind, rate, n, reps, every)
-            single.append({"estimator": kind.value, "case": label, **r})
-            print(f"{kind.value:13s} {label:28s} {r['best_us']:9.1f} {r['median_us']:10.1f}")
+            if joint:
+                n = max(n // 4, 50)
+            r = time_single(kind, rate, n, reps, every, joint)
+            single.append({"estimator": name, "case": label, **r})
+            print(f"{name:22s} {label:28s} {r['best_us']:9.1f} {r['median_us']:10.1f}")
     batch_rows = []
     print(f"\n{'estimator':13s} {'N':>6s} {'best steps/s':>14s} {'median steps/s':>15s}")
     for kind in EstimatorKind:

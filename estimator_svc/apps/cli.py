@@ -100,9 +100,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sim.add_argument(
         "--xi-filter",
-        default="observer",
+        default="joint",
         choices=("observer", "joint"),
-        help="xi from the observer's recovery (default) or the joint Kalman filter beside it",
+        help=(
+            "xi from the joint Kalman filter beside the observer (default, as the service "
+            "for one corner) or from the observer's recovery alone"
+        ),
     )
     sim.add_argument(
         "--model",

@@ -76,7 +76,7 @@ class SimulateOptions:
     out_dir: Path
     figures: bool
     progress: bool
-    xi_filter: str = "observer"
+    xi_filter: str = "joint"
 
 
 def sensor_spec(

@@ -430,8 +430,12 @@ def _output(state: EkfState, cfg: EkfConfig, p: QuarterVehicleParams) -> EkfOutp
     gap = np.abs(x[1, :, LOG_XI] - log_xi)
     odds = change_odds(state.odds, state.llr, state.age, cfg)
     doubt = cfg.change_doubt / (1.0 - cfg.change_doubt) if cfg.change_doubt < 1.0 else math.inf
+    # xi held at an end of its range is the range's, not the data's.
+    xi_lo, xi_hi = cfg.xi_range
     valid = (
-        (0.5 * (hi - lo) / xi <= cfg.valid_half_width)
+        (xi > xi_lo * (1.0 + 1e-9))
+        & (xi < xi_hi * (1.0 - 1e-9))
+        & (0.5 * (hi - lo) / xi <= cfg.valid_half_width)
         & (gap <= cfg.challenger_doubt * Z90 * sd)
         & (odds <= doubt)
     )

@@ -147,7 +147,7 @@ class LoopConfig:
         return self.period_ms * 1e-3
 
 
-XI_FILTERS = ("observer", "joint")
+XI_FILTERS = ("auto", "observer", "joint")
 
 
 @dataclass(frozen=True)
@@ -163,9 +163,10 @@ class EstimatorSection:
     """Widest 90% band, as a fraction of xi_hat either side, of a valid estimate."""
     stribeck_range_mps: tuple[float, float]
     """Where the tyre's Stribeck velocity may lie; the band carries the bias of any value in it."""
-    xi_filter: str = "observer"
+    xi_filter: str = "joint"
     """``observer`` (the HOSM observer's recovery) or ``joint`` (the joint extended Kalman
-    filter beside it, cross-checked by it; one corner only)."""
+    filter beside it, cross-checked by it; one corner only). The file's ``auto`` resolves
+    to ``joint`` for one corner and ``observer`` for several."""
 
     @property
     def valid_relative_std(self) -> float:
@@ -654,7 +655,9 @@ def _estimator(t: _Table) -> EstimatorSection:
         stribeck_range_mps=_stribeck_range(t),
         xi_filter=t.string("xi_filter", choices=XI_FILTERS),
     )
-    if es.xi_filter == "joint" and es.corners:
+    if es.xi_filter == "auto":
+        es = replace(es, xi_filter="observer" if es.corners else "joint")
+    elif es.xi_filter == "joint" and es.corners:
         raise ConfigError(
             t.key("xi_filter"),
             '"joint" models one quarter car: give it with estimator.corner, not estimator.corners',

@@ -1,5 +1,7 @@
 """The joint filter beside the observer: how the two estimates become one, and its config."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -83,7 +85,11 @@ def test_the_joint_filter_takes_the_configured_noise_width_and_tyre() -> None:
     assert joint.valid_half_width == pytest.approx(0.2)
     assert joint.stribeck_range_mps == (6.0, 9.0)
     assert joint.speed_sigma_mps == cfg.estimator.speed_sigma_mps
-    assert build_estimator(config_mod.load()).config.joint is None
+    # By default one corner has it and a car (whose corner model it lacks) has not.
+    assert build_estimator(config_mod.load()).config.joint is not None
+    car = config_mod.load(Path(__file__).parents[2] / "config" / "car.toml")
+    assert car.estimator.xi_filter == "observer"
+    assert build_estimator(car).config.joint is None
 
 
 def test_the_joint_filter_is_refused_for_a_car_and_its_corner_model() -> None:
