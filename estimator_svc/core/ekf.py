@@ -35,7 +35,7 @@ from typing import NamedTuple
 import numpy as np
 from numpy.typing import ArrayLike
 
-from .model import stribeck
+from . import _ekf_kernel as _k
 from .params import QuarterVehicleParams
 from .recovery.config import Z90
 
@@ -153,14 +153,14 @@ class EkfConfig:
         if not 0.0 < lo <= hi:
             raise ValueError(f"ekf stribeck_range_mps must be 0 < lo <= hi, got {lo!r}, {hi!r}")
 
-    @property
+    @functools.cached_property
     def torque_walk(self) -> float:
         """The unmodelled torque on the wheel [N m per sqrt(s)]."""
         if self.torque_walk_nm is not None:
             return self.torque_walk_nm
         return 0.05 * max(self.period_s * 1e3, 1.0) ** math.log10(2.0)
 
-    @property
+    @functools.cached_property
     def inflation(self) -> float:
         """The factor on xi's standard deviation in the published band."""
         if self.band_inflation is not None:
@@ -168,7 +168,7 @@ class EkfConfig:
         period_ms = self.period_s * 1e3
         return min(max(1.3 + 0.7 * math.log10(max(period_ms, 1e-9)), 1.3), 2.0)
 
-    @property
+    @functools.cached_property
     def substeps(self) -> int:
         """Model steps per period."""
         return max(1, math.ceil(self.period_s / MAX_INTERNAL_STEP_S - 1e-9))
@@ -217,126 +217,75 @@ class EkfOutput(NamedTuple):
     mu: np.ndarray
 
 
-def transition(x: np.ndarray, tb_nm: ArrayLike, h: float, p: QuarterVehicleParams) -> np.ndarray:
-    """The rigid-wheel LuGre model over one step h with the brake torque held.
-
-    ``x`` has shape (..., 6) and ``tb_nm`` broadcasts against ``x[..., 0]``. The bristle
-    state is advanced exactly with the slip and wheel speed frozen (it is linear in z
-    then); v and w by one explicit step with the step's mean force.
-    """
-    v, w, z, log_xi, drag, vs = (x[..., i] for i in range(N_STATES))
-    r = p.wheel_radius_m
-    vr = v - r * w
-    vr_abs = np.abs(vr)
-    level = stribeck(vr_abs, p, np.maximum(vs, 1e-3))
-    rate = p.lugre_stiffness_per_m * np.exp(log_xi) * vr_abs / level
-    rate = rate + p.load_distribution_per_m * r * np.abs(w)
-    # z' = vr - rate z over h: z1 = z + (vr - rate z) phi, phi = (1 - e^(-rate h)) / rate,
-    # which tends to h as the rate vanishes.
-    decay = -np.expm1(-rate * h)
-    phi = np.where(rate * h > 1e-12, decay / np.maximum(rate, 1e-300), h)
-    z1 = z + (vr - rate * z) * phi
-    z_rate = (z1 - z) / h
-    fx = p.normal_load_n * (
-        p.lugre_stiffness_per_m * 0.5 * (z + z1)
-        + p.lugre_damping_s_per_m * z_rate
-        + p.lugre_viscous_s_per_m * vr
-    )
-    m = p.mass_kg
-    resist = (p.air_drag_kg_per_m + drag) * v * v
-    resist = resist + p.rolling_resistance_s_per_m * m * p.gravity_mps2 * v
-    v1 = v + h * (-fx - resist) / m
-    w1 = w + h * (r * fx - tb_nm) / p.wheel_inertia_kgm2
-    out = np.empty_like(x)
-    for i, value in enumerate((v1, w1, z1, log_xi, drag, vs)):
-        out[..., i] = value
+def transition(x: np.ndarray, tb_nm: float, h: float, p: QuarterVehicleParams) -> np.ndarray:
+    """The rigid-wheel LuGre model over one step h with the brake torque held, for one
+    state ``x`` (6,): the bristle state is advanced exactly with the slip and wheel speed
+    frozen (it is linear in z then), v and w by one explicit step with the step's mean
+    force. The filter's own step (`_ekf_kernel.transition`)."""
+    v, w, z, log_xi, drag, vs = (float(a) for a in x)
+    c = _model_constants(p)
+    v1, w1, z1 = _k.transition(v, w, z, log_xi, drag, vs, float(tb_nm), float(h), c)
+    out = np.array(x, float)
+    out[V], out[W], out[Z] = v1, w1, z1
     return out
 
 
 STALE_VARIANCE = 1e12
 """Variance given to a held measurement, so that it carries no information."""
 
-_PERTURB = np.vstack([np.zeros(N_STATES), np.diag(FD_STEPS)])
-"""The base state and one finite-difference step per state, as rows."""
 
-
-def _jacobian(
-    x: np.ndarray, tb_nm: np.ndarray, h: float, p: QuarterVehicleParams
-) -> tuple[np.ndarray, np.ndarray]:
-    """The step and its Jacobian for every filter at once, by forward differences."""
-    f = transition(x[..., None, :] + _PERTURB, tb_nm[..., None], h, p)
-    jac = np.swapaxes((f[..., 1:, :] - f[..., :1, :]) / FD_STEPS[:, None], -1, -2)
-    return f[..., 0, :], jac
+def _model_constants(p: QuarterVehicleParams) -> np.ndarray:
+    """The model's part of the kernels' constants (`_ekf_kernel`)."""
+    c = np.zeros(_k.N_CONSTANTS)
+    c[_k.C_RADIUS] = p.wheel_radius_m
+    c[_k.C_COULOMB] = p.coulomb_friction
+    c[_k.C_STATIC] = p.static_friction
+    c[_k.C_SIGMA0] = p.lugre_stiffness_per_m
+    c[_k.C_SIGMA1] = p.lugre_damping_s_per_m
+    c[_k.C_SIGMA2] = p.lugre_viscous_s_per_m
+    c[_k.C_LOAD_DIST] = p.load_distribution_per_m
+    c[_k.C_NORMAL_LOAD] = p.normal_load_n
+    c[_k.C_MASS] = p.mass_kg
+    c[_k.C_ROLLING] = p.rolling_resistance_s_per_m
+    c[_k.C_GRAVITY] = p.gravity_mps2
+    c[_k.C_DRAG] = p.air_drag_kg_per_m
+    c[_k.C_INERTIA] = p.wheel_inertia_kgm2
+    return c
 
 
 @functools.lru_cache(maxsize=16)
-def _process_noise(cfg: EkfConfig, p: QuarterVehicleParams, h: float) -> np.ndarray:
-    """Process noise per model step of the filter and of the challenger, shape (2, 1, 6, 6)."""
+def _constants(cfg: EkfConfig, p: QuarterVehicleParams) -> np.ndarray:
+    """Every constant the kernels need, of the model and of the filter."""
+    c = _model_constants(p)
+    lo, hi = cfg.stribeck_range_mps
+    c[_k.C_PERIOD] = cfg.period_s
+    c[_k.C_SUBSTEPS] = cfg.substeps
+    c[_k.C_VAR_V] = cfg.speed_sigma_mps**2
+    c[_k.C_VAR_W] = cfg.wheel_sigma_radps**2
+    c[_k.C_LOG_XI_LO], c[_k.C_LOG_XI_HI] = (math.log(a) for a in cfg.xi_range)
+    c[_k.C_VS_LO], c[_k.C_VS_HI] = 0.5 * lo, 2.0 * hi
+    c[_k.C_CHALLENGER_LLR] = cfg.challenger_llr
+    c[_k.C_CHALLENGER_S] = cfg.challenger_s
+    c[_k.C_CHANGE_RATE] = cfg.change_rate_per_s
+    c[_k.C_DOUBT] = cfg.change_doubt
+    c[_k.C_INFLATION] = cfg.inflation
+    c[_k.C_FLOOR] = cfg.model_error_floor
+    c[_k.C_CHALLENGER_DOUBT] = cfg.challenger_doubt
+    c[_k.C_VALID_HALF_WIDTH] = cfg.valid_half_width
+    c[_k.C_XI_LO], c[_k.C_XI_HI] = cfg.xi_range
+    c[_k.C_CHALLENGER_SD] = cfg.challenger_log_xi_sd
+    c[_k.C_Z90] = Z90
+    c[_k.C_STALE] = STALE_VARIANCE
     q = np.zeros((2, N_STATES))
     q[:, V] = cfg.speed_walk_mps2**2
     q[:, W] = (cfg.torque_walk / p.wheel_inertia_kgm2) ** 2
     q[:, Z] = cfg.bristle_walk_mps**2
     q[:, LOG_XI] = (cfg.log_xi_walk**2, cfg.challenger_log_xi_walk**2)
     q[:, DRAG] = cfg.drag_walk**2
-    return (q[:, None, :, None] * np.eye(N_STATES)) * h
-
-
-def _predict(
-    f: Filter, tb_prev: np.ndarray, tb_now: np.ndarray, cfg: EkfConfig, p: QuarterVehicleParams
-) -> Filter:
-    """Every filter over one period, sub-stepped on the torque ramping between samples."""
-    n = cfg.substeps
-    h = cfg.period_s / n
-    q = _process_noise(cfg, p, h)
-    x, cov = f.x, f.p
-    for j in range(n):
-        tb = tb_prev + (j + 0.5) / n * (tb_now - tb_prev)
-        x, jac = _jacobian(x, np.broadcast_to(tb, x.shape[:-1]), h, p)
-        cov = jac @ cov @ np.swapaxes(jac, -1, -2) + q
-    return Filter(x, cov)
-
-
-def _update(
-    f: Filter,
-    v_mps: np.ndarray,
-    wr_radps: np.ndarray,
-    cfg: EkfConfig,
-    fresh_v: np.ndarray | bool = True,
-    fresh_w: np.ndarray | bool = True,
-) -> tuple[Filter, np.ndarray]:
-    """The measurement update on (v, w), which the state holds as its first two entries;
-    returns the filters and the measurements' log likelihoods. A measurement that is not
-    fresh (a held sample) is left out: its variance is made too large to count."""
-    s = f.p[..., :2, :2].copy()
-    s[..., 0, 0] += np.where(fresh_v, cfg.speed_sigma_mps**2, STALE_VARIANCE)
-    s[..., 1, 1] += np.where(fresh_w, cfg.wheel_sigma_radps**2, STALE_VARIANCE)
-    det = s[..., 0, 0] * s[..., 1, 1] - s[..., 0, 1] * s[..., 1, 0]
-    s_inv = np.stack([s[..., 1, 1], -s[..., 0, 1], -s[..., 1, 0], s[..., 0, 0]], axis=-1)
-    s_inv = s_inv.reshape(s.shape) / det[..., None, None]
-    innov = np.stack([v_mps - f.x[..., V], wr_radps - f.x[..., W]], axis=-1)
-    gain = f.p[..., :, :2] @ s_inv
-    x = f.x + (gain @ innov[..., None])[..., 0]
-    cov = f.p - gain @ f.p[..., :2, :]
-    cov = 0.5 * (cov + np.swapaxes(cov, -1, -2))
-    lo, hi = cfg.stribeck_range_mps
-    x[..., STRIBECK] = np.clip(x[..., STRIBECK], 0.5 * lo, 2.0 * hi)
-    x[..., LOG_XI] = np.clip(x[..., LOG_XI], *_LOG_XI_RANGE(cfg.xi_range))
-    ll = -0.5 * np.einsum("...i,...ij,...j->...", innov, s_inv, innov) - 0.5 * np.log(det)
-    return Filter(x, cov), ll
-
-
-@functools.lru_cache(maxsize=4)
-def _LOG_XI_RANGE(xi_range: tuple[float, float]) -> tuple[float, float]:  # noqa: N802
-    return math.log(xi_range[0]), math.log(xi_range[1])
-
-
-def _fresh_xi(f: Filter, cfg: EkfConfig) -> Filter:
-    """The filters with xi's uncertainty reset to its prior and its correlations cut."""
-    cov = f.p.copy()
-    cov[..., LOG_XI, :] = 0.0
-    cov[..., :, LOG_XI] = 0.0
-    cov[..., LOG_XI, LOG_XI] = cfg.challenger_log_xi_sd**2
-    return Filter(f.x.copy(), cov)
+    c[_k.C_Q : _k.C_Q + 12] = q.ravel()
+    c[_k.C_FD : _k.C_FD + N_STATES] = FD_STEPS
+    c.flags.writeable = False
+    return c
 
 
 def initial_state(
@@ -348,17 +297,20 @@ def initial_state(
         *(np.atleast_1d(np.asarray(a, float)) for a in (v_mps, wr_radps, tb_nm))
     )
     b = v.shape[0]
+    c = _constants(cfg, p)
     lo, hi = cfg.stribeck_range_mps
-    x = np.zeros((b, N_STATES))
-    x[:, LOG_XI] = math.log(cfg.xi_start)
-    x[:, STRIBECK] = min(max(p.stribeck_velocity_mps, lo), hi)
+    x = np.zeros((2, b, N_STATES))
+    x[0, :, LOG_XI] = math.log(cfg.xi_start)
+    x[0, :, STRIBECK] = min(max(p.stribeck_velocity_mps, lo), hi)
     spread = max(hi - lo, 1e-6 * hi) / math.sqrt(12.0)
     sd = [10.0, 10.0, 1e-4, cfg.log_xi_start_sd, cfg.drag_prior_sd_kg_per_m, spread]
-    cov = np.broadcast_to(np.diag(np.square(sd)), (b, N_STATES, N_STATES))
-    main, _ = _update(Filter(x, cov.copy()), v, w, cfg)
-    challenger = _fresh_xi(main, cfg)
-    bank = Filter(np.stack([main.x, challenger.x]), np.stack([main.p, challenger.p]))
-    return EkfState(bank, np.zeros(b), np.zeros(b, dtype=int), np.zeros(b), tb.copy())
+    cov = np.zeros((2, b, N_STATES, N_STATES))
+    cov[0] = np.diag(np.square(sd))
+    for k in range(b):
+        _k.update_one(x[0, k], cov[0, k], v[k], w[k], c[_k.C_VAR_V], c[_k.C_VAR_W], c)
+        _k.fresh_xi(x[0, k], cov[0, k], x[1, k], cov[1, k], c)
+    age = np.zeros(b, dtype=np.int64)
+    return EkfState(Filter(x, cov), np.zeros(b), age, np.zeros(b), tb.copy())
 
 
 def step(
@@ -372,74 +324,53 @@ def step(
     fresh_w: ArrayLike | None = None,
 ) -> tuple[EkfState, EkfOutput]:
     """Advance every trace by one period with the measurements at its end; ``fresh_v`` and
-    ``fresh_w`` say which speeds are new samples (default: all)."""
-    v, w, tb = (
-        np.broadcast_to(np.asarray(a, float), state.tb_nm.shape) for a in (v_mps, wr_radps, tb_nm)
-    )
-    bank = _predict(state.bank, state.tb_nm, tb, cfg, p)
-    fv = True if fresh_v is None else np.asarray(fresh_v, bool)
-    fw = True if fresh_w is None else np.asarray(fresh_w, bool)
-    bank, ll = _update(bank, v, w, cfg, fv, fw)
-    x, cov = bank  # new arrays: changed in place below
-    llr = state.llr + ll[1] - ll[0]
-    age = state.age + 1
-    wins = llr > cfg.challenger_llr
-    if wins.any():
-        x[0, wins] = x[1, wins]
-        cov[0, wins] = cov[1, wins]
-    restart = wins | (age * cfg.period_s >= cfg.challenger_s - 1e-12)
-    odds = change_odds(state.odds, llr, age, cfg)
-    # The odds a challenger ends with are the next one's prior; after a win, the odds that
-    # the new filter's xi is the wrong one.
-    odds_next = np.where(wins, 1.0 / odds, odds)
-    odds_next = np.where(restart, odds_next, state.odds)
-    if restart.any():
-        fresh = _fresh_xi(Filter(x[0, restart], cov[0, restart]), cfg)
-        x[1, restart] = fresh.x
-        cov[1, restart] = fresh.p
-        llr = np.where(restart, 0.0, llr)
-        age = np.where(restart, 0, age)
-    new = EkfState(Filter(x, cov), llr, age, odds_next, tb.copy())
-    return new, _output(new, cfg, p)
+    ``fresh_w`` say which speeds are new samples (default: all). The state given is left
+    as it was."""
+    shape = state.tb_nm.shape
+    v, w, tb = (_batch(a, shape, float) for a in (v_mps, wr_radps, tb_nm))
+    fv, fw = (_batch(True if a is None else a, shape, bool) for a in (fresh_v, fresh_w))
+    x, cov = state.bank.x.copy(), state.bank.p.copy()
+    llr, age, odds, tb_prev = (a.copy() for a in (state.llr, state.age, state.odds, state.tb_nm))
+    c = _constants(cfg, p)
+    _k.step(x, cov, llr, age, odds, tb_prev, v, w, tb, fv, fw, c)
+    new = EkfState(Filter(x, cov), llr, age, odds, tb_prev)
+    return new, _output(new, c)
 
 
-ODDS_RANGE = (1e-9, 1e9)
+def _batch(a: ArrayLike, shape: tuple[int, ...], dtype: type) -> np.ndarray:
+    """An input as a contiguous array of the batch's shape and type (one kernel signature)."""
+    if isinstance(a, (float, int, bool, np.bool_)):
+        return np.full(shape, a, dtype)
+    arr: np.ndarray = np.asarray(a, dtype)
+    if arr.shape != shape:
+        arr = np.broadcast_to(arr, shape)
+    return np.ascontiguousarray(arr)
+
+
+ODDS_RANGE = (_k.ODDS_LO, _k.ODDS_HI)
 
 
 def change_odds(prior: np.ndarray, llr: np.ndarray, age: np.ndarray, cfg: EkfConfig) -> np.ndarray:
     """Posterior odds that xi is no longer the filter's: the prior odds when the challenger
-    started, plus the chance of a change since, times the challenger's likelihood ratio."""
-    lead = np.exp(np.clip(llr, -50.0, 50.0))
-    odds = (prior + cfg.change_rate_per_s * age * cfg.period_s) * lead
-    return np.clip(odds, *ODDS_RANGE)
+    started, plus the chance of a change since, times the challenger's likelihood ratio
+    (held inside `ODDS_RANGE`)."""
+    c = np.zeros(_k.N_CONSTANTS)
+    c[_k.C_CHANGE_RATE] = cfg.change_rate_per_s
+    c[_k.C_PERIOD] = cfg.period_s
+    args = np.broadcast_arrays(*(np.asarray(a, float) for a in (prior, llr, age)))
+    flat = (a.ravel() for a in args)
+    return np.array([_k.change_odds(a, b, n, c) for a, b, n in zip(*flat, strict=True)])
 
 
-def _output(state: EkfState, cfg: EkfConfig, p: QuarterVehicleParams) -> EkfOutput:
-    x, cov = state.bank.x, state.bank.p
-    log_xi = x[0, :, LOG_XI]
-    sd = np.sqrt(
-        cfg.inflation**2 * np.maximum(cov[0, :, LOG_XI, LOG_XI], 0.0) + cfg.model_error_floor**2
-    )
-    xi = np.exp(log_xi)
-    lo = np.exp(log_xi - Z90 * sd)
-    hi = np.exp(log_xi + Z90 * sd)
-    vr = x[0, :, V] - p.wheel_radius_m * x[0, :, W]
-    level = stribeck(vr, p, np.maximum(x[0, :, STRIBECK], 1e-3))
-    # The agile challenger follows a change of surface within milliseconds; until it has
-    # won, a challenger far outside the band says the band may no longer hold.
-    gap = np.abs(x[1, :, LOG_XI] - log_xi)
-    odds = change_odds(state.odds, state.llr, state.age, cfg)
-    doubt = cfg.change_doubt / (1.0 - cfg.change_doubt) if cfg.change_doubt < 1.0 else math.inf
-    # xi held at an end of its range is the range's, not the data's.
-    xi_lo, xi_hi = cfg.xi_range
-    valid = (
-        (xi > xi_lo * (1.0 + 1e-9))
-        & (xi < xi_hi * (1.0 - 1e-9))
-        & (0.5 * (hi - lo) / xi <= cfg.valid_half_width)
-        & (gap <= cfg.challenger_doubt * Z90 * sd)
-        & (odds <= doubt)
-    )
-    return EkfOutput(xi, lo, hi, sd, valid, vr, level / xi)
+def _output(state: EkfState, c: np.ndarray) -> EkfOutput:
+    """The published estimates of the filters; ``c``: the kernels' constants."""
+    b = state.tb_nm.shape[0]
+    out = np.empty((6, b))
+    valid = np.empty(b, dtype=bool)
+    x, cov = state.bank
+    _k.output(x, cov, state.llr, state.age, state.odds, c, out, valid)
+    xi, lo, hi, sd, vr, mu = out
+    return EkfOutput(xi, lo, hi, sd, valid, vr, mu)
 
 
 def run(
@@ -457,7 +388,7 @@ def run(
     cols = {k: np.zeros(v.shape) for k in keys}
     valid = np.zeros(v.shape, dtype=bool)
     state = initial_state(cfg, p, v[:, 0], w[:, 0], tb[:, 0])
-    out = _output(state, cfg, p)
+    out = _output(state, _constants(cfg, p))
     for k in range(n):
         if k > 0:
             state, out = step(state, v[:, k], w[:, k], tb[:, k], cfg, p)

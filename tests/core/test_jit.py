@@ -1,0 +1,68 @@
+"""The compiled kernels and their plain-Python fallback give the same numbers."""
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from estimator_svc.core import _jit
+
+# One drive through the joint filter at 1 kHz (one model step a period) and at 100 Hz (ten),
+# a brake torque that ramps and a surface that the filter must find: every branch of the
+# kernels (the challenger's restarts and wins, clipped states, held samples) is taken.
+SCRIPT = """
+import sys
+import numpy as np
+from estimator_svc.core import ekf, _jit
+from estimator_svc.core.params import paper_parameters
+
+p = paper_parameters()
+rng = np.random.default_rng(7)
+out = {"compiled": np.array(_jit.COMPILED)}
+for rate in (1000.0, 100.0):
+    cfg = ekf.EkfConfig(period_s=1 / rate, speed_sigma_mps=0.05, wheel_sigma_radps=0.02)
+    n = int(1.5 * rate)
+    t = np.arange(n) / rate
+    v = 25 - 0.5 * t + 0.05 * rng.standard_normal(n)
+    slip = np.where(t < 0.7, 0.05, 0.4)
+    w = (25 - 0.5 * t - slip) / p.wheel_radius_m + 0.02 * rng.standard_normal(n)
+    tb = 150 + 80 * np.sin(3 * t)
+    state = ekf.initial_state(cfg, p, v[0], w[0], tb[0])
+    for k in range(1, n):
+        state, o = ekf.step(state, v[k], w[k], tb[k], cfg, p, fresh_w=bool(k % 3))
+        for name, value in zip(o._fields, o):
+            out.setdefault(f"{name}{int(rate)}", []).append(np.asarray(value, float)[0])
+    out[f"x{int(rate)}"] = state.bank.x
+    out[f"p{int(rate)}"] = state.bank.p
+np.savez(sys.argv[1], **{k: np.asarray(v) for k, v in out.items()})
+"""
+
+
+def _run(tmp_path: Path, name: str, disable: bool) -> dict[str, np.ndarray]:
+    env = {**os.environ, "NUMBA_DISABLE_JIT": "1" if disable else "0"}
+    path = tmp_path / f"{name}.npz"
+    subprocess.run([sys.executable, "-c", SCRIPT, str(path)], env=env, check=True, timeout=600)
+    with np.load(path) as data:
+        return {k: data[k] for k in data.files}
+
+
+def test_the_installed_package_compiles_its_kernels() -> None:
+    # numba is a dependency: a slow interpreted filter in the service would be a silent
+    # loss of real time (400 us a period at 1 kHz), so an installation without it fails here.
+    assert _jit.COMPILED
+
+
+def test_compiled_and_interpreted_kernels_agree_bit_for_bit(tmp_path: Path) -> None:
+    compiled = _run(tmp_path, "compiled", disable=False)
+    plain = _run(tmp_path, "plain", disable=True)
+    assert compiled.pop("compiled") and not plain.pop("compiled")
+    assert compiled.keys() == plain.keys()
+    # Bit for bit: Numba compiles without fast-math, so the same IEEE operations in the same
+    # order, and the same libm for exp, expm1, log and sqrt, give the same doubles.
+    for key in compiled:
+        np.testing.assert_array_equal(compiled[key], plain[key], err_msg=key)
+    # The drive moved the filter: the comparison is not of two untouched priors.
+    assert np.ptp(compiled["xi1000"]) > 0.1
+    assert compiled["valid1000"].any()
