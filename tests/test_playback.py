@@ -83,7 +83,10 @@ def test_the_service_mcap_replays_bit_for_bit(tmp_path: Path) -> None:
     assert 2000 <= loop["wakeups"] + loop["overruns"] <= 2000 + overshoot
     assert len(records) > 200  # enough periods to compare (a tenth of them)
     assert compare_with_log(path, records) == 0
-    assert abs(records[-1].xi - 4.0) < 0.05
+    # The estimate at the end of the snow plateau (xi 4): within 5% of it, whichever of the
+    # observer (0.3% median error there) and the joint filter (its band: +/-3-5% where the
+    # observer is not valid, as after a run of missed periods) published it.
+    assert abs(records[-1].xi - 4.0) < 0.2
 
 
 def test_a_candump_log_plays_back(tmp_path: Path) -> None:

@@ -141,7 +141,6 @@ def run_on_virtual_bus(
     ecu_bus = can.Bus(receive_own_messages=False, **mk)
     svc = Service(cfg, bus=svc_bus)
     est_id = svc.mapping.estimate.frame_id if svc.mapping.estimate else -1
-    listener = can.Bus(receive_own_messages=False, **mk)
     records: list[TickRecord] = []
 
     def record(rec: TickRecord) -> None:
@@ -153,23 +152,24 @@ def run_on_virtual_bus(
     if service_ready is not None:
         service_ready(svc)
     stop = stop or threading.Event()
-    frames: list[tuple[float, dict[str, float]]] = []
-    est_db = svc.mapping.estimate.db if svc.mapping.estimate else None
+    # The estimate frames as the service sends them, decoded after the run: a listening bus
+    # would cost a copy of every ECU frame (python-can's virtual bus copies each message
+    # for each receiver), and its thread the interpreter's time.
+    sent: list[tuple[float, bytes]] = []
+    send = svc_bus.send
 
-    def listen() -> None:
-        while not stop.is_set():
-            msg = listener.recv(0.05)
-            if msg is not None and est_db is not None and msg.arbitration_id == est_id:
-                decoded = est_db.decode(msg.data, decode_choices=False)
-                frames.append((msg.timestamp, {k: float(v) for k, v in decoded.items()}))
+    def send_and_keep(msg: can.Message, timeout: float | None = None) -> None:
+        send(msg, timeout)
+        if msg.arbitration_id == est_id:
+            sent.append((time.time(), bytes(msg.data)))
+
+    svc_bus.send = send_and_keep  # type: ignore[method-assign]
 
     old_switch = sys.getswitchinterval()
     sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
     svc_thread = threading.Thread(target=svc.run, name="service", daemon=True)
-    lst_thread = threading.Thread(target=listen, name="listener", daemon=True)
     try:
         svc_thread.start()
-        lst_thread.start()
         time.sleep(SERVICE_LEAD_S)
         ecu.run(ecu_bus, stop)
         if stop.is_set():  # ended early: the run is as long as the ECU sent
@@ -179,10 +179,14 @@ def run_on_virtual_bus(
         svc.stop()
         svc_thread.join(timeout=5.0)
         stop.set()
-        lst_thread.join(timeout=1.0)
-        for b in (svc_bus, ecu_bus, listener):
+        for b in (svc_bus, ecu_bus):
             b.shutdown()
         sys.setswitchinterval(old_switch)
+    est_db = svc.mapping.estimate.db if svc.mapping.estimate else None
+    frames: list[tuple[float, dict[str, float]]] = []
+    for stamp, data in sent if est_db is not None else ():
+        decoded = est_db.decode(data, decode_choices=False)
+        frames.append((stamp, {k: float(v) for k, v in decoded.items()}))
     fields = dict(svc.mapping.estimate.fields) if svc.mapping.estimate else {}
     return BusRun(records, frames, fields, ecu, svc.summary(), len(frames), duration)
 

@@ -39,6 +39,6 @@ def kernel(func: F) -> F:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         try:
-            return cast(F, numba.njit(cache=True, nogil=True)(func))
+            return cast(F, numba.njit(cache=True)(func))
         except RuntimeError:  # no writable cache directory
-            return cast(F, numba.njit(nogil=True)(func))
+            return cast(F, numba.njit()(func))

@@ -253,9 +253,26 @@ def _model_constants(p: QuarterVehicleParams) -> np.ndarray:
     return c
 
 
-@functools.lru_cache(maxsize=16)
+_CONSTANTS: dict[tuple[int, int], tuple[EkfConfig, QuarterVehicleParams, np.ndarray]] = {}
+"""The kernels' constants per (configuration, parameters) object: hashing the two frozen
+dataclasses on every step would cost more than the step's arithmetic. The entries hold
+their keys' objects, so no id is reused while cached."""
+
+
 def _constants(cfg: EkfConfig, p: QuarterVehicleParams) -> np.ndarray:
     """Every constant the kernels need, of the model and of the filter."""
+    key = (id(cfg), id(p))
+    hit = _CONSTANTS.get(key)
+    if hit is not None and hit[0] is cfg and hit[1] is p:
+        return hit[2]
+    if len(_CONSTANTS) >= 64:
+        _CONSTANTS.clear()
+    c = _make_constants(cfg, p)
+    _CONSTANTS[key] = (cfg, p, c)
+    return c
+
+
+def _make_constants(cfg: EkfConfig, p: QuarterVehicleParams) -> np.ndarray:
     c = _model_constants(p)
     lo, hi = cfg.stribeck_range_mps
     c[_k.C_PERIOD] = cfg.period_s
@@ -335,6 +352,15 @@ def step(
     _k.step(x, cov, llr, age, odds, tb_prev, v, w, tb, fv, fw, c)
     new = EkfState(Filter(x, cov), llr, age, odds, tb_prev)
     return new, _output(new, c)
+
+
+def warm_up(cfg: EkfConfig, p: QuarterVehicleParams) -> None:
+    """Run every kernel once, so that a compiled one is ready before a loop's first period
+    (a first call compiles it, or loads it from Numba's cache: a few seconds, or a tenth)."""
+    state = initial_state(cfg, p, 20.0, 20.0 / p.wheel_radius_m, 0.0)
+    step(state, 20.0, 20.0 / p.wheel_radius_m, 10.0, cfg, p)
+    transition(state.bank.x[0, 0], 10.0, cfg.period_s, p)
+    change_odds(np.zeros(1), np.zeros(1), np.zeros(1), cfg)
 
 
 def _batch(a: ArrayLike, shape: tuple[int, ...], dtype: type) -> np.ndarray:

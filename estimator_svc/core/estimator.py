@@ -350,6 +350,9 @@ def build_estimator(config: EstimatorConfig, params: QuarterVehicleParams) -> Es
     se = sigma_o * math.sqrt(c / (2.0 - c))
     slow_decay = math.exp(-2.0 * h / design.other_error_time_s)
     slow_scale = 1.0 if config.sliding is SlidingOutput.WHEEL_SPEED else r
+    if config.joint is not None:
+        # Compiled (or loaded from the cache) here, not in the loop's first period.
+        ekf.warm_up(config.joint, params)
     return Estimator(
         config=config,
         params=params,
@@ -465,26 +468,20 @@ def fuse(o: rec.Estimate, e: ekf.EkfOutput, scalar: bool) -> rec.Estimate:
     """The observer's estimate and the joint filter's as one: the observer's where it is
     valid (past the lock torque it is the more accurate: 0.2-0.4% against 0.8-1.4% in hard
     braking), else the joint filter's; not valid where the two bands exclude each other,
-    since one of them then fails to hold xi."""
-    o_lo, o_hi = np.asarray(o.xi_lo, float), np.asarray(o.xi_hi, float)
-    o_valid = np.asarray(o.valid, bool)
-    disjoint = (o_hi < e.xi_lo) | (e.xi_hi < o_lo)
-    use_o = o_valid
-    valid = (o_valid | e.valid) & ~disjoint
-
-    def pick(a: _num.FloatOrArray, b: np.ndarray) -> _num.FloatOrArray:
-        out = np.where(use_o, np.asarray(a, float), b)
-        return float(out[0]) if scalar else out
-
+    since one of them then fails to hold xi. ``scalar``: one trace, as floats and bools."""
+    if scalar:
+        e = ekf.EkfOutput(*(a.item() for a in e))
+    use_o = o.valid
+    disjoint = (o.xi_hi < e.xi_lo) | (e.xi_hi < o.xi_lo)
     return rec.Estimate(
-        xi=pick(o.xi, e.xi),
-        xi_lo=pick(o.xi_lo, e.xi_lo),
-        xi_hi=pick(o.xi_hi, e.xi_hi),
-        mu=pick(o.mu, e.mu),
+        xi=_num.where(use_o, o.xi, e.xi),
+        xi_lo=_num.where(use_o, o.xi_lo, e.xi_lo),
+        xi_hi=_num.where(use_o, o.xi_hi, e.xi_hi),
+        mu=_num.where(use_o, o.mu, e.mu),
         f3=o.f3,
         observable=o.observable,
-        valid=bool(valid[0]) if scalar else valid,
-        rel_std=pick(o.rel_std, e.rel_std),
+        valid=(o.valid | e.valid) & _num.logical_not(disjoint),
+        rel_std=_num.where(use_o, o.rel_std, e.rel_std),
     )
 
 
