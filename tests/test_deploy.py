@@ -65,6 +65,7 @@ ACCEPTED_EXPOSURES = {
     "IPAddressDeny": "loopback stays open for Zenoh",
     "UMask": "logs are group-readable for group estimator",
     "SystemCallFilter_resources": "mbind (OpenBLAS), sched_setaffinity/sched_setscheduler",
+    "MemoryDenyWriteExecute": "Numba's JIT compiles the joint filter's kernels",
 }
 """The exposures systemd-analyze still counts, each for a reason the unit's comments give."""
 
@@ -166,7 +167,8 @@ def test_unit_contract() -> None:
     assert _values(e, svc, "CapabilityBoundingSet") == [""]
     assert _values(e, svc, "AmbientCapabilities") == [""]
     assert _values(e, svc, "PrivateNetwork") == []
-    assert _values(e, svc, "MemoryDenyWriteExecute") == ["yes"]
+    # Numba's JIT needs writable memory made executable (the unit says why it is off).
+    assert _values(e, svc, "MemoryDenyWriteExecute") == []
     assert _values(e, svc, "RestrictRealtime") == ["yes"]
     families = " ".join(_values(e, svc, "RestrictAddressFamilies")).split()
     assert set(families) == {"AF_CAN", "AF_UNIX", "AF_INET", "AF_INET6", "AF_NETLINK"}

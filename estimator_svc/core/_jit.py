@@ -22,7 +22,9 @@ F = TypeVar("F", bound=Callable[..., object])
 numba: Any
 try:  # pragma: no cover - which branch runs depends on the installation
     import numba
-except ImportError:
+except (ImportError, OSError):
+    # OSError: Numba checks at import that the process may run code it writes, which a
+    # W^X policy (systemd's MemoryDenyWriteExecute=, SELinux's deny_execmem) refuses.
     numba = None
 
 COMPILED = numba is not None and not numba.config.DISABLE_JIT

@@ -40,6 +40,7 @@ from estimator_svc.adapters.can.tx import FrameEncoder
 from estimator_svc.adapters.output_worker import OutputWorker, WorkerLog, WorkerZenoh
 from estimator_svc.adapters.sdnotify import Notifier, WatchdogPinger, watchdog_period_s
 from estimator_svc.adapters.zenoh_out import ZenohOutput, redact_secrets
+from estimator_svc.core import _jit
 from estimator_svc.core import estimator as est_mod
 from estimator_svc.core.design import declared_noise
 from estimator_svc.core.ground_speed import GroundSpeed
@@ -229,6 +230,11 @@ def build_estimator(cfg: ServiceConfig) -> est_mod.Estimator:
     ecfg = replace(ecfg, recovery=recovery)
     if cfg.estimator.xi_filter == "joint":
         ecfg = est_mod.with_joint(ecfg)
+        if not _jit.COMPILED:
+            log.warning(
+                "the joint filter runs as plain Python (Numba is missing, or the process may"
+                " not run code it compiles): 8 times its compiled cost a period at 1 kHz, 70 at 100 Hz"
+            )
     return est_mod.build_estimator(ecfg, cfg.vehicle)
 
 

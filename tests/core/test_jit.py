@@ -66,3 +66,30 @@ def test_compiled_and_interpreted_kernels_agree_bit_for_bit(tmp_path: Path) -> N
     # The drive moved the filter: the comparison is not of two untouched priors.
     assert np.ptp(compiled["xi1000"]) > 0.1
     assert compiled["valid1000"].any()
+
+
+# The process refuses itself executable memory that was writable (prctl PR_SET_MDWE, as
+# systemd's MemoryDenyWriteExecute= does by seccomp), then builds the service's estimator.
+W_X_SCRIPT = """
+import ctypes, logging, sys
+libc = ctypes.CDLL(None, use_errno=True)
+PR_SET_MDWE, PR_MDWE_REFUSE_EXEC_GAIN = 65, 1
+if libc.prctl(PR_SET_MDWE, PR_MDWE_REFUSE_EXEC_GAIN, 0, 0, 0) != 0:
+    sys.exit(f"prctl(PR_SET_MDWE) failed: errno {ctypes.get_errno()}")
+logging.basicConfig(level=logging.WARNING, stream=sys.stderr)
+from estimator_svc.core import _jit, observer as obs, estimator as est_mod
+from estimator_svc.runtime import config, service
+est = service.build_estimator(config.load())
+state = est_mod.initial_state(est, obs.Measurement(25.0, 83.0, 100.0, True))
+state, out = est_mod.step(state, obs.Measurement(25.0, 82.9, 110.0, True), est)
+print(_jit.COMPILED, out.estimate.xi > 0.0)
+"""
+
+
+def test_where_the_jit_is_refused_the_kernels_run_as_python_and_the_service_says_so() -> None:
+    res = subprocess.run(
+        [sys.executable, "-c", W_X_SCRIPT], capture_output=True, text=True, timeout=300
+    )
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.split() == ["False", "True"]
+    assert "the joint filter runs as plain Python" in res.stderr
