@@ -233,7 +233,8 @@ def build_estimator(cfg: ServiceConfig) -> est_mod.Estimator:
         if not _jit.COMPILED:
             log.warning(
                 "the joint filter runs as plain Python (Numba is missing, or the process may"
-                " not run code it compiles): 8 times its compiled cost a period at 1 kHz, 70 at 100 Hz"
+                " not run code it compiles): 8 times its compiled cost a period at 1 kHz,"
+                " 70 times at 100 Hz"
             )
     return est_mod.build_estimator(ecfg, cfg.vehicle)
 
