@@ -41,6 +41,7 @@ CONFIG_DIR=/etc/estimator-svc
 CONFIG=$CONFIG_DIR/estimator.toml
 LOG_DIR=/var/log/estimator-svc
 STATE_DIR=/var/lib/estimator-svc
+CACHE_DIR=/var/cache/estimator-svc
 SVC_USER=estimator
 NOLOGIN=/usr/sbin/nologin
 CAN_FILES="estimator-svc-can0.network"
@@ -131,7 +132,7 @@ remove() {
     case "$1" in
     "$ROOT$PREFIX" | "$ROOT$UNIT_DIR/$UNIT" | "$ROOT$UNIT_DIR/$UNIT.d" | \
         "$ROOT$NETWORK_DIR"/estimator-svc-* | "$ROOT$CONFIG_DIR" | "$ROOT$LOG_DIR" | \
-        "$ROOT$STATE_DIR") ;;
+        "$ROOT$STATE_DIR" | "$ROOT$CACHE_DIR") ;;
     *) die "refusing to remove $1" ;;
     esac
     if [ -e "$1" ] || [ -L "$1" ]; then
@@ -277,7 +278,12 @@ check_config() {
         say "warning: no estimator-svc to check $ROOT$CONFIG with"
         return 0
     fi
-    "$svc" check-config "$ROOT$CONFIG" ||
+    # check-config builds the estimator, and with it compiles the joint filter's kernels:
+    # into the unit's cache directory (NUMBA_CACHE_DIR there too), so that the service's first
+    # start loads them instead of compiling. systemd gives the directory to the service's
+    # user when it starts (CacheDirectory=).
+    install -d -m 0750 "$ROOT$CACHE_DIR"
+    NUMBA_CACHE_DIR="$ROOT$CACHE_DIR" "$svc" check-config "$ROOT$CONFIG" ||
         die "$ROOT$CONFIG does not pass check-config: fix it before starting the service"
 }
 
@@ -351,6 +357,7 @@ do_uninstall() {
         fi
     done
     remove "$ROOT$PREFIX"
+    remove "$ROOT$CACHE_DIR"
     if user_exists; then
         # shellcheck disable=SC2046
         host userdel $(root_opt --root=) "$SVC_USER"

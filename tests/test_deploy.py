@@ -300,7 +300,12 @@ def test_install_is_idempotent_and_uninstall_keeps_config_and_logs(
         "etc/estimator-svc/estimator.toml",
         *(f"etc/systemd/network/{n}" for n in NETWORK_FILES),
     }
-    assert _files(root) == installed
+    # check-config compiled the joint filter's kernels into the unit's cache directory
+    # (Numba's index and object files), for the service's first start to load.
+    files = _files(root)
+    cache = {f for f in files if f.startswith("var/cache/estimator-svc/")}
+    assert cache and all(f.endswith((".nbi", ".nbc")) for f in cache), sorted(cache)
+    assert files - cache == installed
     for rel in installed - {"etc/estimator-svc/estimator.toml"}:
         assert (root / rel).read_bytes() == (DEPLOY / Path(rel).name).read_bytes()
         assert stat.S_IMODE((root / rel).stat().st_mode) == 0o644
