@@ -519,8 +519,9 @@ def test_watchdog_restarts_a_stopped_process(run: Run) -> None:
     # What the watchdog and Restart= contribute: from the STOP to the new process.
     assert t_exec - t_stop <= watchdog + restart + RESTART_SLACK_S, (t_stop, t_exec)
     # From there to active again is an ordinary start-up (READY=1 of the new process), bounded
-    # by the unit's TimeoutStartSec=, not by the watchdog: in UML it takes 5-18 s, depending on
-    # the host's load (imports under ptrace); on a gateway about a second.
+    # by the unit's TimeoutStartSec=, not by the watchdog: in UML it takes 5-40 s, depending on
+    # the host's load (imports under ptrace, Numba loading its cached kernels); on a gateway
+    # about a second.
     assert t_exec < t_active <= t_exec + seconds(unit_setting("TimeoutStartSec")), (
         t_exec,
         t_active,
