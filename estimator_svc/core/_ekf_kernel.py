@@ -61,6 +61,13 @@ ODDS_LO, ODDS_HI = 1e-9, 1e9
 
 
 @kernel
+def stribeck(vr: float, vs: float, c: np.ndarray) -> float:
+    """The Stribeck curve h(vr) with the Stribeck velocity ``vs`` (`model.stribeck`)."""
+    ratio = abs(vr) / max(vs, 1e-3)
+    return c[C_COULOMB] + (c[C_STATIC] - c[C_COULOMB]) * math.exp(-math.sqrt(ratio))
+
+
+@kernel
 def transition(
     v: float, w: float, z: float, log_xi: float, drag: float, vs: float, tb: float, h: float,
     c: np.ndarray,
@@ -71,8 +78,7 @@ def transition(
     r = c[C_RADIUS]
     vr = v - r * w
     vr_abs = abs(vr)
-    ratio = vr_abs / max(vs, 1e-3)
-    level = c[C_COULOMB] + (c[C_STATIC] - c[C_COULOMB]) * math.exp(-math.sqrt(ratio))
+    level = stribeck(vr_abs, vs, c)
     rate = c[C_SIGMA0] * math.exp(log_xi) * vr_abs / level + c[C_LOAD_DIST] * r * abs(w)
     # z' = vr - rate z over h: z1 = z + (vr - rate z) phi, phi = (1 - e^(-rate h)) / rate,
     # which tends to h as the rate vanishes.
@@ -199,8 +205,7 @@ def output(x: np.ndarray, p: np.ndarray, llr: np.ndarray, age: np.ndarray, odds:
         lo = math.exp(log_xi - c[C_Z90] * sd)
         hi = math.exp(log_xi + c[C_Z90] * sd)
         vr = x[0, b, 0] - c[C_RADIUS] * x[0, b, 1]
-        ratio = abs(vr) / max(x[0, b, 5], 1e-3)
-        level = c[C_COULOMB] + (c[C_STATIC] - c[C_COULOMB]) * math.exp(-math.sqrt(ratio))
+        level = stribeck(vr, x[0, b, 5], c)
         # The agile challenger follows a change of surface within milliseconds; until it
         # has won, a challenger far outside the band says the band may no longer hold.
         gap = abs(x[1, b, 3] - log_xi)

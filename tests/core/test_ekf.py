@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from estimator_svc.core import ekf
+from estimator_svc.core.model import stribeck
 from estimator_svc.core.params import paper_parameters
 from sim_ecu.scenarios import (
     NoiseModel,
@@ -176,3 +177,16 @@ def test_the_odds_of_a_change_grow_where_the_data_cannot_tell_and_fall_where_the
     assert silent[0] == pytest.approx(0.01 + cfg.change_rate_per_s * cfg.challenger_s)
     confirmed = ekf.change_odds(prior, np.array([-5.0]), age, cfg)
     assert confirmed[0] == pytest.approx(silent[0] * math.exp(-5.0))
+
+
+def test_the_kernels_stribeck_curve_is_the_models() -> None:
+    from estimator_svc.core import _ekf_kernel
+
+    p = paper_parameters()
+    c = ekf._model_constants(p)
+    # The kernel's copy of the curve (Numba cannot call model.stribeck) against the model's,
+    # over slips from rolling to locked and Stribeck velocities across the prior's range: the
+    # same formula, so equal to rounding (1e-15 relative).
+    for vr in (0.0, 1e-4, 0.05, -0.3, 2.0, 25.0):
+        for vs in (5.0, 12.5, 15.0):
+            assert _ekf_kernel.stribeck(vr, vs, c) == pytest.approx(stribeck(vr, p, vs), rel=1e-15)
