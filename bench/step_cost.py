@@ -133,8 +133,6 @@ def main() -> int:
             ("1 kHz, wheel speed 100 Hz", 1000.0, 10),
         ):
             n = steps if rate == 1000.0 else max(steps // 10, 50)
-            if joint:
-                n = max(n // 4, 50)
             r = time_single(kind, rate, n, reps, every, joint)
             single.append({"estimator": name, "case": label, **r})
             print(f"{name:22s} {label:28s} {r['best_us']:9.1f} {r['median_us']:10.1f}")

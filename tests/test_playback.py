@@ -83,10 +83,14 @@ def test_the_service_mcap_replays_bit_for_bit(tmp_path: Path) -> None:
     assert 2000 <= loop["wakeups"] + loop["overruns"] <= 2000 + overshoot
     assert len(records) > 200  # enough periods to compare (a tenth of them)
     assert compare_with_log(path, records) == 0
-    # The estimate at the end of the snow plateau (xi 4): within 5% of it, whichever of the
-    # observer (0.3% median error there) and the joint filter (its band: +/-3-5% where the
-    # observer is not valid, as after a run of missed periods) published it.
-    assert abs(records[-1].xi - 4.0) < 0.2
+    # The estimate at the end of the snow plateau (xi 4): its 90% band holds the truth,
+    # whichever of the observer and the joint filter published it (coverage on this plateau:
+    # 100% for both, `docs/results.md`), and it is within 1.25% of it where valid (the
+    # median errors there are 0.3%).
+    last = records[-1]
+    assert last.xi_lo <= 4.0 <= last.xi_hi, last
+    if last.valid:
+        assert abs(last.xi - 4.0) < 0.05, last
 
 
 def test_a_candump_log_plays_back(tmp_path: Path) -> None:

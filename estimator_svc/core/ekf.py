@@ -27,7 +27,6 @@ The service runs it beside the observer with ``[estimator] xi_filter = "joint"``
 
 from __future__ import annotations
 
-import functools
 import math
 from dataclasses import dataclass
 from typing import NamedTuple
@@ -153,14 +152,14 @@ class EkfConfig:
         if not 0.0 < lo <= hi:
             raise ValueError(f"ekf stribeck_range_mps must be 0 < lo <= hi, got {lo!r}, {hi!r}")
 
-    @functools.cached_property
+    @property
     def torque_walk(self) -> float:
         """The unmodelled torque on the wheel [N m per sqrt(s)]."""
         if self.torque_walk_nm is not None:
             return self.torque_walk_nm
         return 0.05 * max(self.period_s * 1e3, 1.0) ** math.log10(2.0)
 
-    @functools.cached_property
+    @property
     def inflation(self) -> float:
         """The factor on xi's standard deviation in the published band."""
         if self.band_inflation is not None:
@@ -168,7 +167,7 @@ class EkfConfig:
         period_ms = self.period_s * 1e3
         return min(max(1.3 + 0.7 * math.log10(max(period_ms, 1e-9)), 1.3), 2.0)
 
-    @functools.cached_property
+    @property
     def substeps(self) -> int:
         """Model steps per period."""
         return max(1, math.ceil(self.period_s / MAX_INTERNAL_STEP_S - 1e-9))
@@ -373,13 +372,10 @@ def _batch(a: ArrayLike, shape: tuple[int, ...], dtype: type) -> np.ndarray:
     return np.ascontiguousarray(arr)
 
 
-ODDS_RANGE = (_k.ODDS_LO, _k.ODDS_HI)
-
-
 def change_odds(prior: np.ndarray, llr: np.ndarray, age: np.ndarray, cfg: EkfConfig) -> np.ndarray:
     """Posterior odds that xi is no longer the filter's: the prior odds when the challenger
     started, plus the chance of a change since, times the challenger's likelihood ratio
-    (held inside `ODDS_RANGE`)."""
+    (held inside [1e-9, 1e9])."""
     c = np.zeros(_k.N_CONSTANTS)
     c[_k.C_CHANGE_RATE] = cfg.change_rate_per_s
     c[_k.C_PERIOD] = cfg.period_s
