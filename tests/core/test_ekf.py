@@ -147,8 +147,8 @@ def test_a_batch_gives_each_trace_what_it_gets_alone() -> None:
     )
     for i, m in enumerate(ms):
         alone = ekf.run(cfg, p, m.v_mps[:n], m.wr_radps[:n], m.tb_nm[:n])
-        # The same arithmetic on stacked arrays: equal to round-off.
-        np.testing.assert_allclose(batch["xi"][i], alone["xi"], rtol=1e-12)
+        # The kernels loop over the traces with the same operations: bit for bit.
+        np.testing.assert_array_equal(batch["xi"][i], alone["xi"])
         np.testing.assert_array_equal(batch["valid"][i], alone["valid"])
 
 
