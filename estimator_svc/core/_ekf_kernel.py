@@ -50,12 +50,13 @@ from ._jit import kernel
     C_CHALLENGER_SD,
     C_Z90,
     C_STALE,
-) = range(34)
-C_Q = 34
+    C_CONFIRM_WIDTH,
+) = range(35)
+C_Q = 35
 """Process noise per second, 12 entries: the filter's diagonal, then the challenger's."""
-C_FD = 46
+C_FD = 47
 """Finite-difference steps of the Jacobian, 6 entries."""
-N_CONSTANTS = 52
+N_CONSTANTS = 53
 
 ODDS_LO, ODDS_HI = 1e-9, 1e9
 
@@ -178,6 +179,18 @@ def change_odds(prior: float, llr: float, age: float, c: np.ndarray) -> float:
 
 
 @kernel
+def evidence(llr: float, var_log_xi: float, c: np.ndarray) -> float:
+    """The challenger's log-likelihood lead as evidence on the change odds: a challenger
+    whose own band on xi is wider than `EkfConfig.confirm_half_width` has seen too little
+    to confirm the filter's xi, so its lead may raise the odds but not lower them (an agile
+    challenger loses likelihood to its own spread where the data say little, which would
+    otherwise read as the data confirming the filter)."""
+    if c[C_Z90] * math.sqrt(max(var_log_xi, 0.0)) > c[C_CONFIRM_WIDTH]:
+        return max(llr, 0.0)
+    return llr
+
+
+@kernel
 def fresh_xi(x: np.ndarray, p: np.ndarray, x_to: np.ndarray, p_to: np.ndarray,
              c: np.ndarray) -> None:  # fmt: skip
     """Copy a filter into ``x_to``, ``p_to`` with xi's uncertainty reset and its
@@ -209,7 +222,7 @@ def output(x: np.ndarray, p: np.ndarray, llr: np.ndarray, age: np.ndarray, odds:
         # The agile challenger follows a change of surface within milliseconds; until it
         # has won, a challenger far outside the band says the band may no longer hold.
         gap = abs(x[1, b, 3] - log_xi)
-        o = change_odds(odds[b], llr[b], age[b], c)
+        o = change_odds(odds[b], evidence(llr[b], p[1, b, 3, 3], c), age[b], c)
         # xi held at an end of its range is the range's, not the data's.
         valid[b] = (
             xi > c[C_XI_LO] * (1.0 + 1e-9)
@@ -257,7 +270,7 @@ def step(x: np.ndarray, p: np.ndarray, llr: np.ndarray, age: np.ndarray, odds: n
                     p[0, b, i, k] = p[1, b, i, k]
         restart = wins or new_age * c[C_PERIOD] >= c[C_CHALLENGER_S] - 1e-12
         if restart:
-            o = change_odds(odds[b], lead, new_age, c)
+            o = change_odds(odds[b], evidence(lead, p[1, b, 3, 3], c), new_age, c)
             # The odds a challenger ends with are the next one's prior; after a win, the
             # odds that the new filter's xi is the wrong one.
             odds[b] = 1.0 / o if wins else o

@@ -100,6 +100,11 @@ class EkfConfig:
         filter's exceeds this. The challengers' likelihood ratios carry it from one to the
         next: where the data cannot tell a change (too little excitation), it grows at
         `change_rate_per_s`, and where they confirm the filter's xi it falls.
+    confirm_half_width : float
+        A challenger lowers the change odds only if its own 90% band on xi is within this
+        fraction of it when it ends: one that has learnt less has not seen whether xi moved
+        (gentle braking at a low torque after a change: run 43 of the random bench kept the
+        old xi valid and 34% wrong, its challengers' bands +/-26-35%).
     band_inflation : float, optional
         Factor on xi's standard deviation in the published band. By default 1.3 at 1 kHz
         rising to 2 at 100 Hz (linear in the log of the period): the random bench
@@ -134,6 +139,7 @@ class EkfConfig:
     challenger_doubt: float = 1.5
     change_rate_per_s: float = 0.3
     change_doubt: float = 0.1
+    confirm_half_width: float = 0.2
     band_inflation: float | None = None
     model_error_floor: float = 0.02
     valid_half_width: float = 0.165
@@ -292,6 +298,7 @@ def _make_constants(cfg: EkfConfig, p: QuarterVehicleParams) -> np.ndarray:
     c[_k.C_CHALLENGER_SD] = cfg.challenger_log_xi_sd
     c[_k.C_Z90] = Z90
     c[_k.C_STALE] = STALE_VARIANCE
+    c[_k.C_CONFIRM_WIDTH] = cfg.confirm_half_width
     q = np.zeros((2, N_STATES))
     q[:, V] = cfg.speed_walk_mps2**2
     q[:, W] = (cfg.torque_walk / p.wheel_inertia_kgm2) ** 2

@@ -8,6 +8,7 @@ import pytest
 from estimator_svc.core import ekf
 from estimator_svc.core.model import stribeck
 from estimator_svc.core.params import paper_parameters
+from estimator_svc.core.recovery.config import Z90
 from sim_ecu.scenarios import (
     NoiseModel,
     RoadSegment,
@@ -177,6 +178,47 @@ def test_the_odds_of_a_change_grow_where_the_data_cannot_tell_and_fall_where_the
     assert silent[0] == pytest.approx(0.01 + cfg.change_rate_per_s * cfg.challenger_s)
     confirmed = ekf.change_odds(prior, np.array([-5.0]), age, cfg)
     assert confirmed[0] == pytest.approx(silent[0] * math.exp(-5.0))
+
+
+def test_a_change_the_data_at_a_low_torque_cannot_resolve_leaves_the_estimate_silent() -> None:
+    # Random drive 43's failure, shortened: xi 1.56 -> 2.31 at the end of a ramp from 198 to
+    # 64 N m. At that torque a 48% change of xi moves the slip by about 3 mm/s, which the
+    # filter explains as much by its speed as by xi: every challenger's own band is +/-25% or
+    # wider, and the old xi used to stay valid, 34% off and outside its band (980-1315 of
+    # the 2500 samples after the change, noise seeds 1-4).
+    sc = Scenario(
+        "low-torque-change",
+        "",
+        5.0,
+        15.0,
+        (RoadSegment(0.0, 1.56, "a"), RoadSegment(2.5, 2.31, "b")),
+        ((0.0, 0.0), (0.3, 198.0), (1.9, 198.0), (2.55, 64.0)),
+        default_sensors(NoiseModel.REALISTIC, seed=2),
+    )
+    truth = run_plant(sc, 1000.0)
+    m = measure(truth, sc.sensors, 1000.0)
+    cfg = ekf.EkfConfig(period_s=1e-3, speed_sigma_mps=0.1, wheel_sigma_radps=0.02)
+    out = ekf.run(cfg, paper_parameters(), m.v_mps, m.wr_radps, m.tb_nm)
+    t = truth.t_s
+    valid = out["valid"]
+    outside = (out["xi_lo"] > truth.xi) | (out["xi_hi"] < truth.xi)
+    # Measured: valid on 89-96% of the informative second before the change, and no valid
+    # sample outside the band after it (seeds 1-4). 30 samples leave room for a slower
+    # detection than measured; the old behaviour was a thousand.
+    assert valid[(t >= 1.0) & (t < 2.5)].mean() >= 0.8
+    assert np.count_nonzero(valid & outside & (t >= 2.5)) <= 30
+
+
+def test_only_a_challenger_that_has_learnt_xi_can_confirm_the_filter() -> None:
+    from estimator_svc.core import _ekf_kernel
+
+    cfg = _config(1000.0)
+    c = ekf._constants(cfg, paper_parameters())
+    narrow = (0.5 * cfg.confirm_half_width / Z90) ** 2
+    wide = (2.0 * cfg.confirm_half_width / Z90) ** 2
+    assert _ekf_kernel.evidence(-3.0, narrow, c) == -3.0
+    assert _ekf_kernel.evidence(-3.0, wide, c) == 0.0
+    assert _ekf_kernel.evidence(2.0, wide, c) == 2.0
 
 
 def test_the_kernels_stribeck_curve_is_the_models() -> None:
