@@ -122,26 +122,26 @@ def error_boundary(prog: str, command: Callable[[], int], debug: bool) -> int:
     mistake (`ConfigError` as ``PROG: config error: ...``, `UsageError`) with status 2,
     Ctrl-C with 130, anything else as a fault with status 1. With ``debug``, faults keep their
     traceback."""
-    import sys
+    from estimator_svc.console import error_line as say
 
     try:
         return command()
     except KeyboardInterrupt:
-        sys.stderr.write(f"{prog}: interrupted\n")
+        say(f"{prog}: interrupted")
         return INTERRUPTED
     except ConfigError as exc:  # the same words in every command, as journald shows them
         if debug:
             raise
-        sys.stderr.write(f"{prog.split()[0]}: config error: {exc}\n")
+        say(f"{prog.split()[0]}: config error: {exc}")
         return USAGE
     except UsageError as exc:
         if debug:
             raise
-        sys.stderr.write(f"{prog}: {exc}\n")
+        say(f"{prog}: {exc}")
         return USAGE
     except Exception as exc:
         if debug:
             raise
         text = one_line(str(exc)) or "no message"
-        sys.stderr.write(f"{prog}: {type(exc).__name__}: {text} (--debug shows where)\n")
+        say(f"{prog}: {type(exc).__name__}: {text} (--debug shows where)")
         return FAULT

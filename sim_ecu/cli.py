@@ -27,6 +27,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from estimator_svc.console import add_common_options, parse_args, setup_logging
 from estimator_svc.errors import add_debug_option, error_boundary, number_in, out_problem
 from estimator_svc.files import atomic_path
 
@@ -128,12 +129,14 @@ def build_parser() -> argparse.ArgumentParser:
     rec.add_argument("--out", type=Path, required=True, help="CSV file to write")
     _add_run_parser(sub)
     add_debug_option(parser, sub)
+    add_common_options(parser, sub)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``sim-ecu``."""
-    args = build_parser().parse_args(argv)
+    args = parse_args(build_parser(), argv)
+    setup_logging(args)
     return error_boundary(f"sim-ecu {args.command}", lambda: _command(args), args.debug)
 
 
@@ -220,8 +223,14 @@ def _add_run_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[ty
         ),
     )
     run.add_argument("--scenario", required=True, help="scenario name (see 'sim-ecu list')")
-    run.add_argument("--interface", default="socketcan", help="python-can interface")
-    run.add_argument("--channel", default="vcan0", help="python-can channel")
+    # The bus options of python-can's own tools (can.logger, can.player).
+    run.add_argument(
+        "-i", "--interface", default="socketcan", help="python-can interface (default socketcan)"
+    )
+    run.add_argument("-c", "--channel", default="vcan0", help="python-can channel (default vcan0)")
+    run.add_argument(
+        "-b", "--bitrate", type=number_in(1, 8_000_000, integer=True), help="bitrate [bit/s]"
+    )
     run.add_argument(
         "--noise",
         choices=[m.value for m in NoiseModel],
@@ -317,7 +326,6 @@ def _add_run_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[ty
         default=0.0,
         help="wait before sending [s]",
     )
-    run.add_argument("--quiet", action="store_true", help="no summary line at the end")
 
 
 def _faults(args: argparse.Namespace) -> Faults:
@@ -382,6 +390,7 @@ def _car_ecu(args: argparse.Namespace, scenario: CarScenario) -> CarEcu:
 
 def _run(args: argparse.Namespace) -> int:
     import can
+    import can.interfaces
 
     from .truth_log import write_truth
 
@@ -399,17 +408,29 @@ def _run(args: argparse.Namespace) -> int:
     except ValueError as exc:
         print(f"sim-ecu: {exc}", file=sys.stderr)
         return 2
+    if args.interface not in can.interfaces.VALID_INTERFACES:
+        known = ", ".join(sorted(can.interfaces.VALID_INTERFACES))
+        print(
+            f"sim-ecu: unknown python-can interface {args.interface!r} (known: {known})",
+            file=sys.stderr,
+        )
+        return 2
+    if not args.channel:
+        print("sim-ecu: --channel must not be empty", file=sys.stderr)
+        return 2
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
+    extra = {} if args.bitrate is None else {"bitrate": args.bitrate}
     try:
         bus = can.Bus(
             interface=args.interface,
             channel=args.channel,
             receive_own_messages=False,
             ignore_config=True,
+            **extra,
         )
-    except (can.CanError, OSError, ValueError) as exc:
+    except (can.CanError, OSError, ValueError, NotImplementedError, ImportError) as exc:
         print(f"sim-ecu: cannot open {args.interface} {args.channel}: {exc}", file=sys.stderr)
         return 1
     try:
@@ -420,7 +441,7 @@ def _run(args: argparse.Namespace) -> int:
         bus.shutdown()
     if args.truth is not None:
         write_truth(args.truth, ecu)
-    if not args.quiet:
+    if not args.quiet:  # -q: no summary line either
         print(
             json.dumps(
                 {

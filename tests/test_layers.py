@@ -24,8 +24,9 @@ ALLOWED = {
     "analysis": {"core", "adapters", "runtime"},
     "apps": {"core", "adapters", "runtime", "analysis"},
 }
-"""The layers each layer may import (besides itself and the shared estimator_svc.errors and
-estimator_svc.files)."""
+"""The layers each layer may import (besides itself and the shared estimator_svc.errors,
+estimator_svc.files and estimator_svc.console)."""
+SHARED = ("errors", "files", "console")
 RUNTIME_FORBIDDEN = ("sim_ecu", "matplotlib", "tqdm", "dask", "distributed")
 
 
@@ -54,7 +55,7 @@ def test_a_layer_imports_only_the_layers_below_it(layer: str) -> None:
             parts = name.split(".")
             if parts[0] == "sim_ecu":
                 assert layer in ("apps", "analysis"), f"{path.relative_to(ROOT)} imports {name}"
-            if parts[0] != "estimator_svc" or len(parts) < 2 or parts[1] in ("errors", "files"):
+            if parts[0] != "estimator_svc" or len(parts) < 2 or parts[1] in SHARED:
                 continue
             other = parts[1]
             assert other == layer or other in ALLOWED[layer], (

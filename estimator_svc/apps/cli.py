@@ -20,12 +20,14 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from estimator_svc.apps import strict_json
+from estimator_svc.console import add_common_options, error_line, parse_args, setup_logging
 from estimator_svc.core.design import DesignError, SlidingOutput
 from estimator_svc.core.estimator import TESTED_RATES_HZ, EstimatorKind
 from estimator_svc.core.model import ModelKind
 from estimator_svc.errors import (
     DEBUG_ENV,
     INTERRUPTED,
+    UsageError,
     add_debug_option,
     error_boundary,
     number_in,
@@ -64,6 +66,25 @@ def _tested_rate(text: str) -> float:
             f"must be in [{slow:g}, {fast:g}] Hz, the rates at which the band is tested, got {text}"
         )
     return value
+
+
+CONFIG_HELP = (
+    "TOML configuration file (default: $ESTIMATOR_SVC_CONFIG, else "
+    "/etc/friction-estimator/estimator.toml, else /etc/estimator-svc/estimator.toml)"
+)
+
+
+def _config_path(args: argparse.Namespace) -> Path:
+    """The configuration a sub-command reads: ``--config`` (or check-config's positional
+    FILE), else the default search (`runtime.config.find_config`)."""
+    from estimator_svc.runtime.config import find_config
+
+    given = getattr(args, "config", None)
+    positional = getattr(args, "config_file", None)
+    if given is not None and positional is not None and given != positional:
+        raise UsageError(f"two configurations given: --config {given} and {positional}")
+    args.config = find_config(given if given is not None else positional)
+    return Path(args.config)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -131,24 +152,24 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--no-progress", action="store_true", help="no progress bar")
     _add_service_parsers(sub)
     add_debug_option(parser, sub)
+    add_common_options(parser, sub, {"run": "info"})
     return parser
 
 
 def _add_service_parsers(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     run = sub.add_parser("run", help="run the service on a CAN bus")
-    run.add_argument("--config", type=Path, required=True, help="TOML configuration file")
+    run.add_argument("--config", type=Path, help=CONFIG_HELP)
     run.add_argument(
         "--duration",
         type=number_in(0.0, RUN_MAX_S, lo_open=True),
         help="stop after this many seconds",
     )
     run.add_argument("--stats-out", type=Path, help="write the final counters as JSON here")
-    run.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
     pb = sub.add_parser(
         "playback", help="re-run the estimator over recorded logs (service MCAPs or CAN logs)"
     )
     pb.add_argument("inputs", type=Path, nargs="+", help=".mcap from the service, or .log/.asc/...")
-    pb.add_argument("--config", type=Path, required=True, help="TOML configuration (DBC, mapping)")
+    pb.add_argument("--config", type=Path, help=CONFIG_HELP)
     pb.add_argument("--out", type=Path, required=True, help="output directory")
     pb.add_argument(
         "--jobs",
@@ -180,7 +201,9 @@ def _add_service_parsers(sub: argparse._SubParsersAction) -> None:  # type: igno
     rec.add_argument("--out", type=Path, help="where to write (default: FILE.recovered.mcap)")
     rec.add_argument("--force", action="store_true", help="replace --out if it exists")
     chk = sub.add_parser("check-config", help="validate a configuration file and its mapping")
-    chk.add_argument("config", type=Path, help="TOML configuration file")
+    chk.add_argument("--config", type=Path, help=CONFIG_HELP)
+    # The older spelling, still read: check-config FILE.
+    chk.add_argument("config_file", type=Path, nargs="?", help=argparse.SUPPRESS)
     demo = sub.add_parser(
         "demo", help="simulated ECU and service on an in-process virtual bus (no kernel CAN)"
     )
@@ -243,7 +266,6 @@ def _run_service(args: argparse.Namespace) -> int:
     from estimator_svc.runtime.config import ConfigError
     from estimator_svc.runtime.service import Service, apply_realtime
 
-    logging.basicConfig(level=args.log_level, format="%(levelname)s %(name)s: %(message)s")
     log = logging.getLogger("estimator_svc")
     if _refuse_out(args.stats_out, folder=False):
         return 2
@@ -257,14 +279,11 @@ def _run_service(args: argparse.Namespace) -> int:
     try:
         svc.open()
     except WorkerError as exc:
-        print(f"estimator-svc: cannot start the log or Zenoh: {exc}", file=sys.stderr)
+        error_line(f"estimator-svc: cannot start the log or Zenoh: {exc}")
         svc.close()
         return 1
     except (can.CanError, OSError, ValueError) as exc:
-        print(
-            f"estimator-svc: cannot open {cfg.bus.interface} {cfg.bus.channel}: {exc}",
-            file=sys.stderr,
-        )
+        error_line(f"estimator-svc: cannot open {cfg.bus.interface} {cfg.bus.channel}: {exc}")
         return 1
     est = mapping.estimate
     log.info(
@@ -503,9 +522,13 @@ def summary(result: dict[str, object]) -> str:
     return "\n".join(lines)
 
 
+CONFIGURED = ("run", "playback", "check-config")
+"""The sub-commands that read a configuration file."""
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``estimator-svc``."""
-    args = build_parser().parse_args(argv)
+    args = parse_args(build_parser(), argv)
     commands = {
         "simulate": _run_simulate,
         "run": _run_service,
@@ -516,9 +539,14 @@ def main(argv: list[str] | None = None) -> int:
     }
     if args.debug:  # seen by playback's worker processes too
         os.environ[DEBUG_ENV] = "1"
-    return error_boundary(
-        f"estimator-svc {args.command}", lambda: commands[args.command](args), args.debug
-    )
+    setup_logging(args)
+
+    def command() -> int:
+        if args.command in CONFIGURED:
+            _config_path(args)
+        return commands[args.command](args)
+
+    return error_boundary(f"estimator-svc {args.command}", command, args.debug)
 
 
 if __name__ == "__main__":

@@ -14,6 +14,7 @@ from __future__ import annotations
 import copy
 import json
 import math
+import os
 import re
 import shutil
 import sys
@@ -863,6 +864,32 @@ def from_tables(tables: dict[str, Any], base_dir: Path, source: str = "<tables>"
         source=source,
         raw=tables,
     )
+
+
+CONFIG_ENV = "ESTIMATOR_SVC_CONFIG"
+CONFIG_SEARCH = (
+    Path("/etc/friction-estimator/estimator.toml"),
+    Path("/etc/estimator-svc/estimator.toml"),
+)
+"""Where a command looks for its configuration when none is given, after ``$ESTIMATOR_SVC_CONFIG``
+(the second is where ``deploy/install.sh`` puts it)."""
+
+
+def find_config(given: Path | None) -> Path:
+    """The configuration a command uses: ``given``, else ``$ESTIMATOR_SVC_CONFIG``, else the
+    first of `CONFIG_SEARCH` that exists; raises `ConfigError` naming where it looked."""
+    if given is not None:
+        return given
+    named = os.environ.get(CONFIG_ENV)
+    if named:
+        if not Path(named).is_file():
+            raise ConfigError("", f"${CONFIG_ENV} names {named}, which is not a file")
+        return Path(named)
+    for path in CONFIG_SEARCH:
+        if path.is_file():
+            return path
+    places = ", ".join(str(p) for p in CONFIG_SEARCH)
+    raise ConfigError("", f"no --config given, ${CONFIG_ENV} unset, and none at {places}")
 
 
 def load(path: Path | None = None, overrides: dict[str, Any] | None = None) -> ServiceConfig:
