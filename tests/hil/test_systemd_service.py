@@ -273,6 +273,8 @@ TEST_SCRIPT = textwrap.dedent(
     snap bad ActiveState,SubState,Result,ExecMainCode,ExecMainStatus,ExecMainPID,NRestarts
     sleep "$HIL_NO_RESTART_WAIT"
     snap bad_later ActiveState,SubState,Result,ExecMainCode,ExecMainStatus,ExecMainPID,NRestarts
+    # The service's lines carry syslog priorities: -p err holds the config error and no info.
+    journalctl -b -u "$U" -p err -o cat --no-pager >"$R/journal_err.txt" 2>&1
     mark end
 
     kill "$ECU" 2>/dev/null
@@ -615,6 +617,11 @@ def test_config_error_fails_without_restart(run: Run) -> None:
     assert count(run.journal, f"Starting {UNIT_NAME}", t0) == 1
     assert count(run.journal, "Scheduled restart job", t0) == 0
     assert count(run.journal, "Failed with result 'exit-code'", t0) == 1
+    # Filtered on priority (the service prefixes its lines with <3> .. <7> under the journal):
+    # the error is there, the service's info lines ("running on ...") are not.
+    err_only = (run.dir / "journal_err.txt").read_text()
+    assert "estimator-svc: config error:" in err_only and BAD_KEY in err_only, err_only
+    assert "running on" not in err_only, err_only
     print(f"\nconfig error: journal: {errors[0]!r}; {bad['ActiveState']} {bad['Result']}")
 
 
