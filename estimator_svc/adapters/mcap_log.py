@@ -89,12 +89,12 @@ TOPICS: dict[str, dict[str, Any]] = {
     "/can/tx": FRAME_SCHEMA,
     "/inputs": _schema(
         "friction_estimator.Inputs",
-        {**_num("v_mps", "wr_radps", "tb_nm"), **_bool("valid", "fresh_wheel")},
+        {**_num("v_mps", "wr_radps", "tb_nm", "slip_mps"), **_bool("valid", "fresh_wheel")},
     ),
     "/estimate": _schema(
         "friction_estimator.Estimate",
         {
-            **_num("xi", "mu", "confidence", "xi_band"),
+            **_num("xi", "xi_lo", "xi_hi", "mu", "confidence", "xi_band"),
             **_bool("observable", "valid"),
             "surface": {"type": "integer"},
             "state": {"type": "string"},
@@ -192,18 +192,21 @@ def _encode(topic: int, values: tuple[Any, ...]) -> dict[str, Any]:
     if topic in (RX, TX):
         return _frame(values)
     if topic == INPUTS:
-        v, w, tb, valid, fresh = values
+        v, w, tb, slip, valid, fresh = values
         return {
             "v_mps": _clean(v),
             "wr_radps": _clean(w),
             "tb_nm": _clean(tb),
+            "slip_mps": _clean(slip),
             "valid": valid,
             "fresh_wheel": fresh,
         }
     if topic == ESTIMATE:
-        xi, mu, conf, band, obs, valid, surface, state, corner = values
+        xi, lo, hi, mu, conf, band, obs, valid, surface, state, corner = values
         return {
             "xi": _clean(xi),
+            "xi_lo": _clean(lo),
+            "xi_hi": _clean(hi),
             "mu": _clean(mu),
             "confidence": _clean(conf),
             "xi_band": _clean(band),

@@ -510,6 +510,7 @@ def play_one(
         cfg.corners,
         keep_all=truth is not None,
         compare=path if kind_of(path) == "mcap" else None,
+        radii=corner_radii(cfg),
     )
     bar = progress_bar(
         None,

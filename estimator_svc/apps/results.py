@@ -68,7 +68,17 @@ RESULT_SCHEMA = {
     "properties": {
         **{
             name: {"type": ["number", "null"]}
-            for name in ("t_s", "v_mps", "wr_radps", "tb_nm", "xi", "xi_lo", "xi_hi", "mu")
+            for name in (
+                "t_s",
+                "v_mps",
+                "wr_radps",
+                "tb_nm",
+                "slip_mps",
+                "xi",
+                "xi_lo",
+                "xi_hi",
+                "mu",
+            )
         },
         **{name: {"type": "boolean"} for name in ("inputs_valid", "valid", "observable")},
         "surface": {"type": "string"},
@@ -83,14 +93,16 @@ def _num(x: float) -> float | None:
     return None if x != x else x
 
 
-def mcap_body(r: TickRecord) -> bytes:
-    """One record as a ``/playback/estimate`` message (JSON, null for a missing number)."""
+def mcap_body(r: TickRecord, radius_m: float) -> bytes:
+    """One record as a ``/playback/estimate`` message (JSON, null for a missing number);
+    ``radius_m``: its corner's rolling radius (the slip)."""
     return json.dumps(
         {
             "t_s": r.t_s,
             "v_mps": _num(r.v_mps),
             "wr_radps": _num(r.wr_radps),
             "tb_nm": _num(r.tb_nm),
+            "slip_mps": _num(r.v_mps - radius_m * r.wr_radps),
             "xi": _num(r.xi),
             "xi_lo": _num(r.xi_lo),
             "xi_hi": _num(r.xi_hi),
@@ -305,6 +317,8 @@ class ResultSink:
         a simulated drive of bounded length has).
     compare : Path or None
         A service MCAP whose logged estimates the records are compared with.
+    radii : dict of str to float, optional
+        Each corner's rolling radius [m], for the slip in ``results.mcap`` (absent: NaN).
     """
 
     CHUNK = 8192
@@ -317,10 +331,12 @@ class ResultSink:
         corners: tuple[str, ...],
         keep_all: bool = False,
         compare: Path | None = None,
+        radii: dict[str, float] | None = None,
     ) -> None:
         from mcap.writer import CompressionType, Writer
 
         self.out = out
+        self._radii = dict(radii or {})
         self.corners = corners
         self.stats = {c: CornerStats() for c in corners}
         self.thinned = {c: Thinned() for c in corners}
@@ -356,7 +372,10 @@ class ResultSink:
         self._csv.writerows(csv_row(r) for r, _ in chunk)
         for r, t_ns in chunk:
             self._mcap.add_message(
-                self._channel, log_time=t_ns, data=mcap_body(r), publish_time=t_ns
+                self._channel,
+                log_time=t_ns,
+                data=mcap_body(r, self._radii.get(r.corner, math.nan)),
+                publish_time=t_ns,
             )
         records = [r for r, _ in chunk]
         for c in self.corners:

@@ -393,6 +393,8 @@ class Outputs:
         self.worker: OutputWorker | None = None
         """The output worker process (``loop.output_worker = "process"``)."""
         offset = time.time_ns() - time.monotonic_ns()
+        self._radius_m = cfg.vehicle.wheel_radius_m
+        """The one estimated corner's rolling radius (the slip in ``/inputs``)."""
         if cfg.loop.output_worker == "process" and (cfg.zenoh.enabled or cfg.log.enabled):
             self.worker = OutputWorker(
                 cfg.log if cfg.log.enabled else None,
@@ -449,10 +451,11 @@ class Outputs:
                 ),
             )
         else:
+            slip = inp.v_mps - self._radius_m * inp.wheel_radps
             rec(
                 mlog.INPUTS,
                 now_ns,
-                (inp.v_mps, inp.wheel_radps, inp.brake_nm, inp.valid, inp.fresh_wheel),
+                (inp.v_mps, inp.wheel_radps, inp.brake_nm, slip, inp.valid, inp.fresh_wheel),
             )
         name = state.name.lower()
         for corner, pub in zip(corners, result.estimates, strict=True):
@@ -461,6 +464,8 @@ class Outputs:
                 now_ns,
                 (
                     pub.xi,
+                    pub.xi_lo,
+                    pub.xi_hi,
                     pub.mu,
                     pub.confidence,
                     pub.xi_band,
