@@ -66,6 +66,7 @@ ZERO_MEANS_SOMETHING = {
     "car.rolling_resistance",
     "car.air_drag_kg_per_m",
     "reference.independent_latency_s",  # samples that describe the car now
+    "zenoh.vss_period_ms",  # every valid estimate
 }
 """Numeric keys for which default.toml documents 0 as a valid setting."""
 

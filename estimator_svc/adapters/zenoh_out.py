@@ -7,6 +7,9 @@ Key space, under ``<prefix>/<vehicle_id>``:
 * ``reference``: the ground speed a car's corners use (`REFERENCE_SCHEMA`);
 * ``status``: the service's health at the status period (schema `STATUS_SCHEMA`);
 * ``alive``: a liveliness token while the service runs;
+* with ``vss`` on, the friction in VSS terms on VSS keys outside that prefix (`vss`):
+  ``Vehicle/ADAS/ESC/RoadFriction/{MostProbable,LowerBound,UpperBound}`` and the same under
+  each corner's wheel, every ``vss_period_ms`` at most, valid estimates only;
 * a queryable on every key answers its latest payload, and ``config`` the effective
   configuration (passwords and inline private
   keys redacted, `redact_secrets`).
@@ -30,11 +33,14 @@ from __future__ import annotations
 import collections
 import json
 import logging
+import math
 import queue
 import threading
 import time
 from dataclasses import dataclass, field
 from typing import Any
+
+from . import vss
 
 log = logging.getLogger("estimator_svc.zenoh")
 
@@ -69,6 +75,12 @@ class ZenohConfig:
     extra: dict[str, Any] = field(default_factory=dict, repr=False)
     """Zenoh configuration keys passed through as they are (TLS, user/password, ACL, ...);
     not in the repr, which would show the password."""
+    vss: bool = True
+    """Also publish the friction on VSS keys (`vss`)."""
+    vss_prefix: str = ""
+    """Key chunks before the VSS path (none: ``Vehicle/...`` as KUKSA's provider expects)."""
+    vss_period_s: float = 0.1
+    """Shortest time between two VSS samples of a branch (0: every valid estimate)."""
 
 
 def zenoh_config(zc: ZenohConfig) -> Any:
@@ -132,6 +144,15 @@ class ZenohOutput:
         self.key_status = f"{base}/status"
         self.key_config = f"{base}/config"
         self.key_alive = f"{base}/alive"
+        branches = {c: vss.CORNER_BRANCHES[c] for c in corners if c in vss.CORNER_BRANCHES}
+        self.vss_keys = {
+            name: tuple(vss.key(f"{path}.{leaf}", zc.vss_prefix) for leaf in vss.LEAVES)
+            for name, path in (*branches.items(), ("ESC", vss.ESC_BRANCH))
+        }
+        """The three VSS keys (MostProbable, LowerBound, UpperBound) of each corner and of the
+        car (``ESC``), if ``vss`` is on."""
+        self._vss_latest: dict[str, tuple[int, tuple[float, float, float]]] = {}
+        self._vss_last: dict[str, int] = {}
         self._config_payload = json.dumps(
             {
                 "schema": "friction_estimator.Config",
@@ -180,6 +201,13 @@ class ZenohOutput:
             self._pubs[key] = self._session.declare_publisher(
                 key, congestion_control=block, express=True
             )
+        if self.zc.vss:
+            text = zenoh.Encoding.TEXT_PLAIN
+            for vkeys in self.vss_keys.values():
+                for key in vkeys:
+                    self._pubs[key] = self._session.declare_publisher(
+                        key, encoding=text, congestion_control=block
+                    )
         self._token = self._session.liveliness().declare_token(self.key_alive)
         base = f"{self.zc.prefix}/{self.zc.vehicle_id}"
         self._queryable = self._session.declare_queryable(f"{base}/**", self._on_query)
@@ -200,6 +228,38 @@ class ZenohOutput:
             payload = _payload(schema, t_mono_ns, fields)
             self.latest[key] = payload
             self._put(key, payload)
+            if schema == ESTIMATE_SCHEMA and self.zc.vss:
+                self._vss(t_mono_ns, fields)
+
+    def _vss(self, t_ns: int, fields: dict[str, Any]) -> None:
+        """The VSS samples an estimate makes: its corner's, and the car's (the corner of least
+        friction among those valid within the last `ZenohConfig.vss_period_s`)."""
+        code = int(fields.get("corner", 0))
+        corner = CORNER_NAMES[code] if 0 <= code < len(CORNER_NAMES) else self.corners[0]
+        lo, hi = fields.get("xi_lo", math.nan), fields.get("xi_hi", math.nan)
+        if not fields.get("valid") or not (math.isfinite(lo) and math.isfinite(hi)):
+            return
+        values = vss.road_friction(float(fields["xi"]), float(lo), float(hi))
+        self._vss_latest[corner] = (t_ns, values)
+        period_ns = int(self.zc.vss_period_s * 1e9)
+        if corner in self.vss_keys:
+            self._vss_put(corner, t_ns, values, period_ns)
+        fresh = [v for t, v in self._vss_latest.values() if t_ns - t <= max(period_ns, 0)]
+        self._vss_put("ESC", t_ns, min(fresh), period_ns)
+
+    def _vss_put(
+        self, name: str, t_ns: int, values: tuple[float, float, float], period_ns: int
+    ) -> None:
+        last = self._vss_last.get(name)
+        if last is not None and t_ns - last < period_ns:
+            return
+        self._vss_last[name] = t_ns
+        for key, value in zip(self.vss_keys[name], values, strict=True):
+            try:
+                self._pubs[key].put(repr(float(value)), attachment=vss.ATTACHMENT)
+                self.published += 1
+            except Exception:  # counted: publishing never stops the loop
+                self.dropped += 1
 
     def _on_query(self, query: Any) -> None:
         # Zenoh's thread: hand over, never block.

@@ -453,8 +453,18 @@ def _zenoh(t: _Table) -> ZenohConfig:
         prefix=t.string("prefix"),
         vehicle_id=t.string("vehicle_id"),
         extra=dict(t.table("config").data),
+        vss=t.boolean("vss"),
+        vss_prefix=t.string("vss_prefix"),
+        vss_period_s=t.number("vss_period_ms", lo=0.0, hi=60_000.0) * 1e-3,
     )
     t.done()
+    if zc.vss_prefix and (
+        any(c in zc.vss_prefix for c in "*$?#") or "" in zc.vss_prefix.split("/")
+    ):
+        raise ConfigError(
+            t.key("vss_prefix"),
+            f"must be key chunks (no * $ ? #, no empty chunk), got {zc.vss_prefix!r}",
+        )
     for name in ("prefix", "vehicle_id"):
         value = getattr(zc, name)
         if not value or any(c in value for c in "/*$?#"):

@@ -297,6 +297,8 @@ def estimate_fields(pub: Published, corner: int) -> dict[str, float]:
         "surface": int(pub.surface),
         "corner": corner,
         "xi_band": pub.xi_band,
+        "xi_lo": pub.xi_lo,
+        "xi_hi": pub.xi_hi,
     }
 
 
