@@ -8,6 +8,7 @@ import logging
 import os
 import subprocess
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -22,10 +23,21 @@ REQUIRED = {
     "simulate": ["--out", "x"],
     "playback": ["a.log", "--out", "x"],
     "mcap-recover": ["a.mcap"],
+    "export": ["a.mcap", "--format", "blf"],
     "record": ["--scenario", "paper", "--out", "x.csv"],
     "run": [],
 }
 """Arguments each sub-command cannot parse without (run's --scenario is sim-ecu's)."""
+
+
+@pytest.fixture(autouse=True)
+def _root_logger_kept() -> Iterator[None]:
+    """The in-process commands here set the root logger up; put it back for other tests."""
+    root = logging.getLogger()
+    handlers, level = list(root.handlers), root.level
+    yield
+    root.handlers[:] = handlers
+    root.setLevel(level)
 
 
 def _subcommands(parser: argparse.ArgumentParser) -> list[str]:
@@ -162,3 +174,20 @@ def test_sim_ecu_takes_python_cans_bus_options_and_checks_them(
     )
     assert ok == 0
     assert capsys.readouterr().out == ""  # -q: no summary line
+
+
+def test_a_quiet_run_still_refuses_a_dbc_with_one_frame_id_twice(tmp_path: Path) -> None:
+    from estimator_svc.adapters.can.mapping import load_databases
+    from estimator_svc.errors import ConfigError
+
+    dbc = tmp_path / "twice.dbc"
+    dbc.write_text(
+        'VERSION ""\n\nBU_: A\n\nBO_ 256 One: 8 A\n SG_ X : 0|8@1+ (1,0) [0|255] "" A\n\n'
+        'BO_ 256 Two: 8 A\n SG_ Y : 0|8@1+ (1,0) [0|255] "" A\n'
+    )
+    # cantools reports the duplicate as a warning, which is the check: at -qq (errors only)
+    # it must still be seen.
+    console.setup_logging(cli.build_parser().parse_args(["check-config", "-qq"]))
+    assert logging.getLogger().level == logging.ERROR
+    with pytest.raises(ConfigError, match="dbc.files"):
+        load_databases((dbc,))

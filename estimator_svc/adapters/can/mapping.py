@@ -188,14 +188,17 @@ def _cantools_warnings() -> Iterator[list[str]]:
     """Collect cantools' warnings instead of letting them reach stderr or the log."""
     logger = logging.getLogger("cantools")
     handler = _Collect()
-    propagate = logger.propagate
+    propagate, level = logger.propagate, logger.level
     logger.addHandler(handler)
     logger.propagate = False
+    # Whatever the process logs at (-q, --log-level error): the warnings are the check.
+    logger.setLevel(logging.WARNING)
     try:
         yield handler.messages
     finally:
         logger.removeHandler(handler)
         logger.propagate = propagate
+        logger.setLevel(level)
 
 
 def load_databases(paths: tuple[Path, ...]) -> Database:
