@@ -73,6 +73,7 @@ ZERO_MEANS_SOMETHING = {
 CHOICES = re.compile(
     r"bus\.interface|e2e\.algorithm|e2e\.messages\.[^.]+\.algorithm|loop\.output_worker"
     r"|estimator\.(kind|corner)|zenoh\.mode|reference\.vehicle_speed|car\.driven_axle"
+    r"|log\.can_format"
 )
 """String keys with a fixed set of values."""
 EMPTY_IS_BROKEN = re.compile(

@@ -184,6 +184,24 @@ def _frame(values: tuple[Any, ...]) -> dict[str, Any]:
     }
 
 
+def _message(values: tuple[Any, ...]) -> Any:
+    """A received frame's record as the `can.Message` it was, its time to the microsecond (as
+    CAN logs keep it; ASC counts from its first frame, where a finer remainder would round
+    differently)."""
+    import can
+
+    ts_ns, can_id, ext, fd, err, data = values
+    return can.Message(
+        timestamp=round(ts_ns * 1e-3) * 1e-6,
+        arbitration_id=can_id,
+        is_extended_id=ext,
+        is_fd=fd,
+        is_error_frame=err,
+        data=data,
+        channel="can0",
+    )
+
+
 def _clean(x: float) -> float | None:
     return None if x != x else x  # NaN is not JSON
 
@@ -350,6 +368,27 @@ class LogConfig:
     min_free_mib: float = 0.0
     """Free space kept on the log's file system: the oldest logs (of this prefix) are deleted
     when a file is opened below it."""
+    can_format: str = "none"
+    """Also record the received frames as a CAN log beside each MCAP (`CAN_FORMATS`)."""
+
+
+CAN_FORMATS = {"blf": ".blf", "asc": ".asc", "candump": ".log"}
+"""``[log] can_format``: the suffix of each CAN log python-can writes."""
+
+
+def can_log_of(mcap: Path, fmt: str) -> Path:
+    """The CAN log recorded beside a service MCAP: its name with the format's suffix."""
+    return mcap.with_suffix(CAN_FORMATS[fmt])
+
+
+def _can_writer(path: Path, fmt: str) -> Any:
+    """python-can's writer of ``fmt`` on a new file (opened to create, never over another)."""
+    import can
+
+    if fmt == "blf":
+        return can.BLFWriter(path.open("xb"))
+    stream = path.open("x", encoding="ascii", newline="\n")
+    return can.ASCWriter(stream) if fmt == "asc" else can.CanutilsLogWriter(stream, "can0")
 
 
 class McapLogger:
@@ -400,6 +439,9 @@ class McapLogger:
         self._failed_at = -RETRY_S
         self.opener: Any = lambda path: path.open("xb")  # never over an existing file
         """How a file is opened (a test swaps in a file that fills up)."""
+        self._can: Any = None
+        """python-can's writer of the CAN log beside the open MCAP (``can_format``)."""
+        self.can_files: list[Path] = []
 
     # -- loop side ---------------------------------------------------------------------------
 
@@ -457,6 +499,12 @@ class McapLogger:
                 size = victim.stat().st_size
                 victim.unlink()
                 self.deleted.append(victim)
+                for suffix in CAN_FORMATS.values():  # its CAN log, recorded with it
+                    pair = victim.with_suffix(suffix)
+                    if pair.is_file() and not pair.is_symlink():
+                        size += pair.stat().st_size
+                        pair.unlink()
+                        self.deleted.append(pair)
                 log.warning(
                     "deleted the old log %s (%.1f MiB) to keep %g MiB free",
                     victim,
@@ -470,11 +518,16 @@ class McapLogger:
         self._keep_free_space()
         stamp = time.strftime("%Y%m%dT%H%M%S", time.gmtime())
         n = len(self.files)
+        fmt = self.cfg.can_format
         path = self.cfg.directory / log_name(self.cfg.prefix, stamp, n)
-        while path.exists():  # a restarted service or worker, within the same second
+        # A restarted service or worker, within the same second: the next number.
+        while path.exists() or (fmt != "none" and can_log_of(path, fmt).exists()):
             n += 1
             path = self.cfg.directory / log_name(self.cfg.prefix, stamp, n)
         self._stream = self.opener(path)
+        if fmt != "none":
+            self._can = _can_writer(can_log_of(path, fmt), fmt)
+            self.can_files.append(can_log_of(path, fmt))
         w = Writer(
             self._stream, chunk_size=self.cfg.chunk_kib * 1024, compression=CompressionType.ZSTD
         )
@@ -499,6 +552,14 @@ class McapLogger:
             self._writer = None
             self._abandon_file()
 
+    def _close_can(self) -> None:
+        writer, self._can = self._can, None
+        if writer is not None:
+            try:
+                writer.stop()
+            except (OSError, ValueError):
+                self.write_errors += 1
+
     def _write_batch(self) -> None:
         w = self._writer
         ids = self._channel_ids
@@ -516,6 +577,8 @@ class McapLogger:
             data = json.dumps(_encode(topic, values)).encode()
             w.add_message(ids[topic], log_time=log_ns, data=data, publish_time=log_ns)
             self.written += 1
+            if topic == RX and self._can is not None:
+                self._can.on_message_received(_message(values))
 
     def _run(self) -> None:
         while not self._stop.wait(WRITE_INTERVAL_S):
@@ -541,6 +604,8 @@ class McapLogger:
             self._write_batch()
             if self._writer is not None and now - self._flushed_at >= self.cfg.flush_s:
                 self._writer.flush()  # closes the chunk: a crash loses at most flush_s
+                if self._can is not None and hasattr(self._can, "file"):
+                    self._can.file.flush()  # a text log's lines so far (BLF: at its close)
                 self._flushed_at = now
             if self._writer is not None:
                 _pack_chunk_indexes(self._writer)
@@ -557,6 +622,7 @@ class McapLogger:
 
     def _abandon_file(self) -> None:
         self._writer = None
+        self._close_can()
         if self._stream is not None:
             with contextlib.suppress(OSError):
                 self._stream.close()

@@ -134,3 +134,40 @@ def _read(path: Path, open_reader: Callable[[], Any]) -> Iterator[can.Message]:
         # struct.error, zlib.error (BLF), BLFParseError, sqlite3.Error, ImportError (MF4), ...
         what = one_line(str(exc)) or type(exc).__name__
         raise LogError(f"{path.name}: unreadable after {count} frames ({what})") from None
+
+
+EXPORT_FORMATS = {"blf": ".blf", "asc": ".asc", "log": ".log"}
+"""``export --format``: the suffix by which python-can's `can.Logger` picks its writer (``log``
+is candump's text)."""
+
+
+def on_the_microsecond(t_s: float) -> float:
+    """A receive time as CAN logs keep it: to the microsecond (candump's and ASC's digits; ASC
+    stores times from its first frame, so a finer remainder would round differently there)."""
+    return round(t_s * 1e6) / 1e6
+
+
+def write_log(frames: Iterable[can.Message], out: Path) -> int:
+    """Write frames to ``out`` through python-can's writer for its suffix, their times to the
+    microsecond; returns how many. ``out`` appears whole or not at all."""
+    from estimator_svc.files import atomic_path
+
+    count = 0
+    # The temporary name keeps the suffix, by which python-can picks the writer.
+    with atomic_path(out) as tmp, can.Logger(str(tmp)) as writer:
+        for msg in frames:
+            msg.timestamp = on_the_microsecond(msg.timestamp)
+            writer.on_message_received(msg)
+            count += 1
+    return count
+
+
+def export_mcap(mcap_path: Path, out: Path, fmt: str) -> int:
+    """Write the frames a service MCAP received (``/can/rx``, with their receive times) to
+    ``out`` as a CAN log in ``fmt`` (`EXPORT_FORMATS`), through python-can's writer for it;
+    returns how many. ``out`` appears whole or not at all."""
+    from .playback import received_frames
+
+    if out.suffix.lower() != EXPORT_FORMATS[fmt]:
+        raise ValueError(f"{out.name}: a {fmt} log must end in {EXPORT_FORMATS[fmt]}")
+    return write_log(received_frames(mcap_path), out)

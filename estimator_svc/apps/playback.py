@@ -19,7 +19,7 @@ import contextlib
 import json
 import logging
 import os
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -70,6 +70,15 @@ def _frame(d: dict[str, Any]) -> can.Message:
         is_error_frame=d["is_error"],
         data=base64.b64decode(d["data"]),
     )
+
+
+def received_frames(path: Path) -> Iterator[can.Message]:
+    """The frames a service MCAP received (``/can/rx``), in order, with their receive times."""
+    from mcap.reader import make_reader
+
+    with path.open("rb") as f:
+        for _, _, msg in make_reader(f).iter_messages(topics=["/can/rx"]):
+            yield _frame(json.loads(msg.data))
 
 
 def periods_from_mcap(path: Path) -> Iterator[Period]:
@@ -173,7 +182,15 @@ def periods_from_can_log(
     merely out of order stay in the period they arrive in. ``timeline`` counts each.
     """
     tl = timeline if timeline is not None else Timeline()
-    reader = frames_of(path, tl.skipped)
+    return periods_from_frames(frames_of(path, tl.skipped), period_s, tl)
+
+
+def periods_from_frames(
+    reader: Iterable[can.Message], period_s: float, timeline: Timeline | None = None
+) -> Iterator[Period]:
+    """`periods_from_can_log` over frames from anywhere (an MCAP's received frames: how a CAN
+    log exported from it plays)."""
+    tl = timeline if timeline is not None else Timeline()
     period_ns = int(round(period_s * 1e9))
     outage_ns = int(round(OUTAGE_S * 1e9))
     offset = 0  # added to the log's time: jumps back keep the played time monotonic
@@ -185,7 +202,9 @@ def periods_from_can_log(
         if not 0.0 <= msg.timestamp < MAX_STAMP_S:  # nan fails this too
             tl.bad_timestamps += 1
             continue
-        t = int(round(msg.timestamp * 1e9)) + offset
+        # On the microsecond (candump's and ASC's resolution): the same frames cut the same way
+        # from any format, whatever finer digits another one kept.
+        t = int(round(msg.timestamp * 1e6)) * 1000 + offset
         if t0 is None:
             t0 = t
         now = t0 + index * period_ns

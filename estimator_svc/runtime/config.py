@@ -37,7 +37,7 @@ from estimator_svc.adapters.can.spec import (
     OutputMessage,
     PlausibilityConfig,
 )
-from estimator_svc.adapters.mcap_log import LogConfig
+from estimator_svc.adapters.mcap_log import CAN_FORMATS, LogConfig
 from estimator_svc.adapters.zenoh_out import ZenohConfig
 from estimator_svc.core.estimator import TESTED_RATES_HZ, EstimatorKind
 from estimator_svc.core.ground_speed import GroundSpeedConfig, default_ground_speed_config
@@ -822,6 +822,7 @@ def _log(t: _Table) -> LogConfig:
         rotate_mib=t.number("rotate_mib", lo=0.01, hi=1e6),
         rotate_s=t.number("rotate_s", lo=1.0, hi=1e7),
         min_free_mib=t.number("min_free_mib", lo=0.0, hi=1e7),
+        can_format=t.string("can_format", choices=("none", *CAN_FORMATS)),
     )
     t.done()
     _check_log(lc)
