@@ -102,3 +102,26 @@ def car_test_drive() -> CarTruth:
         params=params,
     )
     return run_car(scenario, 1000.0)
+
+
+def record_service(log: dict[str, object], seconds: float) -> tuple[object, object]:
+    """Run the service in real time on the paper drive's frames (a virtual bus, realistic
+    noise, the scheduled bus's skew) with ``[log]`` set to ``log`` for ``seconds``; the
+    configuration and the MCAP it wrote."""
+    from estimator_svc.runtime import config as cfg_mod
+    from estimator_svc.runtime.service import Service
+    from sim_ecu.ecu import EcuConfig, SimulatedEcu
+    from sim_ecu.scenarios import NoiseModel, default_sensors
+    from sim_ecu.scheduled_bus import ScheduledBus, frame_table
+
+    cfg = cfg_mod.load(overrides={"log": {"enabled": True, **log}})
+    svc = Service(cfg)
+    ecu = SimulatedEcu(
+        EcuConfig(get_scenario("paper"), default_sensors(NoiseModel.REALISTIC)),
+        truth_of("paper", 1e3),
+    )
+    svc.bus = ScheduledBus(frame_table(ecu, svc.mapping.can_filters()), skew=1e-3)
+    svc.run(seconds)
+    assert svc.mcap is not None
+    (mcap,) = svc.mcap.files
+    return cfg, mcap

@@ -12,12 +12,9 @@ from estimator_svc.adapters.mcap_log import can_log_of
 from estimator_svc.apps import cli
 from estimator_svc.apps.playback import periods_from_frames, periods_of, received_frames, replay
 from estimator_svc.runtime import config as cfg_mod
-from estimator_svc.runtime.service import Service, TickRecord
-from sim_ecu.ecu import EcuConfig, SimulatedEcu
-from sim_ecu.scenarios import NoiseModel, default_sensors, get_scenario
-from sim_ecu.scheduled_bus import ScheduledBus, frame_table
+from estimator_svc.runtime.service import TickRecord
 
-from .conftest import truth_of
+from .conftest import record_service
 
 
 def _same(a: list[TickRecord], b: list[TickRecord]) -> bool:
@@ -34,16 +31,8 @@ def _same(a: list[TickRecord], b: list[TickRecord]) -> bool:
 
 def _record(tmp: Path, fmt: str) -> tuple[cfg_mod.ServiceConfig, Path]:
     """1.5 s of the paper drive through the service in real time, logging with ``fmt``."""
-    cfg = cfg_mod.load(
-        overrides={"log": {"enabled": True, "directory": str(tmp), "can_format": fmt}}
-    )
-    svc = Service(cfg)
-    sc = get_scenario("paper")
-    ecu = SimulatedEcu(EcuConfig(sc, default_sensors(NoiseModel.REALISTIC)), truth_of("paper", 1e3))
-    svc.bus = ScheduledBus(frame_table(ecu, svc.mapping.can_filters()), skew=1e-3)
-    svc.run(1.5)
-    assert svc.mcap is not None
-    (mcap,) = svc.mcap.files
+    cfg, mcap = record_service({"directory": str(tmp), "can_format": fmt}, 1.5)
+    assert isinstance(cfg, cfg_mod.ServiceConfig) and isinstance(mcap, Path)
     return cfg, mcap
 
 

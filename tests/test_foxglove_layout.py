@@ -13,12 +13,8 @@ from mcap.reader import make_reader
 
 from estimator_svc.apps.playback import play_one
 from estimator_svc.runtime import config as cfg_mod
-from estimator_svc.runtime.service import Service
-from sim_ecu.ecu import EcuConfig, SimulatedEcu
-from sim_ecu.scenarios import NoiseModel, default_sensors, get_scenario
-from sim_ecu.scheduled_bus import ScheduledBus, frame_table
 
-from .conftest import truth_of
+from .conftest import record_service
 
 LAYOUT = Path(__file__).resolve().parents[1] / "foxglove" / "friction-estimator.layout.json"
 PATH = re.compile(
@@ -45,14 +41,8 @@ def recordings(tmp_path_factory: pytest.TempPathFactory) -> dict[str, list[dict[
     """The messages of a service MCAP (a second of the paper drive on a virtual bus, in real
     time) and of its playback's results.mcap, by topic."""
     tmp = tmp_path_factory.mktemp("foxglove")
-    cfg = cfg_mod.load(overrides={"log": {"enabled": True, "directory": str(tmp / "log")}})
-    svc = Service(cfg)
-    sc = get_scenario("paper")
-    ecu = SimulatedEcu(EcuConfig(sc, default_sensors(NoiseModel.REALISTIC)), truth_of("paper", 1e3))
-    svc.bus = ScheduledBus(frame_table(ecu, svc.mapping.can_filters()), skew=1e-3)
-    svc.run(1.0)
-    assert svc.mcap is not None
-    (service_mcap,) = svc.mcap.files
+    cfg, service_mcap = record_service({"directory": str(tmp / "log")}, 1.0)
+    assert isinstance(cfg, cfg_mod.ServiceConfig) and isinstance(service_mcap, Path)
     play_one(service_mcap, cfg, tmp / "pb")
     return {**_messages(service_mcap), **_messages(tmp / "pb" / "results.mcap")}
 

@@ -184,15 +184,25 @@ def _frame(values: tuple[Any, ...]) -> dict[str, Any]:
     }
 
 
+def on_the_microsecond(t_s: float) -> float:
+    """A receive time as CAN logs keep it: to the microsecond (candump's and ASC's digits; ASC
+    stores times from its first frame, so a finer remainder would round differently there)."""
+    return round(t_s * 1e6) / 1e6
+
+
+def frame_time(sec: int, nsec: int) -> float:
+    """A logged frame's time [s] from its ``timestamp`` record (sec, nsec), computed one way
+    wherever a frame is rebuilt, so that every copy of it rounds alike."""
+    return sec + nsec * 1e-9
+
+
 def _message(values: tuple[Any, ...]) -> Any:
-    """A received frame's record as the `can.Message` it was, its time to the microsecond (as
-    CAN logs keep it; ASC counts from its first frame, where a finer remainder would round
-    differently)."""
+    """A received frame's record as the `can.Message` it was, its time to the microsecond."""
     import can
 
     ts_ns, can_id, ext, fd, err, data = values
     return can.Message(
-        timestamp=round(ts_ns * 1e-3) * 1e-6,
+        timestamp=on_the_microsecond(frame_time(*divmod(ts_ns, 1_000_000_000))),
         arbitration_id=can_id,
         is_extended_id=ext,
         is_fd=fd,

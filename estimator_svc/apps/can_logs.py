@@ -141,15 +141,10 @@ EXPORT_FORMATS = {"blf": ".blf", "asc": ".asc", "log": ".log"}
 is candump's text)."""
 
 
-def on_the_microsecond(t_s: float) -> float:
-    """A receive time as CAN logs keep it: to the microsecond (candump's and ASC's digits; ASC
-    stores times from its first frame, so a finer remainder would round differently there)."""
-    return round(t_s * 1e6) / 1e6
-
-
 def write_log(frames: Iterable[can.Message], out: Path) -> int:
     """Write frames to ``out`` through python-can's writer for its suffix, their times to the
     microsecond; returns how many. ``out`` appears whole or not at all."""
+    from estimator_svc.adapters.mcap_log import on_the_microsecond
     from estimator_svc.files import atomic_path
 
     count = 0

@@ -28,6 +28,7 @@ import can
 
 from estimator_svc.adapters.can.mapping import resolve
 from estimator_svc.adapters.can.rx import InputParser
+from estimator_svc.adapters.mcap_log import frame_time
 from estimator_svc.apps import strict_json
 from estimator_svc.errors import DEBUG_ENV, one_line
 from estimator_svc.files import atomic_path
@@ -63,7 +64,7 @@ class Period:
 def _frame(d: dict[str, Any]) -> can.Message:
     ts = d["timestamp"]
     return can.Message(
-        timestamp=ts["sec"] + ts["nsec"] * 1e-9,
+        timestamp=frame_time(ts["sec"], ts["nsec"]),
         arbitration_id=d["id"],
         is_extended_id=d["is_extended"],
         is_fd=d["is_fd"],
