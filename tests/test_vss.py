@@ -7,7 +7,6 @@ import json
 import math
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import cantools
@@ -15,14 +14,12 @@ import pytest
 import yaml
 
 from estimator_svc.adapters import vss
+from estimator_svc.adapters.zenoh_out import ZenohOutput
 from estimator_svc.runtime import config as cfg_mod
 from estimator_svc.runtime.service import Service
-from sim_ecu.ecu import EcuConfig, SimulatedEcu
-from sim_ecu.scenarios import default_sensors, get_scenario
 
-from .conftest import truth_of
-from .test_service import MS, ScriptedBus
-from .test_zenoh import _free_port, _matching
+from .test_service import ScriptedBus
+from .test_zenoh import _free_port, drive_paper
 
 ROOT = Path(__file__).resolve().parents[1]
 SUBSCRIBER = Path(__file__).with_name("vss_subscriber.py")
@@ -75,19 +72,11 @@ def test_a_subscriber_process_gets_the_vss_friction_of_every_valid_can_frame() -
     )
     try:
         assert sub.stdout is not None and sub.stdout.readline().strip() == "ready"
-        t_end = time.monotonic() + 10
-        while not _matching(svc) and time.monotonic() < t_end:
-            time.sleep(0.05)
-        ecu = SimulatedEcu(
-            EcuConfig(get_scenario("paper"), default_sensors()), truth_of("paper", 1e3)
-        )
-        for k in range(1500):
-            for name in ("VehicleSpeed", "WheelSpeedsFront", "BrakeTorqueFront"):
-                bus.rx.append(ecu.frame(name, k * 1e-3))
-            svc.keeper.index = k
-            svc.tick(k * MS, 1, k * 1e-3)
-            if k % 50 == 0:
-                time.sleep(0.005)
+        assert isinstance(svc.zenoh, ZenohOutput)
+        pubs = svc.zenoh._pubs
+        keys = [k for ks in svc.zenoh.vss_keys.values() for k in ks]
+        # Every VSS key's publisher sees the subscriber before the first estimate.
+        drive_paper(svc, bus, 1500, lambda: all(pubs[k].matching_status.matching for k in keys))
     finally:
         svc.close()  # the publisher thread flushes what it holds
         out, _ = sub.communicate("done\n", timeout=60)

@@ -7,6 +7,7 @@ import socket
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -43,6 +44,26 @@ def _matching(svc: Service) -> bool:
     return svc.zenoh.matching
 
 
+def drive_paper(
+    svc: Service, bus: ScriptedBus, n: int, matched: Callable[[], bool] | None = None
+) -> None:
+    """Once a subscriber matches (``matched``; by default the estimate's key), feed the
+    service ``n`` periods of the paper drive's frames, a tick each, at about a loop's pace."""
+    ready = matched if matched is not None else (lambda: _matching(svc))
+    t_end = time.monotonic() + 10
+    while not ready() and time.monotonic() < t_end:
+        time.sleep(0.05)  # declarations reach the peer asynchronously
+    assert ready()
+    ecu = SimulatedEcu(EcuConfig(get_scenario("paper"), default_sensors()), truth_of("paper", 1e3))
+    for k in range(n):
+        for name in ("VehicleSpeed", "WheelSpeedsFront", "BrakeTorqueFront"):
+            bus.rx.append(ecu.frame(name, k * 1e-3))
+        svc.keeper.index = k
+        svc.tick(k * MS, 1, k * 1e-3)
+        if k % 50 == 0:
+            time.sleep(0.005)  # a loop's pace, roughly: the session thread sends
+
+
 @pytest.mark.parametrize("where", ["process", "thread"])
 def test_a_subscriber_process_gets_every_estimate_status_config_and_liveliness(
     where: str,
@@ -76,20 +97,7 @@ def test_a_subscriber_process_gets_every_estimate_status_config_and_liveliness(
     )
     try:
         assert sub.stdout is not None and sub.stdout.readline().strip() == "ready"
-        t_end = time.monotonic() + 10
-        while not _matching(svc) and time.monotonic() < t_end:
-            time.sleep(0.05)  # declarations reach the peer asynchronously
-        assert _matching(svc)
-        ecu = SimulatedEcu(
-            EcuConfig(get_scenario("paper"), default_sensors()), truth_of("paper", 1e3)
-        )
-        for k in range(n):
-            for name in ("VehicleSpeed", "WheelSpeedsFront", "BrakeTorqueFront"):
-                bus.rx.append(ecu.frame(name, k * 1e-3))
-            svc.keeper.index = k
-            svc.tick(k * MS, 1, k * 1e-3)
-            if k % 50 == 0:
-                time.sleep(0.005)  # a loop's pace, roughly: the session thread sends
+        drive_paper(svc, bus, n)
         out, _ = sub.communicate(timeout=120)
     finally:
         if sub.poll() is None:

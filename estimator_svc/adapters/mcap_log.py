@@ -451,7 +451,6 @@ class McapLogger:
         """How a file is opened (a test swaps in a file that fills up)."""
         self._can: Any = None
         """python-can's writer of the CAN log beside the open MCAP (``can_format``)."""
-        self.can_files: list[Path] = []
 
     # -- loop side ---------------------------------------------------------------------------
 
@@ -537,7 +536,6 @@ class McapLogger:
         self._stream = self.opener(path)
         if fmt != "none":
             self._can = _can_writer(can_log_of(path, fmt), fmt)
-            self.can_files.append(can_log_of(path, fmt))
         w = Writer(
             self._stream, chunk_size=self.cfg.chunk_kib * 1024, compression=CompressionType.ZSTD
         )

@@ -244,7 +244,7 @@ class ZenohOutput:
         period_ns = int(self.zc.vss_period_s * 1e9)
         if corner in self.vss_keys:
             self._vss_put(corner, t_ns, values, period_ns)
-        fresh = [v for t, v in self._vss_latest.values() if t_ns - t <= max(period_ns, 0)]
+        fresh = [v for t, v in self._vss_latest.values() if t_ns - t <= period_ns]
         self._vss_put("ESC", t_ns, min(fresh), period_ns)
 
     def _vss_put(
@@ -255,11 +255,7 @@ class ZenohOutput:
             return
         self._vss_last[name] = t_ns
         for key, value in zip(self.vss_keys[name], values, strict=True):
-            try:
-                self._pubs[key].put(repr(float(value)), attachment=vss.ATTACHMENT)
-                self.published += 1
-            except Exception:  # counted: publishing never stops the loop
-                self.dropped += 1
+            self._put(key, repr(float(value)).encode(), vss.ATTACHMENT)
 
     def _on_query(self, query: Any) -> None:
         # Zenoh's thread: hand over, never block.
@@ -285,9 +281,9 @@ class ZenohOutput:
             finally:
                 query.drop()
 
-    def _put(self, key: str, payload: bytes) -> None:
+    def _put(self, key: str, payload: bytes, attachment: bytes | None = None) -> None:
         try:
-            self._pubs[key].put(payload)
+            self._pubs[key].put(payload, attachment=attachment)
             self.published += 1
         except Exception:  # counted: publishing never stops the loop
             self.dropped += 1

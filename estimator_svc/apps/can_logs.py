@@ -20,7 +20,8 @@ from typing import Any
 
 import can
 
-from estimator_svc.errors import one_line
+from estimator_svc.adapters.mcap_log import CAN_FORMATS, on_the_microsecond
+from estimator_svc.errors import UsageError, one_line
 
 MCAP_MAGIC = b"\x89MCAP"
 
@@ -136,15 +137,15 @@ def _read(path: Path, open_reader: Callable[[], Any]) -> Iterator[can.Message]:
         raise LogError(f"{path.name}: unreadable after {count} frames ({what})") from None
 
 
-EXPORT_FORMATS = {"blf": ".blf", "asc": ".asc", "log": ".log"}
-"""``export --format``: the suffix by which python-can's `can.Logger` picks its writer (``log``
-is candump's text)."""
+EXPORT_FORMATS = {("log" if k == "candump" else k): v for k, v in CAN_FORMATS.items()}
+"""``export --format``: the recorder's formats, candump spelt ``log`` as its suffix is; the
+suffix is how python-can's `can.Logger` picks its writer."""
 
 
 def write_log(frames: Iterable[can.Message], out: Path) -> int:
     """Write frames to ``out`` through python-can's writer for its suffix, their times to the
-    microsecond; returns how many. ``out`` appears whole or not at all."""
-    from estimator_svc.adapters.mcap_log import on_the_microsecond
+    microsecond; returns how many. ``out`` appears whole or not at all, and not at all
+    without a frame (`UsageError`: a file that was there stays as it was)."""
     from estimator_svc.files import atomic_path
 
     count = 0
@@ -154,15 +155,23 @@ def write_log(frames: Iterable[can.Message], out: Path) -> int:
             msg.timestamp = on_the_microsecond(msg.timestamp)
             writer.on_message_received(msg)
             count += 1
+        if count == 0:
+            raise UsageError("no frame to write")
     return count
 
 
 def export_mcap(mcap_path: Path, out: Path, fmt: str) -> int:
     """Write the frames a service MCAP received (``/can/rx``, with their receive times) to
     ``out`` as a CAN log in ``fmt`` (`EXPORT_FORMATS`), through python-can's writer for it;
-    returns how many. ``out`` appears whole or not at all."""
+    returns how many. `UsageError` for an ``out`` not named as the format is, or an MCAP
+    without a received frame."""
     from .playback import received_frames
 
     if out.suffix.lower() != EXPORT_FORMATS[fmt]:
-        raise ValueError(f"{out.name}: a {fmt} log must end in {EXPORT_FORMATS[fmt]}")
-    return write_log(received_frames(mcap_path), out)
+        raise UsageError(f"--out {out} must end in {EXPORT_FORMATS[fmt]} for {fmt}")
+    try:
+        return write_log(received_frames(mcap_path), out)
+    except UsageError:
+        raise UsageError(
+            f"{mcap_path} has no received frame (/can/rx): nothing to export"
+        ) from None

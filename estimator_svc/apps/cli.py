@@ -200,12 +200,14 @@ def _add_service_parsers(sub: argparse._SubParsersAction) -> None:  # type: igno
     rec.add_argument("file", type=Path, help="the truncated MCAP")
     rec.add_argument("--out", type=Path, help="where to write (default: FILE.recovered.mcap)")
     rec.add_argument("--force", action="store_true", help="replace --out if it exists")
+    from .can_logs import EXPORT_FORMATS
+
     exp = sub.add_parser(
         "export", help="write the frames a service MCAP received as a CAN log (blf, asc, candump)"
     )
     exp.add_argument("file", type=Path, help="a service MCAP")
     exp.add_argument(
-        "--format", required=True, choices=("blf", "asc", "log"), help="log is candump's text"
+        "--format", required=True, choices=tuple(EXPORT_FORMATS), help="log is candump's text"
     )
     exp.add_argument("--out", type=Path, help="where to write (default: FILE with the suffix)")
     exp.add_argument("--force", action="store_true", help="replace --out if it exists")
@@ -434,23 +436,18 @@ def _run_export(args: argparse.Namespace) -> int:
     from estimator_svc.adapters.mcap_log import mcap_library
 
     from .can_logs import EXPORT_FORMATS, export_mcap
-    from .playback import received_frames
 
     if not args.file.is_file():
         raise UsageError(f"no such file: {args.file}")
     if mcap_library(args.file) is None:
         raise UsageError(f"{args.file} is not an MCAP")
     out = args.out or args.file.with_suffix(EXPORT_FORMATS[args.format])
-    if out.suffix.lower() != EXPORT_FORMATS[args.format]:
-        raise UsageError(f"--out {out} must end in {EXPORT_FORMATS[args.format]} for {args.format}")
     if _refuse_out(out, folder=False):
         return 2
     if _same_file(args.file, out):
         raise UsageError(f"--out {out} is the input file; choose another")
     if out.exists() and not args.force:
         raise UsageError(f"{out} exists; choose another --out, or --force to replace it")
-    if next(received_frames(args.file), None) is None:
-        raise UsageError(f"{args.file} has no received frame (/can/rx): nothing to export")
     n = export_mcap(args.file, out, args.format)
     print(f"wrote {out}: {n} frames")
     return 0
