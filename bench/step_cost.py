@@ -38,7 +38,7 @@ from estimator_svc.core.estimator import EstimatorKind  # noqa: E402
 from estimator_svc.core.params import paper_parameters  # noqa: E402
 
 TARGET_SINGLE_US = 30.0
-TARGET_BATCH_STEPS_PER_S = 1e6
+TARGET_BATCH_STEPS_PER_S = 2e6
 
 
 def _stream(n: int, rate_hz: float, wheel_every: int = 1) -> list[obs.Measurement]:

@@ -146,7 +146,7 @@ def test_an_overrun_steps_the_observer_through_every_missed_period(ecu: Simulate
         b.keeper.index = k
         b.tick(k * MS, 1, k * 1e-3)
     assert a.pipeline.state is not None and b.pipeline.state is not None
-    np.testing.assert_allclose(a.pipeline.state.obs.x, b.pipeline.state.obs.x, rtol=1e-12)
+    np.testing.assert_allclose(a.pipeline.state.x, b.pipeline.state.x, rtol=1e-12)
 
 
 def test_listen_only_sends_nothing_and_send_errors_are_counted(ecu: SimulatedEcu) -> None:

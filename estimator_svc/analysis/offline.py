@@ -83,7 +83,7 @@ def run_estimator(
     out = {name: np.empty(k_total) for name in ("nu", "f3", "xi", "lo", "hi", "mu", "rel", "e")}
     flags = {name: np.zeros(k_total, dtype=bool) for name in ("obs", "valid", "settled", "inset")}
     x_hat = np.empty((k_total, 5))
-    x_hat[0] = est_mod.full_state(est, st.obs.x, float(tb_nm[0]), 0.0)
+    x_hat[0] = est_mod.full_state(est, st.x, float(tb_nm[0]), 0.0)
     for name in out:
         out[name][0] = np.nan
     out["xi"][0] = est.recovery.xi_prior
@@ -124,7 +124,7 @@ def run_estimator(
         e_sliding=out["e"],
         in_sliding_set=flags["inset"],
         acquisitions=int(st.acquisitions),
-        surface_changes=int(st.rec.changes),
+        surface_changes=int(st.changes),
     )
 
 

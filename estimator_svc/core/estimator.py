@@ -21,8 +21,10 @@ from dataclasses import dataclass, field, replace
 from typing import NamedTuple
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from . import _num, ekf
+from . import _observer_kernel as _k
 from . import observer as obs
 from . import recovery as rec
 from .design import (
@@ -36,6 +38,7 @@ from .design import (
 )
 from .model import ModelKind, rigid_twist_rad
 from .params import QuarterVehicleParams
+from .sta import STA_C1, STA_C2
 
 
 class EstimatorKind(enum.Enum):
@@ -188,6 +191,10 @@ class Estimator:
     """Process variance per sample of the scalar slow-error filter whose steady gain is g."""
     substeps: int = field(init=False)
     """``config.substeps``, computed once (it is read every period)."""
+    kernel: tuple[np.ndarray, np.ndarray, np.ndarray] = field(init=False, repr=False)
+    """What `_observer_kernel.period` takes: the constants, the step table and its differences."""
+    work: np.ndarray = field(init=False, repr=False)
+    """The kernel's scratch space for one trace's period (nothing is kept in it between calls)."""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "substeps", self.config.substeps)
@@ -197,33 +204,123 @@ class Estimator:
         g = self.design.other_error_var / r
         object.__setattr__(self, "slow_gain", g)
         object.__setattr__(self, "slow_process_var", g * g * r / (1.0 - g))
+        object.__setattr__(self, "kernel", _kernel_inputs(self))
+        object.__setattr__(self, "work", np.empty(_k.N_WORK))
+
+
+def _kernel_inputs(est: Estimator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The constants of `_observer_kernel` for an estimator (indices ``C_*`` there), and its
+    design's step table and the table's differences, as contiguous arrays."""
+    d, ctx, p = est.design, est.ctx, est.params
+    c = np.zeros(_k.N_CONSTANTS)
+    rec.fill_constants(c, est.recovery, ctx)
+    h = d.period_s
+    idx = d.ss.index
+    sched = d.schedule
+    front = {
+        obs.FrontEnd.IMPLICIT_STA: _k.FRONT_IMPLICIT,
+        obs.FrontEnd.EXPLICIT_STA: _k.FRONT_EXPLICIT,
+        obs.FrontEnd.SMO: _k.FRONT_SMO,
+    }[FRONT_END[est.config.kind]]
+    sos = est.lpf_sos
+    if sos is not None and sos.shape[0] > _k.MAX_SECTIONS:
+        raise ValueError(f"the low-pass filter has more than {_k.MAX_SECTIONS} sections")
+    values = {
+        _k.C_N: d.ss.n,
+        _k.C_H: h,
+        _k.C_SUBSTEPS: est.substeps,
+        _k.C_FRONT_END: front,
+        _k.C_SLIDING_ON_V: 1.0 if d.sliding is SlidingOutput.VEHICLE_SPEED else 0.0,
+        _k.C_ACCEL_INPUT: 1.0 if d.ss.accel_input else 0.0,
+        _k.C_IDX_V: idx.v,
+        _k.C_IDX_WHEEL: idx.wheel,
+        _k.C_IDX_Z: idx.z,
+        _k.C_PIVOT: d.sliding_index,
+        _k.C_PIVOT_COEFF: float(d.sliding_row[d.sliding_index]),
+        _k.C_OTHER_COEFF: d.other_coeff,
+        _k.C_SLIDING_SCALE: d.sliding_scale,
+        _k.C_RADIUS: p.wheel_radius_m,
+        _k.C_OMEGA_STEP: d.omega_grid_step,
+        _k.C_GRID_N: d.step_table.shape[0],
+        _k.C_DELTA0: sched.delta0_mps3,
+        _k.C_DELTA_SLOPE: sched.delta_slope_mps3_per_mps,
+        _k.C_VR_CAP: sched.vr_cap_mps,
+        _k.C_ZETA1: sched.zeta1_per_s,
+        _k.C_RELEASE_DECAY: math.exp(-h / sched.release_time_s),
+        _k.C_STA_C1: STA_C1,
+        _k.C_STA_C2: STA_C2,
+        _k.C_SMO_RHO0: obs.SMO_RHO0_MPS2,
+        _k.C_SMO_RHO_SLOPE: obs.SMO_RHO_SLOPE_PER_S,
+        _k.C_MONITOR_GAIN: est.monitor_gain,
+        _k.C_INNOV_SE: est.innovation_se,
+        _k.C_INNOV_SIGMA: est.innovation_sigma,
+        _k.C_SLIDING_SETTLE: est.sliding_settle_mps,
+        _k.C_ACQUIRE_SIGMAS: ACQUIRE_SIGMAS,
+        _k.C_SETTLED_SIGMAS: SETTLED_SIGMAS,
+        _k.C_WARMUP_S: WARMUP_TIME_CONSTANTS * ctx.smoothing_s,
+        _k.C_OTHER_ERR_VAR: d.other_error_var,
+        _k.C_SLOW_DECAY: est.slow_decay,
+        _k.C_SLOW_SCALE: est.slow_scale,
+        _k.C_SLOW_GAIN: est.slow_gain,
+        _k.C_SLOW_PROCESS_VAR: est.slow_process_var,
+        _k.C_OTHER_NOISE_GAIN: est.other_noise_gain,
+        _k.C_OTHER_NOISE_MARGIN: OTHER_NOISE_MARGIN,
+        _k.C_SLOW_SCALE_FLOOR: SLOW_SCALE_FLOOR,
+        _k.C_OTHER_NOISE_MIN_SAMPLES: OTHER_NOISE_MIN_SAMPLES,
+        _k.C_N_SECTIONS: 0 if sos is None else sos.shape[0],
+    }
+    for i, value in values.items():
+        c[i] = value
+    n = d.ss.n
+    c[_k.C_INNOVATION_ROW : _k.C_INNOVATION_ROW + n] = d.innovation_row
+    c[_k.C_REACQUIRE_DIR : _k.C_REACQUIRE_DIR + n] = d.reacquire_dir
+    if sos is not None:
+        c[_k.C_SOS : _k.C_SOS + sos.size] = np.asarray(sos, float).ravel()
+    c.flags.writeable = False
+    table = np.ascontiguousarray(d.step_table, dtype=float)
+    diff = np.ascontiguousarray(d.step_table_diff, dtype=float)
+    return c, table, diff
 
 
 class EstimatorState(NamedTuple):
     """State of the estimator between steps.
 
-    ``anchor`` is the state at the last fresh sample of the sliding output and
-    ``pending`` the measurements since; see `step`.
+    ``flat`` is the observer's, its monitors' and the recovery's whole state, one vector of
+    `_observer_kernel.N_STATE` values per trace (shape (N_STATE,), or (N, N_STATE) for a
+    batch): the kernel's layout (`_observer_kernel`, indices ``S_*``). ``anchor`` is the
+    state at the last fresh sample of the sliding output and ``pending`` the measurements
+    since; see `step`.
     """
 
-    obs: obs.ObserverState
-    rec: rec.RecoveryState
-    lpf: np.ndarray | None
-    innov_mean: _num.FloatOrArray
-    sliding_mean: _num.FloatOrArray
-    acquisitions: _num.FloatOrArray
-    warmup_s: _num.FloatOrArray
-    slow_var: _num.FloatOrArray
-    """Variance of the reduced-order estimate's error (the other output's units): from its
-    start-up or re-acquisition value it decays to the design's steady value."""
-    other_noise_var: _num.FloatOrArray
-    """Running estimate of the other output's noise variance, from its new samples."""
-    other_noise_n: _num.FloatOrArray
-    """New samples of the other output seen so far."""
+    flat: np.ndarray
     anchor: EstimatorState | None = None
     pending: tuple[obs.Measurement, ...] = ()
     joint: ekf.EkfState | None = None
     """The joint filter's state, where the configuration has one."""
+
+    @property
+    def x(self) -> np.ndarray:
+        """The observer's state estimate in its model's coordinates, (n,) or (N, n); a copy."""
+        return self.flat[..., _k.S_X : _k.S_X + _observer_n(self)].copy()
+
+    @property
+    def acquisitions(self) -> _num.FloatOrArray:
+        """Gross errors re-acquired so far."""
+        return _field(self.flat, _k.S_ACQUISITIONS)
+
+    @property
+    def changes(self) -> _num.FloatOrArray:
+        """Surface changes the recovery has detected so far."""
+        return _field(self.flat, _k.S_CHANGES)
+
+
+def _observer_n(state: EstimatorState) -> int:
+    return int(state.flat[..., _k.S_N].reshape(-1)[0])
+
+
+def _field(flat: np.ndarray, i: int) -> _num.FloatOrArray:
+    """One value of every trace's state: a float for one trace, an array (N,) for a batch."""
+    return float(flat[i]) if flat.ndim == 1 else flat[:, i].copy()
 
 
 class EstimatorOutput(NamedTuple):
@@ -353,7 +450,7 @@ def build_estimator(config: EstimatorConfig, params: QuarterVehicleParams) -> Es
     if config.joint is not None:
         # Compiled (or loaded from the cache) here, not in the loop's first period.
         ekf.warm_up(config.joint, params)
-    return Estimator(
+    est = Estimator(
         config=config,
         params=params,
         design=design,
@@ -367,6 +464,18 @@ def build_estimator(config: EstimatorConfig, params: QuarterVehicleParams) -> Es
         slow_scale=slow_scale,
         lpf_sos=sos,
     )
+    _warm_up(est)
+    return est
+
+
+def _warm_up(est: Estimator) -> None:
+    """Run the period kernel once, for one trace and for a batch, so that it is compiled (or
+    loaded from Numba's cache) before a loop's first period, not in it."""
+    wheel = 20.0 / est.params.wheel_radius_m
+    for first in (obs.Measurement(20.0, wheel, 0.0, True), obs.Measurement(
+        np.full(1, 20.0), np.full(1, wheel), np.zeros(1), np.ones(1, bool)
+    )):  # fmt: skip
+        _period(initial_state(est, first), first, est)
 
 
 def initial_state(
@@ -377,52 +486,42 @@ def initial_state(
     x0_given = x0 is not None
     if x0 is None:
         x0 = obs.state_from_measurement(est.design, first, batch)
-    ost = obs.initial_state(est.design, x0, first)
-    rst = rec.initial_recovery_state(
-        est.recovery, obs.sliding_measurement(est.design, first), est.ctx
-    )
-    zero = 0.0 if batch is None else np.zeros(batch)
-    lpf = None
-    if est.lpf_sos is not None:
-        shape = (est.lpf_sos.shape[0], 2) if batch is None else (est.lpf_sos.shape[0], 2, batch)
-        lpf = np.zeros(shape)
+    x = np.array(x0, dtype=float)
+    n = est.design.ss.n
+    if x.shape[-1] != n:
+        raise ValueError(
+            f"initial state has {x.shape[-1]} components, the {est.design.ss.kind.value} model {n}"
+        )
+    flat = np.zeros((1 if batch is None else batch, _k.N_STATE))
+    flat[:, _k.S_X : _k.S_X + n] = x.reshape(-1, n)
+    flat[:, _k.S_N] = n
+    for i, value in (
+        (_k.S_LAST_V, first.v_mps),
+        (_k.S_LAST_WR, first.wr_radps),
+        (_k.S_LAST_TB, first.tb_nm),
+        (_k.S_LAST_FRESH, np.asarray(first.fresh_sliding, float)),
+        (_k.S_LAST_AX, first.ax_mps2),
+        (_k.S_LAST_VSIG, first.v_sigma_mps),
+    ):
+        flat[:, i] = value
     # Started from a measurement, the reduced-order error is one sample's noise; started
     # from a given state it may be anything up to what re-acquisition tolerates.
     start_var = (
         est.innovation_sigma**2 if x0_given is False else (ACQUIRE_SIGMAS * est.innovation_se) ** 2
+    )
+    flat[:, _k.S_SLIDING_MEAN] = 1.0
+    flat[:, _k.S_WARMUP] = WARMUP_TIME_CONSTANTS * est.ctx.smoothing_s
+    flat[:, _k.S_SLOW_VAR] = est.design.other_error_var + start_var
+    flat[:, _k.S_OTHER_VAR] = est.innovation_sigma**2
+    rec.initial_recovery_state(
+        est.recovery, obs.sliding_measurement(est.design, first), est.ctx, flat
     )
     joint = None
     if est.config.joint is not None:
         joint = ekf.initial_state(
             est.config.joint, est.params, first.v_mps, first.wr_radps, first.tb_nm
         )
-    return EstimatorState(
-        joint=joint,
-        obs=ost,
-        rec=rst,
-        lpf=lpf,
-        innov_mean=zero,
-        sliding_mean=zero + 1.0,
-        acquisitions=zero,
-        warmup_s=zero + WARMUP_TIME_CONSTANTS * est.ctx.smoothing_s,
-        slow_var=zero + est.design.other_error_var + start_var,
-        other_noise_var=zero + est.innovation_sigma**2,
-        other_noise_n=zero,
-    )
-
-
-def _sosfilt_step(
-    sos: np.ndarray, zi: np.ndarray, x: _num.FloatOrArray
-) -> tuple[_num.FloatOrArray, np.ndarray]:
-    """One sample through second-order sections (transposed direct form II)."""
-    zi = zi.copy()
-    for k in range(sos.shape[0]):
-        b0, b1, b2, _, a1, a2 = sos[k]
-        y = b0 * x + zi[k, 0]
-        zi[k, 0] = b1 * x - a1 * y + zi[k, 1]
-        zi[k, 1] = b2 * x - a2 * y
-        x = y
-    return x, zi
+    return EstimatorState(flat=flat[0] if batch is None else flat, joint=joint)
 
 
 MAX_PENDING_STEPS = 50
@@ -514,7 +613,10 @@ def _observer_step(
         return _period(state, meas, est)
     base = state.anchor
     ms = (*state.pending, meas)
-    s0 = obs.sliding_measurement(est.design, base.obs.last)
+    last = obs.Measurement(
+        _field(base.flat, _k.S_LAST_V), _field(base.flat, _k.S_LAST_WR), 0.0, True
+    )
+    s0 = obs.sliding_measurement(est.design, last)
     s1 = obs.sliding_measurement(est.design, meas)
     n = len(ms)
     last_out: EstimatorOutput | None = None
@@ -542,275 +644,94 @@ def _with_sliding(
 def _period(
     state: EstimatorState, meas: obs.Measurement, est: Estimator
 ) -> tuple[EstimatorState, EstimatorOutput]:
-    """One period: its sub-steps on measurements interpolated from the previous period's."""
-    noise = _track_other_noise(state, meas, est)
-    n = est.substeps
-    if n == 1:
-        return _substep(state, meas, est, noise)
-    prev = state.obs.last
-    out: EstimatorOutput | None = None
-    for j in range(1, n + 1):
-        f = j / n
-        m = obs.Measurement(
-            v_mps=prev.v_mps + f * (meas.v_mps - prev.v_mps),
-            wr_radps=prev.wr_radps + f * (meas.wr_radps - prev.wr_radps),
-            tb_nm=prev.tb_nm + f * (meas.tb_nm - prev.tb_nm),
-            fresh_sliding=meas.fresh_sliding,
-            ax_mps2=prev.ax_mps2 + f * (meas.ax_mps2 - prev.ax_mps2),
-            v_sigma_mps=meas.v_sigma_mps,
+    """One period: its sub-steps on measurements interpolated from the previous period's,
+    each the observer's step, its monitors and the recovery (`_observer_kernel.period`)."""
+    c, table, diff = est.kernel
+    if state.flat.ndim == 1:
+        flat = state.flat.copy()
+        out = np.empty(_k.N_OUT)
+        _k.period(
+            flat,
+            float(meas.v_mps),
+            float(meas.wr_radps),
+            float(meas.tb_nm),
+            bool(meas.fresh_sliding),
+            float(meas.ax_mps2),
+            float(meas.v_sigma_mps),
+            c,
+            table,
+            diff,
+            out,
+            est.work,
         )
-        state, out = _substep(state, m, est, noise, sample_end=j == n)
-    assert out is not None
-    return state, out
+        n = est.design.ss.n
+        estimate = rec.Estimate(
+            xi=float(out[_k.O_XI]),
+            xi_lo=float(out[_k.O_XI_LO]),
+            xi_hi=float(out[_k.O_XI_HI]),
+            mu=float(out[_k.O_MU]),
+            f3=float(out[_k.O_F3]),
+            observable=bool(out[_k.O_OBSERVABLE]),
+            valid=bool(out[_k.O_VALID]),
+            rel_std=float(out[_k.O_REL_STD]),
+        )
+        return state._replace(flat=flat), EstimatorOutput(
+            estimate=estimate,
+            x=out[_k.O_X : _k.O_X + n],
+            nu=float(out[_k.O_NU]),
+            e_sliding=float(out[_k.O_E_SLIDING]),
+            in_sliding_set=bool(out[_k.O_IN_SET]),
+            settled=bool(out[_k.O_SETTLED]),
+        )
+    b = state.flat.shape[0]
+    v, wr, tb, ax, vsig = (
+        _column(a, b, float)
+        for a in (meas.v_mps, meas.wr_radps, meas.tb_nm, meas.ax_mps2, meas.v_sigma_mps)
+    )
+    fresh = _column(meas.fresh_sliding, b, bool)
+    out = np.empty((b, _k.N_OUT))
+    flat = np.empty_like(state.flat)
+    _k.period_batch(state.flat, flat, v, wr, tb, fresh, ax, vsig, c, table, diff, out)
+    return state._replace(flat=flat), _batch_output(out, est.design.ss.n)
 
 
-class _OtherNoise(NamedTuple):
-    """The other output's measured noise after a period (see `_track_other_noise`)."""
-
-    var: _num.FloatOrArray
-    n: _num.FloatOrArray
-    factor: _num.FloatOrArray
-    fresh: bool | np.ndarray
-
-
-def _track_other_noise(state: EstimatorState, meas: obs.Measurement, est: Estimator) -> _OtherNoise:
-    """Update the measured noise of the other output and the slow error's scale from it.
-
-    The variance is half the mean square of the other output's first differences between
-    new samples (a difference of exactly zero is a held value, not a sample; the drift of
-    a braking car over one period is negligible against the noise). It is the cumulative
-    mean until its gain 1 / n falls to that of a running mean over
-    `rec.NOISE_ESTIMATE_TIME_S`, and that running mean from then on.
-    The slow error's variance scales with the noise that drives it, but the declared noise
-    is a design bound, and multiplicative or speed-dependent noise wanders below it by a
-    factor of two or so: the declared slow error is kept (scale 1) unless the measured
-    variance, times `OTHER_NOISE_MARGIN`, is smaller, and not before
-    `OTHER_NOISE_MIN_SAMPLES` samples; it never goes below `SLOW_SCALE_FLOOR`, which leaves
-    room for model error.
-    """
-    prev = state.obs.last
-    if est.design.ss.accel_input:
-        # The corner model's speed is an estimate whose error is given with it (v_sigma_mps):
-        # its smoothness says nothing about the sensors' noise, so the declared noise holds.
-        return _OtherNoise(state.other_noise_var, state.other_noise_n, 1.0, False)
-    if est.design.sliding is SlidingOutput.WHEEL_SPEED:
-        d = meas.v_mps - prev.v_mps
-    else:
-        d = meas.wr_radps - prev.wr_radps
-    # Selections by multiplying with the flags (a bool or a bool array): this runs every
-    # period, and the single-corner step is timed in microseconds.
-    new_sample = d != 0.0
-    n = state.other_noise_n + new_sample * 1.0
-    gain = _num.maximum(1.0 / (n + (n == 0.0)), est.other_noise_gain)
-    var = state.other_noise_var + new_sample * gain * (0.5 * d * d - state.other_noise_var)
-    return _OtherNoise(var, n, _noise_factor(var, n, est), new_sample)
+def _column(a: ArrayLike, b: int, dtype: type) -> np.ndarray:
+    """A measurement as a new writable array of the batch's length (one kernel signature:
+    Numba compiles read-only and broadcast arrays as types of their own)."""
+    out: np.ndarray = np.empty(b, dtype)
+    out[...] = a
+    return out
 
 
-def _noise_factor(
-    var: _num.FloatOrArray, n: _num.FloatOrArray, est: Estimator
-) -> _num.FloatOrArray:
-    """The factor on the declared slow error from the measured noise (`_track_other_noise`)."""
-    ratio = OTHER_NOISE_MARGIN * var / est.innovation_sigma**2
-    clipped = _num.minimum(_num.maximum(ratio, SLOW_SCALE_FLOOR), 1.0)
-    return _num.where(n >= OTHER_NOISE_MIN_SAMPLES, clipped, 1.0)
+def _batch_output(out: np.ndarray, n: int) -> EstimatorOutput:
+    """A batch's kernel output (B, N_OUT) as arrays (B,)."""
+    col = out.T
+    estimate = rec.Estimate(
+        xi=col[_k.O_XI].copy(),
+        xi_lo=col[_k.O_XI_LO].copy(),
+        xi_hi=col[_k.O_XI_HI].copy(),
+        mu=col[_k.O_MU].copy(),
+        f3=col[_k.O_F3].copy(),
+        observable=col[_k.O_OBSERVABLE] > 0.0,
+        valid=col[_k.O_VALID] > 0.0,
+        rel_std=col[_k.O_REL_STD].copy(),
+    )
+    return EstimatorOutput(
+        estimate=estimate,
+        x=out[:, _k.O_X : _k.O_X + n].copy(),
+        nu=col[_k.O_NU].copy(),
+        e_sliding=col[_k.O_E_SLIDING].copy(),
+        in_sliding_set=col[_k.O_IN_SET] > 0.0,
+        settled=col[_k.O_SETTLED] > 0.0,
+    )
 
 
 def slow_noise_factor(state: EstimatorState, est: Estimator) -> _num.FloatOrArray:
     """The factor on the declared slow speed error that the measured noise gives in ``state``."""
-    return _noise_factor(state.other_noise_var, state.other_noise_n, est)
-
-
-def _measured_noise_gain(
-    state: EstimatorState,
-    noise: _OtherNoise,
-    x: np.ndarray,
-    slow_var: _num.FloatOrArray,
-    innov: _num.FloatOrArray,
-    acquire: bool | np.ndarray,
-    est: Estimator,
-) -> tuple[np.ndarray, _num.FloatOrArray]:
-    """Extra correction of the reduced-order estimate where the noise is below the declared.
-
-    The design's gain L is the steady Kalman gain for the declared noise: per sample it
-    removes the fraction g = p_ss / sigma_o^2 of the slow error (the slow mode is a scalar
-    filter with that gain). Where `_track_other_noise` has measured the noise well below
-    the declared (factor f < 1), a scalar Kalman filter on the slow error, with every
-    variance scaled by f, has gain k = P / (P + f sigma_o^2) >= g, and the state is moved
-    by the difference along the re-acquisition direction. The process noise is scaled
-    alike, so k falls back to g at the steady state: this only speeds up the convergence
-    after start-up or a re-acquisition (the paper's 5 m/s start offset), which the fixed
-    gain leaves to its 0.17 s (1 kHz) or 0.54 s (100 Hz) time constant. At f = 1 (noise as
-    declared, the realistic and 5% cases) nothing changes.
-    """
-    f = noise.factor
-    if not isinstance(f, np.ndarray) and f >= 1.0:
-        return x, slow_var  # one trace, noise as declared: the common case, at no cost
-    use = noise.fresh & (f < 1.0) & _num.logical_not(acquire)
-    if use is False:
-        return x, slow_var
-    g = est.slow_gain
-    p_pred = (state.slow_var + est.slow_process_var) * f
-    k = p_pred / (p_pred + f * est.innovation_sigma**2)
-    extra = _num.where(use, _num.maximum(k - g, 0.0) / (1.0 - g) * innov, 0.0)
-    dir_ = est.design.reacquire_dir
-    x = x + (dir_ * extra if x.ndim == 1 else np.asarray(extra)[:, None] * dir_[None, :])
-    return x, _num.where(use, (1.0 - k) * p_pred / f, slow_var)
-
-
-class _Monitors(NamedTuple):
-    """The convergence monitors after an observer step (see `_monitor`)."""
-
-    x: np.ndarray
-    """The state, moved where a gross error was re-acquired."""
-    innov: _num.FloatOrArray
-    innov_mean: _num.FloatOrArray
-    sliding_mean: _num.FloatOrArray
-    acquire: bool | np.ndarray
-    acquisitions: _num.FloatOrArray
-    warmup_s: _num.FloatOrArray
-    slow_var: _num.FloatOrArray
-
-
-def _monitor(
-    state: EstimatorState, res: obs.StepResult, x: np.ndarray, est: Estimator
-) -> _Monitors:
-    """Running means of the innovation and the sliding error; a mean innovation beyond
-    `ACQUIRE_SIGMAS` standard errors is a gross error of the reduced-order states, corrected
-    at once along the re-acquisition direction (the way an estimator is re-initialised from
-    its measurements), which also restarts the warm-up and the slow error's variance."""
-    design = est.design
-    one = x.ndim == 1
-    # Innovation of the f3-free measured combination, and its running mean.
-    o_hat = x @ design.innovation_row
-    innov = res.o_bar - (float(o_hat) if one else o_hat)
-    h = design.period_s
-    c = est.monitor_gain
-    innov_mean = state.innov_mean + c * (innov - state.innov_mean)
-    sliding_mean = state.sliding_mean + c * (_num.absolute(res.e_sliding) - state.sliding_mean)
-    se = est.innovation_se
-    acquire = _num.absolute(innov_mean) > ACQUIRE_SIGMAS * se
-    if one:
-        if acquire:
-            x = x + design.reacquire_dir * innov_mean
-            innov_mean = 0.0
-    else:
-        x = x + np.where(acquire, innov_mean, 0.0)[:, None] * design.reacquire_dir[None, :]
-        innov_mean = np.where(acquire, 0.0, innov_mean)
-    warmup = _num.where(
-        acquire, WARMUP_TIME_CONSTANTS * est.ctx.smoothing_s, _num.maximum(state.warmup_s - h, 0.0)
-    )
-    p_ss = design.other_error_var
-    slow_var = _num.where(
-        acquire,
-        p_ss + (ACQUIRE_SIGMAS * se) ** 2,
-        p_ss + (state.slow_var - p_ss) * est.slow_decay,
-    )
-    return _Monitors(
-        x=x,
-        innov=innov,
-        innov_mean=innov_mean,
-        sliding_mean=sliding_mean,
-        acquire=acquire,
-        acquisitions=state.acquisitions + _num.where(acquire, 1.0, 0.0),
-        warmup_s=warmup,
-        slow_var=slow_var,
-    )
-
-
-def _signals(
-    x: np.ndarray,
-    nu: _num.FloatOrArray,
-    res: obs.StepResult,
-    meas: obs.Measurement,
-    settled: bool | np.ndarray,
-    slow_sigma_mps: _num.FloatOrArray,
-    est: Estimator,
-) -> rec.ObserverSignals:
-    """What the recovery takes from the observer's state after a step."""
-    design = est.design
-    idx = design.ss.index
-    one = x.ndim == 1
-    r = est.params.wheel_radius_m
-    v = x[idx.v] if one else x[:, idx.v]
-    w = x[idx.wheel] if one else x[:, idx.wheel]
-    zz = x[idx.z] if one else x[:, idx.z]
-    if one:
-        v, w, zz = float(v), float(w), float(zz)
-    s_hat = design.sliding_row[design.sliding_index] * (
-        x[design.sliding_index] if one else x[:, design.sliding_index]
-    )
-    if one:
-        s_hat = float(s_hat)
-    return rec.ObserverSignals(
-        nu=nu,
-        vr=v - r * w,
-        z=zz,
-        s_meas=res.s_meas,
-        s_hat=s_hat,
-        wheel_abs_radps=_num.absolute(meas.wr_radps),
-        fresh=meas.fresh_sliding,
-        settled=settled,
-        slow_sigma_mps=slow_sigma_mps,
-    )
-
-
-def _substep(
-    state: EstimatorState,
-    meas: obs.Measurement,
-    est: Estimator,
-    noise: _OtherNoise,
-    sample_end: bool = True,
-) -> tuple[EstimatorState, EstimatorOutput]:
-    """One internal step of the observer, the monitors and the recovery.
-
-    ``noise`` is the period's `_track_other_noise`; ``sample_end`` marks the last sub-step of
-    a period, where its measurement is the sample's own.
-    """
-    ost, res = obs.step(state.obs, meas, est.design, FRONT_END[est.config.kind])
-    mon = _monitor(state, res, ost.x, est)
-    x, slow_var = mon.x, mon.slow_var
-    if sample_end:
-        x, slow_var = _measured_noise_gain(state, noise, x, slow_var, mon.innov, mon.acquire, est)
-    if x is not ost.x:
-        ost = ost._replace(x=x)
-    se = est.innovation_se
-    settled = (
-        (_num.absolute(mon.innov_mean) < SETTLED_SIGMAS * se)
-        & (mon.sliding_mean < est.sliding_settle_mps)
-        & (mon.warmup_s <= 0.0)
-    )
-    nu = res.nu
-    lpf = state.lpf
-    if est.lpf_sos is not None and lpf is not None:
-        nu, lpf = _sosfilt_step(est.lpf_sos, lpf, nu)
-    if est.design.ss.accel_input:
-        # The ground speed's own slow error adds to the observer's (both in the slip).
-        slow_sigma = _num.sqrt(slow_var + meas.v_sigma_mps * meas.v_sigma_mps)
-    else:
-        slow_sigma = _num.sqrt(slow_var * noise.factor) * est.slow_scale
-    signals = _signals(x, nu, res, meas, settled, slow_sigma, est)
-    rst, estimate = rec.step(state.rec, signals, est.recovery, est.ctx)
-    new = EstimatorState(
-        obs=ost,
-        rec=rst,
-        lpf=lpf,
-        innov_mean=mon.innov_mean,
-        sliding_mean=mon.sliding_mean,
-        acquisitions=mon.acquisitions,
-        warmup_s=mon.warmup_s,
-        slow_var=slow_var,
-        other_noise_var=noise.var,
-        other_noise_n=noise.n,
-    )
-    out = EstimatorOutput(
-        estimate=estimate,
-        x=x,
-        nu=res.nu,
-        e_sliding=res.e_sliding,
-        in_sliding_set=res.in_sliding_set,
-        settled=settled,
-    )
-    return new, out
+    c = est.kernel[0]
+    flat = np.atleast_2d(state.flat)
+    f = np.array([_k.noise_factor(row[_k.S_OTHER_VAR], row[_k.S_OTHER_N], c) for row in flat])
+    return float(f[0]) if state.flat.ndim == 1 else f
 
 
 def full_state(est: Estimator, x: np.ndarray, brake_torque_nm: float, f3: float) -> np.ndarray:

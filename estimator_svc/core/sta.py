@@ -1,5 +1,8 @@
 """Generalised super-twisting algorithm (STA): discrete steps and gain conditions.
 
+The steps below are computed by `_observer_kernel.implicit_sta` and `explicit_sta`; this
+module designs the gains.
+
 The paper's robust term (13), for a sliding error e [m/s]::
 
     nu = -K1 |e|^(1/2) sign(e) - K3 e + w,      dw/dt = -K2 sign(e)
@@ -112,8 +115,6 @@ def sta_robustness_margin(gains: StaGains, delta: float, zeta1: float = 0.0) -> 
 STA_C1 = 2.5
 STA_C2 = 2.0
 
-_ROOT_FLOOR = 1e-300
-
 
 def scheduled_gains(
     delta: _num.FloatOrArray, zeta1: float
@@ -137,78 +138,3 @@ def design_sta_gains(delta: float, zeta1: float) -> StaGains:
         raise ValueError(f"perturbation bound delta must be finite and > 0, got {delta!r}")
     k1, k2, k3 = scheduled_gains(delta, zeta1)
     return StaGains(k1=float(k1), k2=float(k2), k3=k3)
-
-
-def implicit_sta_step(
-    e_free: _num.FloatOrArray,
-    w: _num.FloatOrArray,
-    gamma: _num.FloatOrArray,
-    step_s: float,
-    k1: _num.FloatOrArray,
-    k2: _num.FloatOrArray,
-    k3: _num.FloatOrArray,
-) -> tuple[_num.FloatOrArray, _num.FloatOrArray, _num.FloatOrArray, _num.FloatOrArray]:
-    """One backward-Euler STA step in closed form.
-
-    Parameters
-    ----------
-    e_free : float or ndarray
-        Sliding error the step reaches with no injection [m/s].
-    w : float or ndarray
-        Integral state of the STA at the start of the step [m/s^2].
-    gamma : float or ndarray
-        Gain of the injection on the error over the step [s].
-    step_s : float
-        Step length h [s].
-    k1, k2, k3 : float or ndarray
-        STA gains (held over the step).
-
-    Returns
-    -------
-    e_next, nu, w_next, s
-        Error at the end of the step [m/s], injection applied over the step
-        [m/s^2], new integral state [m/s^2] and the selected value of Sign(e_next).
-    """
-    b = e_free + gamma * w
-    q = gamma * step_s * k2
-    abs_b = _num.absolute(b)
-    inside = abs_b <= q
-    a2 = 1.0 + gamma * k3
-    a1 = gamma * k1
-    excess = _num.maximum(abs_b - q, 0.0)
-    # Rationalised root of a2 t^2 + a1 t - excess = 0; the floor only guards 0/0 when excess = 0.
-    denominator = _num.maximum(a1 + _num.sqrt(a1 * a1 + 4.0 * a2 * excess), _ROOT_FLOOR)
-    root = 2.0 * excess / denominator
-    sgn_b = _num.sign(b)
-    # Inside the discrete sliding set, s = b / q in [-1, 1]; q > 0 since k2, gamma, h > 0.
-    s = _num.where(inside, b / q, sgn_b)
-    e_next = _num.where(inside, 0.0 * b, sgn_b * root * root)
-    w_next = w - step_s * k2 * s
-    nu = (e_next - e_free) / gamma
-    return e_next, nu, w_next, s
-
-
-def explicit_sta_step(
-    e_now: _num.FloatOrArray,
-    w: _num.FloatOrArray,
-    step_s: float,
-    k1: _num.FloatOrArray,
-    k2: _num.FloatOrArray,
-    k3: _num.FloatOrArray,
-) -> tuple[_num.FloatOrArray, _num.FloatOrArray]:
-    """One forward-Euler STA step: the injection over the step and the new integral state.
-
-    Parameters
-    ----------
-    e_now : float or ndarray
-        Sliding error at the start of the step [m/s].
-    w : float or ndarray
-        Integral state at the start of the step [m/s^2].
-    step_s : float
-        Step length [s].
-    k1, k2, k3 : float or ndarray
-        STA gains.
-    """
-    s = _num.sign(e_now)
-    nu = -k1 * _num.sqrt(_num.absolute(e_now)) * s - k3 * e_now + w
-    return nu, w - step_s * k2 * s

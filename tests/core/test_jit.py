@@ -1,4 +1,5 @@
-"""The compiled kernels and their plain-Python fallback give the same numbers."""
+"""The compiled kernels (the joint filter's and the observer's period) and their plain-Python
+fallback give the same numbers."""
 
 import os
 import subprocess
@@ -8,6 +9,9 @@ from pathlib import Path
 import numpy as np
 
 from estimator_svc.core import _jit
+from estimator_svc.core import _observer_kernel as est_kernel
+from sim_ecu.scenarios import NoiseModel, default_sensors, get_scenario, run_plant
+from sim_ecu.sensors import measure
 
 # One drive through the joint filter at 1 kHz (one model step a period) and at 100 Hz (ten),
 # a brake torque that ramps and a surface that the filter must find: every branch of the
@@ -36,14 +40,49 @@ for rate in (1000.0, 100.0):
             out.setdefault(f"{name}{int(rate)}", []).append(np.asarray(value, float)[0])
     out[f"x{int(rate)}"] = state.bank.x
     out[f"p{int(rate)}"] = state.bank.p
+
+# The observer's period (`_observer_kernel`) for each front end and recovery, on the paper
+# scenario's first 4 s (a surface change at 3 s) at 1 kHz and at 100 Hz (ten sub-steps),
+# the wheel speed fresh on two periods in three: the re-run of stale periods, the block
+# filter's updates and its change tests all run.
+from estimator_svc.core import estimator as est_mod, observer as obs
+from estimator_svc.core.design import default_noise_spec
+with np.load(sys.argv[2]) as drive:
+    v1k, w1k, tb1k = drive["v"], drive["w"], drive["tb"]
+for kind in est_mod.EstimatorKind:
+    for rate in (1000.0, 100.0):
+        every = int(1000 / rate)
+        v, w, tb = v1k[::every], w1k[::every], tb1k[::every]
+        est = est_mod.build_estimator(est_mod.default_config(kind, rate, default_noise_spec()), p)
+        key = f"{kind.value}{int(rate)}"
+        st = est_mod.initial_state(est, obs.Measurement(v[0], w[0], tb[0], True))
+        for k in range(1, v.size):
+            st, o = est_mod.step(st, obs.Measurement(v[k], w[k], tb[k], bool(k % 3)), est)
+            for name, value in zip(o.estimate._fields, o.estimate):
+                out.setdefault(f"{name}-{key}", []).append(float(value))
+            out.setdefault(f"x-{key}", []).append(np.asarray(o.x, float))
+        out[f"state-{key}"] = st.flat
 np.savez(sys.argv[1], **{k: np.asarray(v) for k, v in out.items()})
 """
+
+
+def _drive(tmp_path: Path) -> Path:
+    """The paper scenario's first 4 s at 1 kHz, measured with realistic noise."""
+    path = tmp_path / "drive.npz"
+    if not path.exists():
+        sc = get_scenario("paper")
+        m = measure(
+            run_plant(sc, 1000.0, t_end_s=4.0), default_sensors(NoiseModel.REALISTIC), 1000.0
+        )
+        np.savez(path, v=m.v_mps, w=m.wr_radps, tb=m.tb_nm)
+    return path
 
 
 def _run(tmp_path: Path, name: str, disable: bool) -> dict[str, np.ndarray]:
     env = {**os.environ, "NUMBA_DISABLE_JIT": "1" if disable else "0"}
     path = tmp_path / f"{name}.npz"
-    subprocess.run([sys.executable, "-c", SCRIPT, str(path)], env=env, check=True, timeout=600)
+    cmd = [sys.executable, "-c", SCRIPT, str(path), str(_drive(tmp_path))]
+    subprocess.run(cmd, env=env, check=True, timeout=600)
     with np.load(path) as data:
         return {k: data[k] for k in data.files}
 
@@ -66,6 +105,9 @@ def test_compiled_and_interpreted_kernels_agree_bit_for_bit(tmp_path: Path) -> N
     # The drive moved the filter: the comparison is not of two untouched priors.
     assert np.ptp(compiled["xi1000"]) > 0.1
     assert compiled["valid1000"].any()
+    for key in ("implicit-sta1000", "implicit-sta100", "smo-lpf1000"):
+        assert compiled[f"valid-{key}"].any(), key
+    assert compiled["state-implicit-sta1000"][est_kernel.S_CHANGES] >= 1.0
 
 
 # The process refuses itself executable memory that was writable (prctl PR_SET_MDWE, as

@@ -67,8 +67,8 @@ def test_integral_kf_recovers_a_constant_xi_and_follows_a_step() -> None:
 
 
 def _consistent(
-    st: rec.RecoveryState, vr: float, steps: int, cfg: rec.RecoveryConfig, ctx: rec.RecoveryContext
-) -> tuple[rec.RecoveryState, rec.Estimate]:
+    st: np.ndarray, vr: float, steps: int, cfg: rec.RecoveryConfig, ctx: rec.RecoveryContext
+) -> tuple[np.ndarray, rec.Estimate]:
     """``steps`` steps of injection consistent with xi = 2.5 at slip vr and z = 9e-4."""
     nu = E1 * 2.5 * vr * 9e-4 / stribeck(vr, paper_parameters())
     for _ in range(steps):
@@ -135,7 +135,7 @@ def _run_states(xi_of, steps: int, vr: float = 0.5, z: float = 9e-4):
     for k in range(steps):
         nu = E1 * xi_of(k * H) * abs(vr) * z / stribeck(vr, p)
         st, e = rec.step(st, _sig(nu, vr, z, True), cfg, ctx)
-        changes.append(st.changes)
+        changes.append(rec.changes(st))
         xi_hat.append(e.xi)
     return np.array(changes), np.array(xi_hat)
 

@@ -7,11 +7,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from estimator_svc.core._observer_kernel import explicit_sta, implicit_sta
 from estimator_svc.core.sta import (
     StaGains,
     design_sta_gains,
-    explicit_sta_step,
-    implicit_sta_step,
     sta_hinf_norm,
     sta_robustness_margin,
 )
@@ -38,9 +37,9 @@ def run(
         d_int = 3.0 * H - (math.cos(20.0 * (t + H)) - math.cos(20.0 * t)) * 2.0 / 20.0
         if implicit:
             e_free = e + d_int
-            e, nu, w, _ = implicit_sta_step(e_free, w, H, H, g.k1, g.k2, g.k3)
+            e, nu, w, _ = implicit_sta(e_free, w, H, H, g.k1, g.k2, g.k3)
         else:
-            nu, w = explicit_sta_step(e, w, H, g.k1, g.k2, g.k3)
+            nu, w = explicit_sta(e, w, H, g.k1, g.k2, g.k3)
             e = e + H * nu + d_int
         es.append(e)
         nus.append(nu)
@@ -90,7 +89,7 @@ def test_explicit_step_chatters_where_implicit_does_not() -> None:
 def test_implicit_step_solves_its_own_equation(
     e_free: float, w: float, gamma: float, k1: float, k2: float, k3: float
 ) -> None:
-    e, nu, w_next, s = implicit_sta_step(e_free, w, gamma, H, k1, k2, k3)
+    e, nu, w_next, s = implicit_sta(e_free, w, gamma, H, k1, k2, k3)
     # nu is the law evaluated at e_next with the selected s in Sign(e_next) ...
     law = -k1 * math.sqrt(abs(e)) * s - k3 * e + w_next
     assert nu == pytest.approx(law, rel=1e-9, abs=1e-9 * (1.0 + abs(nu)))

@@ -32,6 +32,9 @@ but which act as biases are added to the band only: the regressor's relative err
 from the slip and z noise (the regressor is nonlinear in them), the relative lag of
 a fast slip change, and the bias of a Stribeck velocity anywhere in the configured
 range instead of the model's.
+
+The arithmetic of a step is `_observer_kernel.recovery_step`, on the recovery's part of a
+trace's state vector (its ``S_*`` indices from ``S_NU_F`` to ``S_PW_VAR``).
 """
 
 from __future__ import annotations
@@ -41,8 +44,8 @@ from typing import NamedTuple
 import numpy as np
 
 from .. import _num
-from . import block_kf, pointwise, regressor, step_detector
-from .block_kf import BlockKfState
+from .. import _observer_kernel as _k
+from . import block_kf, step_detector
 from .config import (
     SURFACE_BOUNDS,
     Z90,
@@ -53,9 +56,8 @@ from .config import (
     default_recovery_config,
 )
 from .context import NOISE_ESTIMATE_TIME_S, XI_MAX, RecoveryContext
-from .pointwise import PointwiseState
-from .regressor import ObserverSignals, RegressorState
-from .step_detector import StepDetectorState
+from .pointwise import POINTWISE_VARIANCE_TIME_S
+from .regressor import ObserverSignals
 
 __all__ = [
     "NOISE_ESTIMATE_TIME_S",
@@ -66,10 +68,10 @@ __all__ = [
     "Recovery",
     "RecoveryConfig",
     "RecoveryContext",
-    "RecoveryState",
     "SurfaceClass",
     "classify_surface",
     "default_recovery_config",
+    "fill_constants",
     "initial_recovery_state",
     "step",
 ]
@@ -77,20 +79,6 @@ __all__ = [
 
 BOUND_MARGIN = 1e-3
 """An estimate within this fraction of either end of xi's range counts as pinned there."""
-
-
-class RecoveryState(NamedTuple):
-    """State of the recovery between steps: each part's own."""
-
-    regressor: RegressorState
-    kf: BlockKfState
-    detector: StepDetectorState
-    pointwise: PointwiseState
-
-    @property
-    def changes(self) -> _num.FloatOrArray:
-        """Surface changes detected so far."""
-        return self.detector.changes
 
 
 class Estimate(NamedTuple):
@@ -117,125 +105,130 @@ class Estimate(NamedTuple):
     rel_std: _num.FloatOrArray
 
 
-def initial_recovery_state(
-    cfg: RecoveryConfig, s_meas: _num.FloatOrArray, ctx: RecoveryContext
-) -> RecoveryState:
-    """Recovery state at start-up.
+def fill_constants(c: np.ndarray, cfg: RecoveryConfig, ctx: RecoveryContext) -> None:
+    """Write the recovery's constants into a kernel constants vector ``c`` (in place)."""
+    p = ctx.params
+    d = step_detector
+    values = {
+        _k.C_H: ctx.period_s,
+        _k.C_POINTWISE: 1.0 if cfg.kind is Recovery.POINTWISE else 0.0,
+        _k.C_E1: ctx.e1,
+        _k.C_SMOOTH_GAIN: ctx.smooth_gain,
+        _k.C_CORRECTION_GAIN: ctx.correction_gain,
+        _k.C_NOISE_GAIN: ctx.noise_gain,
+        _k.C_HP_GAIN: ctx.hp_gain,
+        _k.C_SELF_G0: ctx.self_gain[0],
+        _k.C_SELF_G1: ctx.self_gain[1],
+        _k.C_XI_MIN: ctx.xi_min,
+        _k.C_XI_MAX: XI_MAX,
+        _k.C_BLOCK_STEPS: ctx.block_steps,
+        _k.C_R_DESIGN: ctx.r_design,
+        _k.C_VR_SLOW_TIME: ctx.vr_slow_time_s,
+        _k.C_CTX_SMOOTHING: ctx.smoothing_s,
+        _k.C_COULOMB: p.coulomb_friction,
+        _k.C_STATIC: p.static_friction,
+        _k.C_STRIBECK: p.stribeck_velocity_mps,
+        _k.C_SIGMA0: p.lugre_stiffness_per_m,
+        _k.C_NU_SMOOTHING: cfg.smoothing_s,
+        _k.C_MAX_LAG_FRACTION: cfg.max_lag_fraction,
+        _k.C_MIN_SLIP: cfg.min_slip_mps,
+        _k.C_MIN_BRISTLE: cfg.min_bristle_m,
+        _k.C_XI_FLOOR: cfg.xi_relative_floor,
+        _k.C_VALID_REL_STD: cfg.valid_relative_std,
+        _k.C_STRIBECK_LO: cfg.stribeck_range_mps[0],
+        _k.C_STRIBECK_HI: cfg.stribeck_range_mps[1],
+        _k.C_XI_WALK: cfg.xi_random_walk_per_sqrt_s,
+        _k.C_XI_UNOBSERVED_WALK: cfg.xi_unobserved_walk_per_sqrt_s,
+        _k.C_F3_REL_NOISE: cfg.f3_relative_noise,
+        _k.C_MIN_NOISE_FRACTION: cfg.min_noise_fraction,
+        _k.C_XI_JUMP_STD: cfg.xi_jump_std,
+        _k.C_CUSUM_DRIFT: cfg.cusum_drift,
+        _k.C_CUSUM_THRESHOLD: cfg.cusum_threshold,
+        _k.C_Z90: Z90,
+        _k.C_BOUND_MARGIN: BOUND_MARGIN,
+        _k.C_R_ADAPT_TIME: block_kf.R_ADAPT_TIME_S,
+        _k.C_INNOVATION_GATE: block_kf.INNOVATION_GATE,
+        _k.C_RATIO_FAST: d.RATIO_FAST,
+        _k.C_RATIO_SLOW: d.RATIO_SLOW,
+        _k.C_RATIO_VAR: d.RATIO_VAR,
+        _k.C_RATIO_DIFF_GAIN: d.RATIO_DIFF_GAIN,
+        _k.C_RATIO_JUMP_SIGMAS: d.RATIO_JUMP_SIGMAS,
+        _k.C_RATIO_JUMP_MIN_REL: d.RATIO_JUMP_MIN_REL,
+        _k.C_RATIO_JUMP_BLOCKS: d.RATIO_JUMP_BLOCKS,
+        _k.C_RATIO_MIN_BLOCKS: d.RATIO_MIN_BLOCKS,
+        _k.C_RATIO_FLOOR_REL: d.RATIO_FLOOR_REL,
+        _k.C_XI_PLAUSIBLE_LO: d.XI_PLAUSIBLE[0],
+        _k.C_XI_PLAUSIBLE_HI: d.XI_PLAUSIBLE[1],
+        _k.C_SUSPECT_FRACTION: d.SUSPECT_FRACTION,
+        _k.C_POINTWISE_GAIN: ctx.period_s / (POINTWISE_VARIANCE_TIME_S + ctx.period_s),
+    }
+    for i, value in values.items():
+        c[i] = value
 
-    Parameters
-    ----------
-    cfg : RecoveryConfig
-        Recovery tuning.
-    s_meas : float or ndarray
-        First measured sliding output [m/s] (starts the noise estimator).
-    ctx : RecoveryContext
-        Design constants.
-    """
-    zero = 0.0 * s_meas
-    return RecoveryState(
-        regressor=regressor.initial_state(s_meas, ctx),
-        kf=block_kf.initial_state(zero, cfg, ctx),
-        detector=step_detector.initial_state(zero),
-        pointwise=pointwise.initial_state(zero, cfg),
-    )
+
+def initial_recovery_state(
+    cfg: RecoveryConfig,
+    s_meas: _num.FloatOrArray,
+    ctx: RecoveryContext,
+    flat: np.ndarray | None = None,
+) -> np.ndarray:
+    """The recovery at start-up, written into the recovery's slots of ``flat`` (a state
+    vector or a batch's matrix of them; a new vector when None), which is returned: the
+    smoothers of s at the first measured sliding output ``s_meas``, the noise estimate at
+    its design value, the filters at their priors."""
+    if flat is None:
+        flat = np.zeros(_k.N_STATE)
+    rows = flat.reshape(-1, _k.N_STATE)
+    rows[:, _k.S_NU_F : _k.S_PW_VAR + 1] = 0.0
+    for i in (_k.S_S_F, _k.S_S_FF, _k.S_S_FFF, _k.S_S_PREV1, _k.S_S_PREV2):
+        rows[:, i] = s_meas
+    rows[:, _k.S_S_NOISE_VAR] = ctx.sliding_sigma_mps**2
+    rows[:, _k.S_KF_XI] = cfg.xi_prior
+    rows[:, _k.S_P_TT] = 1.0
+    rows[:, _k.S_P_XX] = cfg.xi_prior_std**2
+    rows[:, _k.S_R_MEAS] = ctx.r_design
+    rows[:, _k.S_PW_XI] = cfg.xi_prior
+    rows[:, _k.S_PW_VAR] = cfg.xi_prior_std**2
+    return flat
 
 
 def step(
-    st: RecoveryState, sig: ObserverSignals, cfg: RecoveryConfig, ctx: RecoveryContext
-) -> tuple[RecoveryState, Estimate]:
-    """Advance the recovery by one observer step.
-
-    Parameters
-    ----------
-    st : RecoveryState
-        State before the step.
-    sig : ObserverSignals
-        The observer's injection, slip, bristle state and sliding output at this step.
-    cfg : RecoveryConfig
-        Recovery tuning.
-    ctx : RecoveryContext
-        Design constants.
-    """
-    reg = regressor.step(st.regressor, sig, cfg, ctx)
-    settled = sig.settled
-    if cfg.kind is Recovery.POINTWISE:
-        use = reg.observable & settled
-        pw = pointwise.step(st.pointwise, reg.f3_pub, reg.phi, use, ctx.period_s)
-        pw = pw._replace(xi=block_kf.clip_xi(pw.xi, ctx))
-        new = st._replace(regressor=reg.state, pointwise=pw)
-        est = _publish(pw.xi, pw.xi_var, new.detector, reg, settled, cfg, ctx, 0.0 * pw.xi_var)
-        return new, est
-    kf = block_kf.accumulate(st.kf, reg.f3_now, reg.phi, reg.observable, ctx.period_s)
-    rel_reg2 = regressor.regressor_relative_var(reg.state, reg.vr_abs, cfg, ctx)
-    # The correction leaves a random walk from the smoothed part of the noise of s.
-    g0, g1 = ctx.self_gain
-    a11 = g0 + g1 * sig.wheel_abs_radps
-    a_c = ctx.correction_gain
-    rw_var = (a11 / ctx.e1) ** 2 * reg.state.s_noise_var * (a_c / (2.0 - a_c)) * ctx.period_s
-    # Sensitivity of xi to the slow slip error: d xi / d v = xi (1 / (sigma0 f3) - 1 / vr),
-    # with f3 from the model (xi_hat phi) rather than the noisy injection. Low-slip data
-    # are the most sensitive: the filter weighs them down by this error too.
-    p = ctx.params
-    f3_model = _num.absolute(kf.xi * reg.phi)
-    sens = 1.0 / _num.maximum(p.lugre_stiffness_per_m * f3_model, 1e-9) - 1.0 / _num.maximum(
-        reg.vr_abs, cfg.min_slip_mps
+    st: np.ndarray, sig: ObserverSignals, cfg: RecoveryConfig, ctx: RecoveryContext
+) -> tuple[np.ndarray, Estimate]:
+    """Advance one trace's recovery by one observer step, on its own: ``st`` is a state
+    vector (`initial_recovery_state`), left as it was; returns the new one and the estimate.
+    (The estimator runs the same kernel inside its period.)"""
+    c = np.zeros(_k.N_CONSTANTS)
+    fill_constants(c, cfg, ctx)
+    new = st.copy()
+    out = np.zeros(_k.N_OUT)
+    slow = ctx.vr_slow_sigma_mps if sig.slow_sigma_mps is None else sig.slow_sigma_mps
+    _k.recovery_step(
+        new,
+        float(sig.nu),
+        float(sig.vr),
+        float(sig.z),
+        float(sig.s_meas),
+        float(sig.s_hat),
+        float(sig.wheel_abs_radps),
+        bool(sig.fresh),
+        bool(sig.settled),
+        float(slow),
+        c,
+        out,
     )
-    slow_sd = ctx.vr_slow_sigma_mps if sig.slow_sigma_mps is None else sig.slow_sigma_mps
-    slow_rel = sens * slow_sd
-    det = st.detector
-    if kf.blk_n >= ctx.block_steps:
-        upd = block_kf.update(kf, settled, rel_reg2, slow_rel * slow_rel, rw_var, cfg, ctx)
-        det, alarm = step_detector.update(det, upd, kf.xi, cfg)
-        kf = block_kf.finish(kf, upd, alarm.alarm, alarm.start_at, alarm.ratio, cfg, ctx)
-    # Errors that averaging over blocks does not remove widen the published band: the slow
-    # speed error (correlated over seconds, on a plateau it acts as a bias), the
-    # regressor's own relative error (its products and the Stribeck level are nonlinear in
-    # the noisy slip, so part of it is a bias), the lag of a fast slip change, and the bias
-    # of a Stribeck velocity other than the model's.
-    lag2 = regressor.lag_relative_var(reg.state, reg.vr_abs, cfg, ctx)
-    tyre2 = regressor.stribeck_relative_var(reg.vr_abs, reg.h_vr, cfg, ctx)
-    extra = slow_rel * slow_rel + rel_reg2 + lag2 + tyre2
-    new = RecoveryState(regressor=reg.state, kf=kf, detector=det, pointwise=st.pointwise)
-    return new, _publish(kf.xi, kf.p_xx, det, reg, settled, cfg, ctx, extra)
-
-
-def _publish(
-    xi: _num.FloatOrArray,
-    xi_var: _num.FloatOrArray,
-    det: StepDetectorState,
-    reg: regressor.Regression,
-    settled: bool | np.ndarray,
-    cfg: RecoveryConfig,
-    ctx: RecoveryContext,
-    extra_rel_var: _num.FloatOrArray,
-) -> Estimate:
-    """The estimate with its band and flags, from xi and its posterior variance.
-
-    The band is clipped to xi's physical range, and an estimate pinned at either end of it
-    (the data beyond what the model explains) is not valid.
-    """
-    xi_safe = _num.maximum(_num.absolute(xi), 1e-6)
-    var = xi_var + (cfg.xi_relative_floor**2 + extra_rel_var) * xi * xi
-    std = _num.sqrt(_num.maximum(var, 0.0))
-    rel = std / xi_safe
-    lo = _num.minimum(_num.maximum(xi - Z90 * std, ctx.xi_min), xi)
-    hi = _num.maximum(_num.minimum(xi + Z90 * std, XI_MAX), xi)
-    observable = reg.observable
-    inside = (xi > ctx.xi_min * (1.0 + BOUND_MARGIN)) & (xi < XI_MAX * (1.0 - BOUND_MARGIN))
-    valid = (
-        observable
-        & settled
-        & (rel <= cfg.valid_relative_std)
-        & inside
-        & _num.logical_not(step_detector.suspect(det, cfg))
+    return new, Estimate(
+        xi=float(out[_k.O_XI]),
+        xi_lo=float(out[_k.O_XI_LO]),
+        xi_hi=float(out[_k.O_XI_HI]),
+        mu=float(out[_k.O_MU]),
+        f3=float(out[_k.O_F3]),
+        observable=bool(out[_k.O_OBSERVABLE]),
+        valid=bool(out[_k.O_VALID]),
+        rel_std=float(out[_k.O_REL_STD]),
     )
-    return Estimate(
-        xi=xi,
-        xi_lo=lo,
-        xi_hi=hi,
-        mu=reg.h_vr / xi_safe,
-        f3=reg.f3_pub,
-        observable=observable,
-        valid=valid,
-        rel_std=rel,
-    )
+
+
+def changes(st: np.ndarray) -> float:
+    """Surface changes detected so far in one trace's state vector."""
+    return float(st[_k.S_CHANGES])
