@@ -18,6 +18,7 @@ import pytest
 
 from estimator_svc.adapters.can.link import REOPEN_BACKOFF_S
 from estimator_svc.adapters.can.rx import CAN_ERR_BUSOFF
+from estimator_svc.core import _observer_kernel as est_kernel
 from estimator_svc.runtime import config as cfg_mod
 from estimator_svc.runtime.service import Service
 from sim_ecu.ecu import EcuConfig, SimulatedEcu
@@ -182,10 +183,9 @@ def test_a_diverging_observer_is_reinitialised_and_that_period_is_not_valid(
         _tick(svc, bus, ecu, k)
     assert svc.published["valid"] == 1 and svc.pipeline.state is not None
     for bad in (np.nan, np.inf, 1e12):
-        ob = svc.pipeline.state.obs
-        x = np.array(ob.x, dtype=float)
-        x[0] = bad
-        svc.pipeline.state = svc.pipeline.state._replace(obs=ob._replace(x=x))
+        flat = svc.pipeline.state.flat.copy()
+        flat[est_kernel.S_X] = bad  # the observer's speed
+        svc.pipeline.state = svc.pipeline.state._replace(flat=flat)
         _tick(svc, bus, ecu, k := k + 1)
         assert svc.published["valid"] == 0
         for _ in range(500):  # and it converges again from the measurements

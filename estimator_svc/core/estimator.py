@@ -665,18 +665,8 @@ def _period(
             est.work,
         )
         n = est.design.ss.n
-        estimate = rec.Estimate(
-            xi=float(out[_k.O_XI]),
-            xi_lo=float(out[_k.O_XI_LO]),
-            xi_hi=float(out[_k.O_XI_HI]),
-            mu=float(out[_k.O_MU]),
-            f3=float(out[_k.O_F3]),
-            observable=bool(out[_k.O_OBSERVABLE]),
-            valid=bool(out[_k.O_VALID]),
-            rel_std=float(out[_k.O_REL_STD]),
-        )
         return state._replace(flat=flat), EstimatorOutput(
-            estimate=estimate,
+            estimate=rec.estimate_from(out),
             x=out[_k.O_X : _k.O_X + n],
             nu=float(out[_k.O_NU]),
             e_sliding=float(out[_k.O_E_SLIDING]),
@@ -706,18 +696,8 @@ def _column(a: ArrayLike, b: int, dtype: type) -> np.ndarray:
 def _batch_output(out: np.ndarray, n: int) -> EstimatorOutput:
     """A batch's kernel output (B, N_OUT) as arrays (B,)."""
     col = out.T
-    estimate = rec.Estimate(
-        xi=col[_k.O_XI].copy(),
-        xi_lo=col[_k.O_XI_LO].copy(),
-        xi_hi=col[_k.O_XI_HI].copy(),
-        mu=col[_k.O_MU].copy(),
-        f3=col[_k.O_F3].copy(),
-        observable=col[_k.O_OBSERVABLE] > 0.0,
-        valid=col[_k.O_VALID] > 0.0,
-        rel_std=col[_k.O_REL_STD].copy(),
-    )
     return EstimatorOutput(
-        estimate=estimate,
+        estimate=rec.estimate_from(out),
         x=out[:, _k.O_X : _k.O_X + n].copy(),
         nu=col[_k.O_NU].copy(),
         e_sliding=col[_k.O_E_SLIDING].copy(),

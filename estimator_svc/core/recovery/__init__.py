@@ -71,6 +71,7 @@ __all__ = [
     "SurfaceClass",
     "classify_surface",
     "default_recovery_config",
+    "estimate_from",
     "fill_constants",
     "initial_recovery_state",
     "step",
@@ -217,15 +218,33 @@ def step(
         c,
         out,
     )
-    return new, Estimate(
-        xi=float(out[_k.O_XI]),
-        xi_lo=float(out[_k.O_XI_LO]),
-        xi_hi=float(out[_k.O_XI_HI]),
-        mu=float(out[_k.O_MU]),
-        f3=float(out[_k.O_F3]),
-        observable=bool(out[_k.O_OBSERVABLE]),
-        valid=bool(out[_k.O_VALID]),
-        rel_std=float(out[_k.O_REL_STD]),
+    return new, estimate_from(out)
+
+
+def estimate_from(out: np.ndarray) -> Estimate:
+    """The estimate in a kernel's output: one trace's vector (N_OUT,) as floats and bools, a
+    batch's matrix (B, N_OUT) as arrays (B,)."""
+    if out.ndim == 1:
+        return Estimate(
+            xi=float(out[_k.O_XI]),
+            xi_lo=float(out[_k.O_XI_LO]),
+            xi_hi=float(out[_k.O_XI_HI]),
+            mu=float(out[_k.O_MU]),
+            f3=float(out[_k.O_F3]),
+            observable=bool(out[_k.O_OBSERVABLE]),
+            valid=bool(out[_k.O_VALID]),
+            rel_std=float(out[_k.O_REL_STD]),
+        )
+    col = out.T
+    return Estimate(
+        xi=col[_k.O_XI].copy(),
+        xi_lo=col[_k.O_XI_LO].copy(),
+        xi_hi=col[_k.O_XI_HI].copy(),
+        mu=col[_k.O_MU].copy(),
+        f3=col[_k.O_F3].copy(),
+        observable=col[_k.O_OBSERVABLE] > 0.0,
+        valid=col[_k.O_VALID] > 0.0,
+        rel_std=col[_k.O_REL_STD].copy(),
     )
 
 
