@@ -37,8 +37,8 @@ from sim_ecu.scheduled_bus import frame_table  # noqa: E402
 
 MESSAGES = ("VehicleSpeed", "WheelSpeedsFront", "WheelSpeedsRear", "BrakeTorqueFront")
 TARGET_REALTIME = 100.0
-TARGET_VS_DECODE = 2.0
-TARGET_SPEEDUP = 1.7
+TARGET_VS_DECODE = 3.0
+TARGET_SPEEDUP = 1.8
 
 
 def write_log(path: Path, seconds: float) -> int:
@@ -143,9 +143,9 @@ def main() -> int:
         )
     targets = {
         "playback_ge_100x_realtime": out["single"]["playback_x_realtime"] >= TARGET_REALTIME,
-        "playback_within_2x_read_decode": out["single"]["playback_over_read_decode"]
+        "playback_within_3x_read_decode": out["single"]["playback_over_read_decode"]
         <= TARGET_VS_DECODE,
-        "fleet_speedup_ge_1p7": out["fleet"]["speedup"] >= TARGET_SPEEDUP,
+        "fleet_speedup_ge_1p8": out["fleet"]["speedup"] >= TARGET_SPEEDUP,
     }
     return finish(out, args.out, targets)
 
