@@ -278,7 +278,8 @@ check_config() {
         say "warning: no estimator-svc to check $ROOT$CONFIG with"
         return 0
     fi
-    # check-config builds the estimator, and with it compiles the joint filter's kernels:
+    # check-config builds the estimator, and with it compiles its kernels (the observer's period
+    # and the joint filter's):
     # into the unit's cache directory (NUMBA_CACHE_DIR there too), so that the service's first
     # start loads them instead of compiling. systemd gives the directory to the service's
     # user when it starts (CacheDirectory=).

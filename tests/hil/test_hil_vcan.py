@@ -47,6 +47,18 @@ def _warm_cache(cache: Path) -> None:
             os.environ["FRICTION_CACHE_DIR"] = old
 
 
+def _warm_numba(cache: Path) -> None:
+    """Compile the estimator's kernels on the host into ``cache``, where the guest's service
+    loads them: the guest sees the checkout read-only, so without it every service started
+    in the guest would compile them again (tens of seconds under user-mode-linux). The same
+    step install.sh takes for the unit's cache directory."""
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(cache)}
+    argv = [sys.executable, "-m", "estimator_svc", "check-config", "-q"]
+    subprocess.run(
+        [*argv, "--config", str(REPO / "config" / "vcan.toml")], env=env, check=True, timeout=600
+    )
+
+
 def test_hil_suite_on_vcan(tmp_path: Path) -> None:
     results = tmp_path / "hil"
     results.mkdir()
@@ -75,6 +87,7 @@ def test_hil_suite_on_vcan(tmp_path: Path) -> None:
     else:
         reason = uml_available()
         assert reason is None, f"no vcan on this host and no user-mode-linux: {reason}"
+        _warm_numba(results / "numba")
         argv = [*pytest_argv, "--junitxml", f"{GUEST_RESULTS_DIR}/junit.xml"]
         res = run_in_uml(
             argv,
@@ -85,6 +98,7 @@ def test_hil_suite_on_vcan(tmp_path: Path) -> None:
                 "HIL_PERIOD_MS": os.environ.get("HIL_PERIOD_MS", str(UML_PERIOD_MS)),
                 "HIL_CYCLE_MS": os.environ.get("HIL_CYCLE_MS", str(UML_CYCLE_MS)),
                 "FRICTION_CACHE_DIR": f"{GUEST_RESULTS_DIR}/cache",
+                "NUMBA_CACHE_DIR": f"{GUEST_RESULTS_DIR}/numba",
                 "PYTHONPATH": str(REPO),
             },
             timeout_s=900,
