@@ -285,7 +285,7 @@ def _sliding_measurement(v: float, wr: float, c: np.ndarray) -> float:
 @kernel
 def _other_bar(v: float, wr: float, fresh: bool, s_hat: float, c: np.ndarray) -> float:
     """o_bar = o - alpha s, with the observer's s_hat for a stale sliding sample
-    (`observer.other_bar`)."""
+    (`observer`)."""
     s = _sliding_measurement(v, wr, c) if fresh else s_hat
     o = wr if c[C_SLIDING_ON_V] > 0.0 else v
     return o - c[C_OTHER_COEFF] * s
@@ -389,7 +389,7 @@ def observer_step(
 def other_noise(s: np.ndarray, v: float, wr: float, c: np.ndarray) -> tuple[float, bool]:
     """Update the other output's measured noise from a period's new sample (in place) and
     return the factor on the slow error with whether the sample was new
-    (`estimator._track_other_noise`)."""
+    (`estimator`, its measured noise)."""
     if c[C_ACCEL_INPUT] > 0.0:
         return 1.0, False
     d = wr - s[S_LAST_WR] if c[C_SLIDING_ON_V] > 0.0 else v - s[S_LAST_V]
@@ -404,7 +404,7 @@ def other_noise(s: np.ndarray, v: float, wr: float, c: np.ndarray) -> tuple[floa
 
 @kernel
 def noise_factor(var: float, n: float, c: np.ndarray) -> float:
-    """The factor on the declared slow error from the measured noise (`estimator._noise_factor`)."""
+    """The factor on the declared slow error from the measured noise (`estimator`)."""
     if n < c[C_OTHER_NOISE_MIN_SAMPLES]:
         return 1.0
     ratio = c[C_OTHER_NOISE_MARGIN] * var / (c[C_INNOV_SIGMA] * c[C_INNOV_SIGMA])
@@ -425,13 +425,13 @@ def substep(
     c: np.ndarray, table: np.ndarray, diff: np.ndarray, out: np.ndarray, work: np.ndarray,
 ) -> None:  # fmt: skip
     """One internal step of the observer, its monitors and the recovery, in place on ``s``;
-    the estimate and the signals worth logging in ``out`` (`estimator._substep`).
+    the estimate and the signals worth logging in ``out`` (`estimator`).
     ``factor`` and ``new_other``: the period's `other_noise`."""
     n = int(c[C_N])
     h = c[C_H]
     slow_var_prev = s[S_SLOW_VAR]
     nu, e_sliding, o_bar, s_meas = observer_step(s, v, wr, tb, fresh, ax, c, table, diff, out, work)
-    # The convergence monitors (`estimator._monitor`).
+    # The convergence monitors (`estimator`).
     o_hat = 0.0
     for r in range(n):
         o_hat += s[S_X + r] * c[C_INNOVATION_ROW + r]
@@ -451,7 +451,7 @@ def substep(
     else:
         s[S_WARMUP] = max(s[S_WARMUP] - h, 0.0)
         slow_var = p_ss + (slow_var_prev - p_ss) * c[C_SLOW_DECAY]
-    # The measured-noise gain (`estimator._measured_noise_gain`), at the period's end.
+    # The faster correction where the measured noise is low (`estimator`), at the period's end.
     if sample_end and new_other and factor < 1.0 and not acquire:
         g = c[C_SLOW_GAIN]
         p_pred = (slow_var_prev + c[C_SLOW_PROCESS_VAR]) * factor
@@ -734,7 +734,7 @@ def publish(
     xi: float, xi_var: float, s: np.ndarray, observable: bool, settled: bool, h_vr: float,
     f3: float, extra_rel_var: float, c: np.ndarray, out: np.ndarray,
 ) -> None:  # fmt: skip
-    """The estimate with its band and flags (`recovery._publish`) into ``out``."""
+    """The estimate with its band and flags (`recovery`) into ``out``."""
     xi_safe = max(abs(xi), 1e-6)
     var = xi_var + (c[C_XI_FLOOR] ** 2 + extra_rel_var) * xi * xi
     std = math.sqrt(max(var, 0.0))
@@ -762,9 +762,10 @@ def period(
     s: np.ndarray, v: float, wr: float, tb: float, fresh: bool, ax: float, v_sigma: float,
     c: np.ndarray, table: np.ndarray, diff: np.ndarray, out: np.ndarray, work: np.ndarray,
 ) -> None:  # fmt: skip
-    """One period of one trace in place on ``s``: its sub-steps on measurements interpolated
-    from the previous period's (`estimator._period`); the last sub-step's output in ``out``.
-    ``work``: scratch space of `N_WORK` values."""
+    """One period of one trace in place on ``s``: its sub-steps
+    (`estimator.EstimatorConfig.max_internal_step_s`) on measurements interpolated from the
+    previous period's; the last sub-step's output in ``out``. ``work``: scratch space of
+    `N_WORK` values."""
     factor, new_other = other_noise(s, v, wr, c)
     n = int(c[C_SUBSTEPS])
     if n == 1:

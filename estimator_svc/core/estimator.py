@@ -11,6 +11,30 @@ reduced-order observer are both small) and re-acquires a gross error of the
 reduced-order states (for example a wrong initial speed) by correcting the
 f3-free coordinate at once, the way an estimator is re-initialised from its
 measurements.
+
+Two refinements use the measured noise of the other output (v when sliding on the wheel
+speed, the wheel speed when sliding on v):
+
+* Its variance is tracked from new samples: half the mean square of its first differences
+  (a difference of exactly zero is a held value, not a sample; a braking car's drift over
+  one period is negligible against the noise), the cumulative mean until its gain 1 / n
+  falls to that of a running mean over `recovery.NOISE_ESTIMATE_TIME_S`, that running mean
+  from then on. The declared noise is a design bound and real noise wanders below it, so
+  the slow error's declared variance is kept (factor 1) unless the measured variance times
+  `OTHER_NOISE_MARGIN` is smaller, and not before `OTHER_NOISE_MIN_SAMPLES` samples; the
+  factor never falls below `SLOW_SCALE_FLOOR`, which leaves room for model error. The corner
+  model's speed is an estimate given with its own error, so there the declared noise holds.
+* Where that factor f is below 1, the reduced-order estimate is corrected faster after
+  start-up or a re-acquisition: the design's gain L is the steady Kalman gain for the
+  declared noise (it removes the fraction g = p_ss / sigma_o^2 of the slow error per
+  sample); a scalar Kalman filter on the slow error with every variance scaled by f has
+  gain k = P / (P + f sigma_o^2) >= g, and the state moves by the difference along the
+  re-acquisition direction. The process noise is scaled alike, so k falls back to g at the
+  steady state (the paper's 5 m/s start offset converges sooner than the fixed gain's
+  0.17 s at 1 kHz or 0.54 s at 100 Hz). At f = 1 nothing changes.
+
+The arithmetic of a period (these, the observer step and the recovery) is
+`_observer_kernel.period`.
 """
 
 from __future__ import annotations
@@ -50,10 +74,11 @@ class EstimatorKind(enum.Enum):
 
 
 FRONT_END = {
-    EstimatorKind.IMPLICIT_STA: obs.FrontEnd.IMPLICIT_STA,
-    EstimatorKind.EXPLICIT_STA: obs.FrontEnd.EXPLICIT_STA,
-    EstimatorKind.SMO_LPF: obs.FrontEnd.SMO,
+    EstimatorKind.IMPLICIT_STA: _k.FRONT_IMPLICIT,
+    EstimatorKind.EXPLICIT_STA: _k.FRONT_EXPLICIT,
+    EstimatorKind.SMO_LPF: _k.FRONT_SMO,
 }
+"""The injection law of each kind (`observer`), as the kernel's code of it."""
 
 TESTED_RATES_HZ = (100.0, 1000.0)
 """The lowest and highest observer rates at which the published band is tested
@@ -217,11 +242,6 @@ def _kernel_inputs(est: Estimator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     h = d.period_s
     idx = d.ss.index
     sched = d.schedule
-    front = {
-        obs.FrontEnd.IMPLICIT_STA: _k.FRONT_IMPLICIT,
-        obs.FrontEnd.EXPLICIT_STA: _k.FRONT_EXPLICIT,
-        obs.FrontEnd.SMO: _k.FRONT_SMO,
-    }[FRONT_END[est.config.kind]]
     sos = est.lpf_sos
     if sos is not None and sos.shape[0] > _k.MAX_SECTIONS:
         raise ValueError(f"the low-pass filter has more than {_k.MAX_SECTIONS} sections")
@@ -229,7 +249,7 @@ def _kernel_inputs(est: Estimator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         _k.C_N: d.ss.n,
         _k.C_H: h,
         _k.C_SUBSTEPS: est.substeps,
-        _k.C_FRONT_END: front,
+        _k.C_FRONT_END: FRONT_END[est.config.kind],
         _k.C_SLIDING_ON_V: 1.0 if d.sliding is SlidingOutput.VEHICLE_SPEED else 0.0,
         _k.C_ACCEL_INPUT: 1.0 if d.ss.accel_input else 0.0,
         _k.C_IDX_V: idx.v,

@@ -36,22 +36,12 @@ The step is computed by `_observer_kernel.observer_step`, with the design's step
 
 from __future__ import annotations
 
-import enum
 from typing import NamedTuple
 
 import numpy as np
 
 from . import _num
 from .design import ObserverDesign, SlidingOutput
-
-
-class FrontEnd(enum.Enum):
-    """The law that computes the injection nu."""
-
-    IMPLICIT_STA = "implicit-sta"
-    EXPLICIT_STA = "explicit-sta"
-    SMO = "smo"
-
 
 SMO_RHO0_MPS2 = 1.2
 SMO_RHO_SLOPE_PER_S = 7.2
